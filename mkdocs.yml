@@ -1,0 +1,36 @@
+site_name: mspp_torchrl
+site_description: MSPP (Multi-Step Pruning Policy) as TorchRL components
+repo_name: mspp_torchrl
+theme:
+  name: material
+  features:
+    - content.code.copy
+    - navigation.sections
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            members_order: source
+            merge_init_into_class: true
+markdown_extensions:
+  - admonition
+  - pymdownx.superfences
+  - pymdownx.arithmatex:
+      generic: true
+  - tables
+  - toc:
+      permalink: true
+nav:
+  - Home: index.md
+  - Install: install.md
+  - Guides:
+      - Pruning policy theory (tabular): guides/tabular.md
+  - API reference:
+      - mspp_torchrl.envs: api/envs.md
+      - mspp_torchrl.replay: api/replay.md
+      - mspp_torchrl.tabular: api/tabular.md

@@ -1,0 +1,190 @@
+"""Stacked networks: one set of weights per pruning agent, evaluated in one batched call.
+
+Every weight carries a leading agent dim ``n``; a layer is one ``torch.baddbmm`` over all
+agents, so imagination runs all agents in a single computation (no Python loop over agents),
+and agent k's output depends on agent k's weights alone (gradient isolation by construction).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+__all__ = ["StackedMLP", "PruningActors", "PruningValues"]
+
+
+class StackedMLP(nn.Module):
+    """``n`` independent ELU MLPs with stacked weights.
+
+    Args:
+        n: number of stacked networks (agents).
+        in_features: input width.
+        out_features: output width.
+        hidden: hidden width.
+        layers: number of hidden layers.
+
+    Examples:
+        >>> net = StackedMLP(3, 4, 2, hidden=8, layers=2)
+        >>> net(torch.zeros(3, 5, 4)).shape   # [n, N, in] -> [n, N, out]
+        torch.Size([3, 5, 2])
+    """
+
+    def __init__(self, n: int, in_features: int, out_features: int, *, hidden: int, layers: int):
+        super().__init__()
+        widths = [in_features] + [hidden] * layers + [out_features]
+        self.n = n
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for w_in, w_out in zip(widths[:-1], widths[1:]):
+            # Same initialisation as nn.Linear, independently for every agent.
+            bound = 1.0 / math.sqrt(w_in)
+            self.weights.append(nn.Parameter(torch.empty(n, w_in, w_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(n, 1, w_out).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor, agents: torch.Tensor | None = None) -> torch.Tensor:
+        """Applies network k to ``x[k]``; ``x`` is ``[n, *batch, in]``.
+
+        With ``agents`` (a 1-D index tensor of length m), ``x`` is ``[m, *batch, in]`` and row j
+        goes through network ``agents[j]`` only (the others are not computed).
+        """
+        m = self.n if agents is None else agents.numel()
+        batch = x.shape[1:-1]
+        h = x.reshape(m, -1, x.shape[-1])
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if agents is not None:
+                w, b = w.index_select(0, agents), b.index_select(0, agents)
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = F.elu(h)
+        return h.reshape(m, *batch, h.shape[-1])
+
+
+def _per_agent(x: torch.Tensor, n: int, agent_dim: bool) -> torch.Tensor:
+    return x if agent_dim else x.unsqueeze(0).expand(n, *x.shape)
+
+
+class PruningActors(nn.Module):
+    """Tanh-Gaussian actors ``q_phi_i(a | s, h)``, one per repeat i (paper Eq. 15, 19).
+
+    Dreamer-v1's parameterisation: pre-tanh mean ``mean_scale * tanh(m / mean_scale)`` and
+    std ``softplus(s + softplus^{-1}(init_std)) + min_std``; the action is
+    ``tanh(mean + std * noise)`` in [-1, 1].
+
+    Args:
+        repeats: the repeat i of each agent, e.g. ``(1, 2, 3, 4)``.
+        state_dim: size of the RSSM state.
+        belief_dim: size of the RSSM belief.
+        action_dim: size of the action.
+        hidden: hidden width (200 in the paper, Sec. 4.2).
+        layers: number of hidden layers.
+        init_std: std of the pre-tanh Gaussian at initialisation.
+        min_std: lower bound of the std.
+        mean_scale: bound of the pre-tanh mean.
+
+    Examples:
+        >>> actors = PruningActors((1, 2), state_dim=3, belief_dim=4, action_dim=2, hidden=8)
+        >>> loc, scale = actors(torch.zeros(6, 3), torch.zeros(6, 4))  # shared latents
+        >>> loc.shape, bool((scale > 0).all())
+        (torch.Size([2, 6, 2]), True)
+        >>> action = actors.sample(torch.zeros(6, 3), torch.zeros(6, 4))
+        >>> action.shape, bool(action.abs().max() <= 1)
+        (torch.Size([2, 6, 2]), True)
+    """
+
+    def __init__(
+        self,
+        repeats: tuple[int, ...],
+        *,
+        state_dim: int,
+        belief_dim: int,
+        action_dim: int,
+        hidden: int = 200,
+        layers: int = 3,
+        init_std: float = 5.0,
+        min_std: float = 1e-4,
+        mean_scale: float = 5.0,
+    ):
+        super().__init__()
+        self.repeats = tuple(int(r) for r in repeats)
+        self.n = len(self.repeats)
+        self.action_dim = action_dim
+        self.net = StackedMLP(
+            self.n, state_dim + belief_dim, 2 * action_dim, hidden=hidden, layers=layers
+        )
+        self.raw_init_std = math.log(math.expm1(init_std))
+        self.min_std = min_std
+        self.mean_scale = mean_scale
+
+    def forward(
+        self,
+        state: torch.Tensor,
+        belief: torch.Tensor,
+        *,
+        agent_dim: bool = False,
+        agents: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pre-tanh ``(loc, scale)``, each ``[n, *batch, action_dim]``.
+
+        Args:
+            state: ``[*batch, state_dim]`` shared by all agents, or ``[n, *batch, state_dim]``
+                with ``agent_dim=True``.
+            belief: same layout with ``belief_dim``.
+            agent_dim: whether the inputs already carry the leading agent dim.
+            agents: optional index of a subset of m agents; the inputs then carry a leading
+                dim of size m (with ``agent_dim=True``) and so do the outputs.
+        """
+        x = torch.cat([state, belief], dim=-1)
+        m = self.n if agents is None else agents.numel()
+        out = self.net(_per_agent(x, m, agent_dim), agents)
+        mean, std = out.chunk(2, dim=-1)
+        loc = self.mean_scale * torch.tanh(mean / self.mean_scale)
+        scale = F.softplus(std + self.raw_init_std) + self.min_std
+        return loc, scale
+
+    def sample(
+        self,
+        state: torch.Tensor,
+        belief: torch.Tensor,
+        *,
+        agent_dim: bool = False,
+        noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Reparameterised action ``tanh(loc + scale * noise)``, ``[n, *batch, action_dim]``."""
+        loc, scale = self(state, belief, agent_dim=agent_dim)
+        if noise is None:
+            noise = torch.randn_like(loc)
+        return torch.tanh(loc + scale * noise)
+
+
+class PruningValues(nn.Module):
+    """Value networks ``v_psi_i(s, h)``, one per agent (paper Eq. 16), stacked.
+
+    Args:
+        n: number of agents.
+        state_dim: size of the RSSM state.
+        belief_dim: size of the RSSM belief.
+        hidden: hidden width.
+        layers: number of hidden layers.
+
+    Examples:
+        >>> values = PruningValues(2, state_dim=3, belief_dim=4, hidden=8)
+        >>> values(torch.zeros(2, 5, 3), torch.zeros(2, 5, 4), agent_dim=True).shape
+        torch.Size([2, 5, 1])
+    """
+
+    def __init__(self, n: int, *, state_dim: int, belief_dim: int, hidden: int = 200,
+                 layers: int = 3):
+        super().__init__()
+        self.n = n
+        self.net = StackedMLP(n, state_dim + belief_dim, 1, hidden=hidden, layers=layers)
+
+    def forward(
+        self, state: torch.Tensor, belief: torch.Tensor, *, agent_dim: bool = False
+    ) -> torch.Tensor:
+        """``[n, *batch, 1]`` values (inputs laid out as in :meth:`PruningActors.forward`)."""
+        x = torch.cat([state, belief], dim=-1)
+        return self.net(_per_agent(x, self.n, agent_dim))

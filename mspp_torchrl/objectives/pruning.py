@@ -1,0 +1,319 @@
+"""``PruningActorsLoss``: all pruning agents' actor-critic losses from one batched imagination.
+
+Paper Sec. 3.3.4, Eq. 15-22 and Theorem 2. Agent i imagines H steps from every start state
+through the frozen world-model prior, re-deciding its action only at decision steps
+``tau % i == 0`` and repeating it otherwise (Eq. 19); its actor maximises the mean TD(lambda)
+target (Eq. 17, 18, 20) with gradients through the learned dynamics, and its value regresses
+on that target (Eq. 21).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import hold_out_net
+
+from mspp_torchrl.functional import lambda_return
+from mspp_torchrl.objectives.networks import PruningActors, PruningValues
+from mspp_torchrl.world_model.rssm import RSSMWorldModel
+
+__all__ = ["PruningActorsLoss", "Imagination", "validate_repeats"]
+
+_HALF_LOG_2PI_E = 0.5 * math.log(2 * math.pi * math.e)
+
+
+def validate_repeats(repeats) -> tuple[int, ...]:
+    """Checks a set of repeats: non-empty, integers >= 1, no duplicates.
+
+    Examples:
+        >>> validate_repeats([1, 2, 3, 4])
+        (1, 2, 3, 4)
+        >>> validate_repeats((1, 1))
+        Traceback (most recent call last):
+        ...
+        ValueError: repeats must not contain duplicates, got (1, 1)
+    """
+    try:
+        values = tuple(repeats)
+    except TypeError:
+        raise ValueError(f"repeats must be a sequence of integers >= 1, got {repeats!r}") from None
+    if not values:
+        raise ValueError("repeats must not be empty")
+    for r in values:
+        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+            raise ValueError(f"repeats must be integers >= 1, got {values!r}")
+    if len(set(values)) != len(values):
+        raise ValueError(f"repeats must not contain duplicates, got {values!r}")
+    return values
+
+
+class Imagination(NamedTuple):
+    """One batched imagination, every tensor ``[n_agents, N, ...]`` (N flattened start states).
+
+    ``state``/``belief`` hold ``s_0 .. s_H`` (H + 1 steps), ``action`` and ``reward`` hold
+    ``a_0 .. a_{H-1}`` and ``r_0 .. r_{H-1}`` (``r_tau`` is the mean predicted reward of
+    ``s_{tau+1}``), ``decision`` is the ``[n_agents, H]`` schedule, ``entropy`` the mean
+    action entropy of each agent over its decision steps.
+    """
+
+    state: torch.Tensor
+    belief: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    decision: torch.Tensor
+    entropy: torch.Tensor
+
+
+class PruningActorsLoss(LossModule):
+    """Actor and value losses of every pruning agent (Eq. 17-21), in one batched computation.
+
+    Holds one tanh-Gaussian actor and one value network per repeat (stacked weights, see
+    :class:`~mspp_torchrl.objectives.PruningActors`). The input is a batch of posterior
+    latents (any batch shape, e.g. ``batch["next"]`` of shape ``[B, L]`` after
+    :class:`~mspp_torchrl.world_model.WorldModelLoss`); they are detached and used as start
+    states. All agents imagine together: the loop runs over the H imagined steps, never over
+    agents.
+
+    - Targets: ``V_lambda`` (Eq. 17-18), from the mean predicted rewards and the agent's own
+      value of the next states, bootstrapped with its value at the horizon
+      (:func:`~mspp_torchrl.functional.lambda_return`).
+    - ``loss_actor_<i>`` (Eq. 20): ``-mean(V_lambda)`` over start states and imagined steps,
+      gradients through the frozen dynamics (world-model and value parameters get none).
+      A repeated action *is* the decision-step action, so its gradient flows back to that
+      decision (Theorem 2, "leapfrog"); actor outputs at other steps receive zero gradient.
+    - ``loss_value_<i>`` (Eq. 21): ``mean(0.5 * (v(s_tau) - sg(V_lambda(s_tau)))^2)`` for
+      ``tau = 0 .. H-1`` on detached states.
+    - Detached metrics: ``imagined_return_<i>`` (mean ``V_lambda(s_0)``) and ``entropy_<i>``
+      (mean entropy of the squashed action distribution at decision steps, one-sample
+      estimate).
+
+    Agent i's losses depend on agent i's parameters only, so summing all entries and calling
+    ``backward`` once trains every agent independently; use :meth:`clip_grad_norm_` to clip
+    each agent's gradient on its own.
+
+    Args:
+        world_model: the (shared) :class:`~mspp_torchrl.world_model.RSSMWorldModel`; it is
+            not registered as a submodule, so ``loss.parameters()`` are the agents' only.
+        repeats: the repeat i of each agent (paper: ``(1, 2, 3, 4)``).
+        horizon: imagination horizon H (15).
+        gamma: discount (0.99).
+        lmbda: TD(lambda) parameter (0.95).
+        actor_hidden: actor hidden width (200, paper Sec. 4.2).
+        actor_layers: actor hidden layers.
+        value_hidden: value hidden width.
+        value_layers: value hidden layers.
+        init_std: initial pre-tanh action std (Dreamer: 5).
+        min_std: minimum action std.
+
+    Raises:
+        ValueError: for invalid repeats, a horizon < 1, or gamma / lmbda outside [0, 1].
+
+    Examples:
+        >>> from mspp_torchrl.world_model import RSSMWorldModel
+        >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4, belief_dim=8,
+        ...                     hidden_dim=16, embedding_dim=16)
+        >>> loss_fn = PruningActorsLoss(wm, repeats=(1, 2), horizon=5, actor_hidden=16,
+        ...                             value_hidden=16)
+        >>> start = TensorDict({"state": torch.randn(3, 4, 4), "belief": torch.randn(3, 4, 8)},
+        ...                    batch_size=[3, 4])
+        >>> losses = loss_fn(start)
+        >>> sorted(k for k in losses.keys() if k.startswith("loss_"))
+        ['loss_actor_1', 'loss_actor_2', 'loss_value_1', 'loss_value_2']
+        >>> sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+        >>> all(p.grad is None for p in wm.parameters())   # the world model stays frozen
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (set with :meth:`set_keys`).
+
+        Attributes:
+            state: the posterior state read as start state. Defaults to ``"state"``.
+            belief: the posterior belief read as start belief. Defaults to ``"belief"``.
+        """
+
+        state: NestedKey = "state"
+        belief: NestedKey = "belief"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        world_model: RSSMWorldModel,
+        *,
+        repeats=(1, 2, 3, 4),
+        horizon: int = 15,
+        gamma: float = 0.99,
+        lmbda: float = 0.95,
+        actor_hidden: int = 200,
+        actor_layers: int = 3,
+        value_hidden: int = 200,
+        value_layers: int = 3,
+        init_std: float = 5.0,
+        min_std: float = 1e-4,
+    ):
+        super().__init__()
+        self.repeats = validate_repeats(repeats)
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
+        if not 0.0 <= lmbda <= 1.0:
+            raise ValueError(f"lmbda must lie in [0, 1], got {lmbda!r}")
+        # The world model is shared with its own loss and the planner: keep it out of this
+        # module's parameters (and state_dict) so optimisers over loss.parameters() never
+        # touch it.
+        self.__dict__["world_model"] = world_model
+        self.horizon = horizon
+        self.gamma = float(gamma)
+        self.lmbda = float(lmbda)
+        dims = dict(state_dim=world_model.state_dim, belief_dim=world_model.belief_dim)
+        self.actors = PruningActors(
+            self.repeats, action_dim=world_model.action_dim, hidden=actor_hidden,
+            layers=actor_layers, init_std=init_std, min_std=min_std, **dims,
+        )
+        self.values = PruningValues(
+            len(self.repeats), hidden=value_hidden, layers=value_layers, **dims
+        )
+        # decision[k, tau]: agent k re-decides at imagined step tau (Eq. 19).
+        steps = torch.arange(horizon)
+        decision = torch.stack([steps % r == 0 for r in self.repeats])
+        self.register_buffer("decision", decision, persistent=False)
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.repeats)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    # ----------------------------------------------------------------------------------------
+    def imagine(
+        self,
+        state: torch.Tensor,
+        belief: torch.Tensor,
+        *,
+        action_noise: torch.Tensor | None = None,
+        prior_noise: torch.Tensor | None = None,
+    ) -> Imagination:
+        """Rolls every agent H steps from the start latents through the frozen prior.
+
+        Args:
+            state: start states ``[*batch, state_dim]`` (shared by all agents).
+            belief: start beliefs ``[*batch, belief_dim]``.
+            action_noise: standard-normal actor noise ``[n_agents, N, H, action_dim]``
+                (N = prod(batch)); entries at non-decision steps are unused. Fresh if None.
+            prior_noise: standard-normal prior noise ``[n_agents, N, H, state_dim]``.
+
+        Returns:
+            An :class:`Imagination`.
+        """
+        wm = self.world_model
+        n, horizon = self.n_agents, self.horizon
+        s = state.detach().reshape(1, -1, wm.state_dim).expand(n, -1, -1).contiguous()
+        h = belief.detach().reshape(1, -1, wm.belief_dim).expand(n, -1, -1).contiguous()
+        num = s.shape[1]
+        if action_noise is None:
+            action_noise = torch.randn(n, num, horizon, wm.action_dim, device=s.device)
+        if prior_noise is None:
+            prior_noise = torch.randn(n, num, horizon, wm.state_dim, device=s.device)
+        decision = self.decision.to(s.device)
+
+        states, beliefs, actions = [s], [h], []
+        entropy = torch.zeros(n, device=s.device)
+        action = s.new_zeros(n, num, wm.action_dim)
+        with hold_out_net(wm):
+            for tau in range(horizon):
+                # Decide (Eq. 19): agents whose schedule says so take their actor's new action,
+                # the others keep theirs. All actors run in one stacked call (cheaper here than
+                # gathering the deciding agents); outputs that are not taken get no gradient.
+                loc, scale = self.actors(s, h, agent_dim=True)
+                new = torch.tanh(loc + scale * action_noise[:, :, tau])
+                decide = decision[:, tau]
+                action = torch.where(decide.view(n, 1, 1), new, action)
+                # Entropy of tanh(u): H(u) + E[sum log(1 - tanh(u)^2)] (one-sample estimate).
+                with torch.no_grad():
+                    ent = (torch.log(scale) + _HALF_LOG_2PI_E).sum(-1) + torch.log1p(
+                        -new.pow(2) + 1e-6
+                    ).sum(-1)
+                    entropy += torch.where(decide, ent.mean(-1), torch.zeros_like(entropy))
+                # Step the frozen prior: every imagined step has its own state and reward.
+                _, _, s, h = wm.prior_step(s, h, action, prior_noise[:, :, tau])
+                states.append(s)
+                beliefs.append(h)
+                actions.append(action)
+            state_seq = torch.stack(states, dim=-2)  # [n, N, H + 1, S]
+            belief_seq = torch.stack(beliefs, dim=-2)
+            reward = wm.reward(state_seq[..., 1:, :], belief_seq[..., 1:, :])
+        entropy = entropy / self.decision.sum(-1).to(entropy.dtype)
+        return Imagination(
+            state_seq, belief_seq, torch.stack(actions, dim=-2), reward, self.decision, entropy
+        )
+
+    def losses(self, imagination: Imagination) -> TensorDict:
+        """The output tensordict of :meth:`forward` from a given :class:`Imagination`."""
+        state, belief, reward = imagination.state, imagination.belief, imagination.reward
+        # Value of s_1..s_H for the targets: gradients reach the states (Dreamer's actor
+        # gradient) but not the value parameters.
+        with hold_out_net(self.values):
+            next_value = self.values(state[..., 1:, :], belief[..., 1:, :], agent_dim=True)
+        target = lambda_return(reward, next_value, gamma=self.gamma, lmbda=self.lmbda)
+        actor_loss = -target.mean(dim=(1, 2, 3))  # Eq. 20, one entry per agent
+        value = self.values(state[..., :-1, :].detach(), belief[..., :-1, :].detach(),
+                            agent_dim=True)
+        value_loss = (0.5 * (value - target.detach()).pow(2)).mean(dim=(1, 2, 3))  # Eq. 21
+        imagined_return = target[:, :, 0].detach().mean(dim=(1, 2))
+        out = {}
+        for k, r in enumerate(self.repeats):
+            out[f"loss_actor_{r}"] = actor_loss[k]
+            out[f"loss_value_{r}"] = value_loss[k]
+            out[f"imagined_return_{r}"] = imagined_return[k]
+            out[f"entropy_{r}"] = imagination.entropy[k]
+        return TensorDict(out, batch_size=[])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        state = tensordict.get(self.tensor_keys.state)
+        belief = tensordict.get(self.tensor_keys.belief)
+        return self.losses(self.imagine(state, belief))
+
+    # ----------------------------------------------------------------------------------------
+    def actor_parameters(self):
+        """Parameters of all actors (one stacked tensor per layer)."""
+        return self.actors.parameters()
+
+    def value_parameters(self):
+        """Parameters of all value networks."""
+        return self.values.parameters()
+
+    @torch.no_grad()
+    def clip_grad_norm_(self, max_norm: float) -> torch.Tensor:
+        """Clips each agent's actor and value gradients to ``max_norm`` separately.
+
+        ``torch.nn.utils.clip_grad_norm_`` over the stacked tensors would couple the agents
+        through one shared scale; here agent k's actor (and value) gradient norm is computed
+        over its own slices only.
+
+        Returns:
+            ``[2, n_agents]`` gradient norms before clipping (actors, values).
+        """
+        norms = []
+        for module in (self.actors, self.values):
+            grads = [p.grad for p in module.parameters() if p.grad is not None]
+            if not grads:
+                norms.append(torch.zeros(self.n_agents))
+                continue
+            sq = sum(g.reshape(self.n_agents, -1).pow(2).sum(-1) for g in grads)
+            norm = sq.sqrt()
+            scale = (max_norm / (norm + 1e-6)).clamp(max=1.0)
+            for g in grads:
+                g.mul_(scale.reshape(-1, *([1] * (g.ndim - 1))))
+            norms.append(norm)
+        return torch.stack(norms)

@@ -1,0 +1,119 @@
+"""``RSSMWorldModelEnv``: the learned dynamics as a TorchRL environment (imagination)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import ModelBasedEnvBase
+
+from mspp_torchrl.world_model.rssm import RSSMWorldModel
+
+__all__ = ["RSSMWorldModelEnv"]
+
+
+class RSSMWorldModelEnv(ModelBasedEnvBase):
+    """Steps the RSSM prior over the latent ``{state, belief}`` and reports the mean reward.
+
+    The observation (and state) spec holds only what imagination needs: ``state`` and
+    ``belief``. ``reset(td)`` starts from the latents in ``td`` (e.g. the posterior states of
+    a training batch, any batch shape: the env is batch-unlocked); ``reset()`` without a
+    tensordict starts from the zero latent. Imagined episodes never terminate.
+
+    Args:
+        world_model: the :class:`~mspp_torchrl.world_model.RSSMWorldModel`.
+        sample_prior: sample ``s_{t+1}`` from the prior (``True``, as in Dreamer's imagination)
+            or take the prior mean.
+        noise_key: if set and present in the input of a step, that entry is used as the
+            standard-normal noise of the prior sample (reproducible comparisons of two
+            imagination paths); otherwise fresh noise is drawn.
+        device: device of the env.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=2, state_dim=4, belief_dim=8,
+        ...                     hidden_dim=16, embedding_dim=16)
+        >>> env = RSSMWorldModelEnv(wm)
+        >>> check_env_specs(env)
+        >>> start = TensorDict({"state": torch.randn(7, 4), "belief": torch.randn(7, 8)}, [7])
+        >>> traj = env.rollout(15, auto_reset=False, tensordict=env.reset(start))
+        >>> traj.shape, traj["next", "reward"].shape
+        (torch.Size([7, 15]), torch.Size([7, 15, 1]))
+    """
+
+    def __init__(
+        self,
+        world_model: RSSMWorldModel,
+        *,
+        sample_prior: bool = True,
+        noise_key: NestedKey | None = None,
+        device: torch.device | str = "cpu",
+    ):
+        super().__init__(world_model, device=device, batch_size=torch.Size([]))
+        self.sample_prior = sample_prior
+        self.noise_key = noise_key
+        state = Unbounded(shape=(world_model.state_dim,), dtype=torch.float32, device=device)
+        belief = Unbounded(shape=(world_model.belief_dim,), dtype=torch.float32, device=device)
+        self.observation_spec = Composite(state=state, belief=belief.clone())
+        self.state_spec = Composite(state=state.clone(), belief=belief.clone())
+        self.action_spec = Bounded(
+            -1.0, 1.0, shape=(world_model.action_dim,), dtype=torch.float32, device=device
+        )
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=device)
+
+    # Imagination never terminates: skip the done checks (a device sync per step on GPU).
+    def any_done(self, tensordict: TensorDictBase) -> bool:
+        return False
+
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        wm: RSSMWorldModel = self.world_model
+        if tensordict is not None and "state" in tensordict.keys() and (
+            "belief" in tensordict.keys()
+        ):
+            batch = tensordict.batch_size
+            state, belief = tensordict.get("state"), tensordict.get("belief")
+        else:
+            batch = tensordict.batch_size if tensordict is not None else self.batch_size
+            state, belief = wm.initial(tuple(batch), self.device)
+        return TensorDict(
+            {
+                "state": state,
+                "belief": belief,
+                "done": torch.zeros(*batch, 1, dtype=torch.bool, device=self.device),
+                "terminated": torch.zeros(*batch, 1, dtype=torch.bool, device=self.device),
+            },
+            batch_size=batch,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        wm: RSSMWorldModel = self.world_model
+        state, belief = tensordict.get("state"), tensordict.get("belief")
+        action = tensordict.get("action")
+        noise = None
+        if self.noise_key is not None:
+            noise = tensordict.get(self.noise_key, None)
+        if not self.sample_prior:
+            noise = torch.zeros_like(state)
+        _, _, next_state, next_belief = wm.prior_step(state, belief, action, noise)
+        reward = wm.reward(next_state, next_belief)
+        done = torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            {
+                "state": next_state,
+                "belief": next_belief,
+                "reward": reward,
+                "done": done,
+                "terminated": done.clone(),
+            },
+            batch_size=tensordict.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        # Imagination draws its noise from torch's global generator: seed it with torch.
+        return None

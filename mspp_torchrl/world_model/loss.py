@@ -1,0 +1,168 @@
+"""The world-model objective: the ELBO of paper Eq. 1 as a TorchRL ``LossModule``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from mspp_torchrl.world_model.rssm import RSSMWorldModel
+
+__all__ = ["WorldModelLoss", "gaussian_kl"]
+
+
+def gaussian_kl(
+    mean_q: torch.Tensor, std_q: torch.Tensor, mean_p: torch.Tensor, std_p: torch.Tensor
+) -> torch.Tensor:
+    """KL(q || p) of diagonal Gaussians, summed over the last dim.
+
+    Examples:
+        >>> z = torch.zeros(1, 2)
+        >>> gaussian_kl(z, torch.ones(1, 2), z + 1, torch.ones(1, 2))  # 2 dims x 0.5
+        tensor([1.])
+    """
+    var_ratio = (std_q / std_p).pow(2)
+    kl = 0.5 * (var_ratio + ((mean_q - mean_p) / std_p).pow(2) - 1 - var_ratio.log())
+    return kl.sum(-1)
+
+
+class WorldModelLoss(LossModule):
+    """Negative ELBO of the RSSM (paper Eq. 1): reconstruction + reward NLL + clipped KL.
+
+    Input: a ``[*batch, L]`` tensordict of consecutive transitions of one episode (as a
+    :class:`~torchrl.data.SliceSampler` gives): the observation ``o_t``, ``action`` ``a_t``,
+    ``("next", observation)`` ``o_{t+1}`` and ``("next", "reward")`` ``r_{t+1}``. The model
+    filters from ``o_0`` (zero belief, like the acting policy at an episode start) through the
+    L actions (see :meth:`RSSMWorldModel.observe`).
+
+    Each term is averaged over batch and time and summed over its own dims only, so its value
+    does not depend on the batch size (TorchRL's ``DreamerModelLoss`` also sums a state
+    observation's batch and time dims):
+
+    - ``loss_model_reco``: ``0.5 * ||o_{t+1} - decoder(s_{t+1}, h_{t+1})||^2`` summed over the
+      observation's dims (unit-variance Gaussian NLL up to a constant),
+    - ``loss_model_reward``: ``0.5 * (r_{t+1} - reward(s_{t+1}, h_{t+1}))^2``,
+    - ``loss_model_kl``: ``max(KL(q(s_{t+1}) || p(s_{t+1})), free_nats)``, the KL summed over the
+      state dims and clipped per step before the mean (as the paper's reference code does).
+
+    The output also holds the unclipped ``kl`` as a detached metric. The detached posterior
+    latents are written into the input tensordict at ``("next", state)`` and
+    ``("next", belief)`` (shape ``[*batch, L, dim]``): the start states of imagination, read
+    by :class:`~mspp_torchrl.objectives.PruningActorsLoss` from ``batch["next"]``.
+
+    Args:
+        world_model: the :class:`RSSMWorldModel`.
+        free_nats: lower clip of the per-step KL (3 in the paper's code).
+        kl_scale: weight of the KL term.
+        reward_scale: weight of the reward term.
+        reco_scale: weight of the reconstruction term.
+        observation_key: observation entry; ``"pixels"`` for pixel models and
+            ``"observation"`` otherwise when ``None``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4, belief_dim=8,
+        ...                     hidden_dim=16, embedding_dim=16)
+        >>> loss_fn = WorldModelLoss(wm)
+        >>> batch = TensorDict({
+        ...     "observation": torch.randn(3, 10, 5), "action": torch.rand(3, 10, 1),
+        ...     "next": {"observation": torch.randn(3, 10, 5), "reward": torch.randn(3, 10, 1)},
+        ... }, batch_size=[3, 10])
+        >>> losses = loss_fn(batch)
+        >>> sorted(k for k in losses.keys() if k.startswith("loss_"))
+        ['loss_model_kl', 'loss_model_reco', 'loss_model_reward']
+        >>> float(losses["loss_model_kl"]) >= 3.0
+        True
+        >>> batch["next", "belief"].shape
+        torch.Size([3, 10, 8])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (set with :meth:`set_keys`).
+
+        Attributes:
+            observation: observation entry, read at the root (o_0) and under ``"next"``.
+                ``None`` picks ``"pixels"`` or ``"observation"`` from the model.
+            action: the action ``a_t``.
+            reward: reward entry under ``"next"``.
+            state: where the posterior state is written under ``"next"``.
+            belief: where the posterior belief is written under ``"next"``.
+        """
+
+        observation: NestedKey | None = None
+        action: NestedKey = "action"
+        reward: NestedKey = "reward"
+        state: NestedKey = "state"
+        belief: NestedKey = "belief"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        world_model: RSSMWorldModel,
+        *,
+        free_nats: float = 3.0,
+        kl_scale: float = 1.0,
+        reward_scale: float = 1.0,
+        reco_scale: float = 1.0,
+        observation_key: NestedKey | None = None,
+    ):
+        super().__init__()
+        if free_nats < 0:
+            raise ValueError(f"free_nats must be >= 0, got {free_nats!r}")
+        self.world_model = world_model
+        self.free_nats = float(free_nats)
+        self.kl_scale = kl_scale
+        self.reward_scale = reward_scale
+        self.reco_scale = reco_scale
+        if observation_key is None:
+            observation_key = "pixels" if world_model.from_pixels else "observation"
+        self.set_keys(observation=observation_key)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        keys = self.tensor_keys
+        wm = self.world_model
+        if tensordict.ndim < 1:
+            raise ValueError(
+                f"tensordict must have a time dim ([*batch, L]), got batch_size "
+                f"{tuple(tensordict.batch_size)}"
+            )
+        time_dim = -1 - len(wm.obs_shape)
+        obs0 = tensordict.get(keys.observation).narrow(time_dim, 0, 1)
+        next_obs = tensordict.get(("next", keys.observation))
+        action = tensordict.get(keys.action)
+        reward = tensordict.get(("next", keys.reward))
+
+        # Encode o_0 .. o_L in one batched call (the encoder is most of a pixel model's cost).
+        embedding = wm.encode(torch.cat([obs0, next_obs], dim=time_dim))
+        post = wm.observe(embedding, action)
+
+        # Reconstruction: NLL of o_{t+1} under N(decoder(s, h), I), summed over obs dims only.
+        target = wm.preprocess(next_obs)
+        obs_dims = tuple(range(-len(wm.obs_shape), 0))
+        reco = 0.5 * (wm.decode(post.state, post.belief) - target).pow(2).sum(obs_dims)
+        # Reward: NLL of r_{t+1} under N(reward(s, h), 1).
+        reward_nll = 0.5 * (wm.reward(post.state, post.belief) - reward).pow(2).sum(-1)
+        # KL(q || p) summed over state dims, clipped per step at free nats, then averaged.
+        kl = gaussian_kl(post.posterior_mean, post.posterior_std, post.prior_mean, post.prior_std)
+        kl_clipped = kl.clamp_min(self.free_nats)
+
+        tensordict.set(("next", keys.state), post.state.detach())
+        tensordict.set(("next", keys.belief), post.belief.detach())
+        return TensorDict(
+            {
+                "loss_model_reco": self.reco_scale * reco.mean(),
+                "loss_model_reward": self.reward_scale * reward_nll.mean(),
+                "loss_model_kl": self.kl_scale * kl_clipped.mean(),
+                "kl": kl.mean().detach(),
+            },
+            batch_size=[],
+        )

@@ -1,0 +1,302 @@
+"""The RSSM world model of PlaNet / Dreamer-v1 (paper Sec. 3.2, Eq. 1).
+
+Deterministic belief ``h_{t+1} = GRU(h_t, s_t, a_t)``, stochastic state from the prior
+``p(s_{t+1} | h_{t+1})`` or the posterior ``q(s_{t+1} | h_{t+1}, e(o_{t+1}))``, an observation
+decoder ``p(o_t | s_t, h_t)`` and a reward head ``p(r_t | s_t, h_t)``, both unit-variance Gaussians
+read by their means. The transition cells are TorchRL's :class:`~torchrl.modules.RSSMPrior` and
+:class:`~torchrl.modules.RSSMPosterior`; this module adds the plain-tensor loops around them
+(any batch shape, explicit noise for reproducible comparisons).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import ObsDecoder, ObsEncoder, RSSMPosterior, RSSMPrior
+
+from mspp_torchrl.world_model.networks import RewardHead, StateDecoder, StateEncoder
+
+__all__ = ["RSSMWorldModel", "Posterior", "preprocess_pixels"]
+
+_PIXEL_SHAPE = (3, 64, 64)
+_CONV_EMBEDDING = 1024  # ObsEncoder(channels=32, num_layers=4) on 64x64 images: 256 x 2 x 2
+
+
+def preprocess_pixels(
+    pixels: torch.Tensor, *, bit_depth: int = 5, dequantize: bool = True
+) -> torch.Tensor:
+    """Maps uint8 pixels to floats in [-0.5, 0.5) at ``bit_depth`` bits (PlaNet convention).
+
+    With ``dequantize=True`` uniform noise fills each quantisation bin (training); without it,
+    each value sits at the centre of its bin, the noise's mean, so acting sees the same average
+    input the model was trained on.
+
+    Args:
+        pixels: uint8 (or integer-valued float) tensor with values in [0, 255].
+        bit_depth: bits kept per channel (5 in PlaNet, Dreamer and MSPP).
+        dequantize: add uniform dequantisation noise of one bin's width.
+
+    Returns:
+        A float32 tensor of the same shape.
+
+    Examples:
+        >>> x = torch.tensor([0, 8, 255], dtype=torch.uint8)
+        >>> preprocess_pixels(x, dequantize=False)
+        tensor([-0.4844, -0.4531,  0.4844])
+    """
+    bins = 2**bit_depth
+    x = torch.floor(pixels.float() / 2 ** (8 - bit_depth)) / bins - 0.5
+    if dequantize:
+        return x + torch.rand_like(x) / bins
+    return x + 0.5 / bins
+
+
+class Posterior(NamedTuple):
+    """Latents of :meth:`RSSMWorldModel.observe`, each ``[*batch, L, dim]`` for steps 1..L."""
+
+    state: torch.Tensor
+    belief: torch.Tensor
+    prior_mean: torch.Tensor
+    prior_std: torch.Tensor
+    posterior_mean: torch.Tensor
+    posterior_std: torch.Tensor
+
+
+def _flat(x: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
+    return x.reshape(-1, x.shape[-1]), x.shape[:-1]
+
+
+class RSSMWorldModel(nn.Module):
+    """Recurrent state-space model with encoder, decoder and reward head.
+
+    Pixel observations (``obs_shape == (3, 64, 64)``, uint8) use TorchRL's convolutional
+    ``ObsEncoder``/``ObsDecoder`` and are preprocessed to ``bit_depth`` bits inside the model,
+    so the replay keeps uint8. Vector observations use MLPs.
+
+    Args:
+        obs_shape: shape of one observation: ``(D,)`` for states, ``(3, 64, 64)`` for pixels.
+        action_dim: size of the continuous action.
+        state_dim: size of the stochastic state s_t (30 in the paper's code).
+        belief_dim: size of the deterministic belief h_t (200).
+        hidden_dim: width of the transition and head MLPs (200).
+        embedding_dim: size of the observation embedding (1024).
+        min_std: lower bound of the prior/posterior standard deviations (0.1).
+        bit_depth: pixel bit depth (5).
+        mlp_layers: hidden layers of the state encoder/decoder and of the reward head.
+
+    Raises:
+        ValueError: for an observation shape that is neither a vector nor 3x64x64, or a
+            non-positive size.
+
+    Examples:
+        >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4, belief_dim=8,
+        ...                     hidden_dim=16, embedding_dim=16)
+        >>> obs = torch.randn(2, 6, 5)           # [B, L + 1, D]: o_0 .. o_L
+        >>> action = torch.rand(2, 5, 1) * 2 - 1  # [B, L, A]:     a_0 .. a_{L-1}
+        >>> post = wm.observe(wm.encode(obs), action)
+        >>> post.state.shape, post.belief.shape
+        (torch.Size([2, 5, 4]), torch.Size([2, 5, 8]))
+        >>> wm.reward(post.state, post.belief).shape
+        torch.Size([2, 5, 1])
+    """
+
+    def __init__(
+        self,
+        *,
+        obs_shape: tuple[int, ...],
+        action_dim: int,
+        state_dim: int = 30,
+        belief_dim: int = 200,
+        hidden_dim: int = 200,
+        embedding_dim: int = 1024,
+        min_std: float = 0.1,
+        bit_depth: int = 5,
+        mlp_layers: int = 2,
+    ):
+        super().__init__()
+        obs_shape = tuple(int(s) for s in obs_shape)
+        sizes = dict(
+            action_dim=action_dim,
+            state_dim=state_dim,
+            belief_dim=belief_dim,
+            hidden_dim=hidden_dim,
+            embedding_dim=embedding_dim,
+        )
+        for name, value in sizes.items():
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if min_std <= 0:
+            raise ValueError(f"min_std must be > 0, got {min_std!r}")
+        if len(obs_shape) == 1 and obs_shape[0] >= 1:
+            self.from_pixels = False
+        elif obs_shape == _PIXEL_SHAPE:
+            self.from_pixels = True
+        else:
+            raise ValueError(
+                f"obs_shape must be (D,) for state observations or {_PIXEL_SHAPE} for pixels, "
+                f"got {obs_shape!r}"
+            )
+        self.obs_shape = obs_shape
+        self.action_dim = action_dim
+        self.state_dim = state_dim
+        self.belief_dim = belief_dim
+        self.hidden_dim = hidden_dim
+        self.embedding_dim = embedding_dim
+        self.bit_depth = bit_depth
+
+        if self.from_pixels:
+            conv = ObsEncoder(channels=32, num_layers=4, in_channels=3)
+            self.encoder = (
+                conv
+                if embedding_dim == _CONV_EMBEDDING
+                else nn.Sequential(conv, nn.Linear(_CONV_EMBEDDING, embedding_dim))
+            )
+            self.decoder = ObsDecoder(channels=32, num_layers=4, latent_dim=state_dim + belief_dim)
+        else:
+            self.encoder = StateEncoder(
+                obs_shape[0], embedding_dim=embedding_dim, hidden_dim=hidden_dim, layers=mlp_layers
+            )
+            self.decoder = StateDecoder(
+                state_dim, belief_dim, obs_dim=obs_shape[0], hidden_dim=hidden_dim,
+                layers=mlp_layers,
+            )
+        action_spec = Bounded(-1.0, 1.0, shape=(action_dim,))
+        self.prior = RSSMPrior(
+            action_spec,
+            hidden_dim=hidden_dim,
+            rnn_hidden_dim=belief_dim,
+            state_dim=state_dim,
+            scale_lb=min_std,
+            action_dim=action_dim,
+        )
+        # TorchRL's RSSMPrior reads the belief with a Linear(hidden_dim, .), which only works
+        # when belief_dim == hidden_dim; give it the right input width.
+        self.prior.rnn_to_prior_projector[0] = nn.Linear(belief_dim, hidden_dim)
+        self.posterior = RSSMPosterior(
+            hidden_dim=hidden_dim,
+            state_dim=state_dim,
+            scale_lb=min_std,
+            rnn_hidden_dim=belief_dim,
+            obs_embed_dim=embedding_dim,
+        )
+        self.reward_head = RewardHead(
+            state_dim, belief_dim, hidden_dim=hidden_dim, layers=mlp_layers
+        )
+
+    # ----------------------------------------------------------------------------------------
+    # Observations
+    def preprocess(self, observation: torch.Tensor, *, dequantize: bool = True) -> torch.Tensor:
+        """Float observation as the model sees it (5-bit pixels in [-0.5, 0.5), states as is)."""
+        if self.from_pixels:
+            return preprocess_pixels(observation, bit_depth=self.bit_depth, dequantize=dequantize)
+        return observation.float()
+
+    def encode(self, observation: torch.Tensor, *, dequantize: bool = True) -> torch.Tensor:
+        """Embedding ``e(o)`` of observations of any batch shape ``[*batch, *obs_shape]``."""
+        x = self.preprocess(observation, dequantize=dequantize)
+        batch = x.shape[: x.ndim - len(self.obs_shape)]
+        emb = self.encoder(x.reshape(-1, *self.obs_shape))
+        return emb.reshape(*batch, self.embedding_dim)
+
+    def decode(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        """Mean of p(o | s, h) in the preprocessed observation space."""
+        s, batch = _flat(state)
+        out = self.decoder(s, belief.reshape(-1, self.belief_dim))
+        return out.reshape(*batch, *self.obs_shape)
+
+    def reward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        """Mean predicted reward ``[*batch, 1]``."""
+        return self.reward_head(state, belief)
+
+    # ----------------------------------------------------------------------------------------
+    # Transitions
+    def initial(self, batch_shape: tuple[int, ...], device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Zero state and belief: the latent before the first observation of an episode."""
+        device = device if device is not None else next(self.parameters()).device
+        return (
+            torch.zeros(*batch_shape, self.state_dim, device=device),
+            torch.zeros(*batch_shape, self.belief_dim, device=device),
+        )
+
+    def prior_step(
+        self,
+        state: torch.Tensor,
+        belief: torch.Tensor,
+        action: torch.Tensor,
+        noise: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One imagined step: returns ``(prior_mean, prior_std, next_state, next_belief)``.
+
+        Args:
+            state: ``[*batch, state_dim]``.
+            belief: ``[*batch, belief_dim]``.
+            action: ``[*batch, action_dim]``.
+            noise: standard-normal noise ``[*batch, state_dim]`` for the sample; ``None`` draws
+                fresh noise; a zero tensor gives the prior mean.
+        """
+        s, batch = _flat(state)
+        flat_noise = None if noise is None else noise.reshape(-1, self.state_dim)
+        mean, std, nxt, h = self.prior(
+            s, belief.reshape(-1, self.belief_dim), action.reshape(-1, self.action_dim), flat_noise
+        )
+        return (
+            mean.reshape(*batch, -1),
+            std.reshape(*batch, -1),
+            nxt.reshape(*batch, -1),
+            h.reshape(*batch, -1),
+        )
+
+    def posterior_step(
+        self, belief: torch.Tensor, embedding: torch.Tensor, noise: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Posterior ``q(s | h, e(o))``: returns ``(mean, std, state)``."""
+        return self.posterior(belief, embedding, noise)
+
+    def observe(
+        self,
+        embedding: torch.Tensor,
+        action: torch.Tensor,
+        *,
+        state: torch.Tensor | None = None,
+        belief: torch.Tensor | None = None,
+    ) -> Posterior:
+        """Filters a sequence: posterior latents for steps 1..L.
+
+        The first embedding ``e(o_0)`` gives the posterior s_0 from the zero belief (as the
+        acting policy does at an episode's first step) unless ``state``/``belief`` are given,
+        in which case ``embedding`` holds only ``e(o_1..o_L)``. Then for t = 0..L-1:
+        ``h_{t+1}, p(s_{t+1}) = prior(s_t, h_t, a_t)`` and ``s_{t+1} ~ q(h_{t+1}, e(o_{t+1}))``.
+
+        Args:
+            embedding: ``[*batch, L + 1, E]`` (or ``[*batch, L, E]`` with ``state``/``belief``).
+            action: ``[*batch, L, A]``.
+            state: optional start state ``[*batch, state_dim]``.
+            belief: optional start belief ``[*batch, belief_dim]``.
+
+        Returns:
+            A :class:`Posterior` of ``[*batch, L, dim]`` tensors.
+        """
+        seq_len = action.shape[-2]
+        if state is None or belief is None:
+            if embedding.shape[-2] != seq_len + 1:
+                raise ValueError(
+                    f"embedding must have L + 1 = {seq_len + 1} steps when no start latent is "
+                    f"given, got {embedding.shape[-2]}"
+                )
+            state, belief = self.initial(embedding.shape[:-2], embedding.device)
+            _, _, state = self.posterior_step(belief, embedding[..., 0, :])
+            embedding = embedding[..., 1:, :]
+        elif embedding.shape[-2] != seq_len:
+            raise ValueError(
+                f"embedding must have L = {seq_len} steps with a start latent, "
+                f"got {embedding.shape[-2]}"
+            )
+        out: list[tuple[torch.Tensor, ...]] = []
+        for t in range(seq_len):
+            p_mean, p_std, _, belief = self.prior_step(state, belief, action[..., t, :])
+            q_mean, q_std, state = self.posterior_step(belief, embedding[..., t, :])
+            out.append((state, belief, p_mean, p_std, q_mean, q_std))
+        return Posterior(*(torch.stack(x, dim=-2) for x in zip(*out)))
