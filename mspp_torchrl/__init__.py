@@ -1,3 +1,34 @@
-"""MSPP (Multi-Step Pruning Policy) as TorchRL components."""
+"""MSPP (Multi-Step Pruning Policy) as TorchRL components.
+
+The public pieces, in the order data flows through them:
+
+- :func:`~mspp_torchrl.envs.make_env`: DMC / Gymnasium MuJoCo envs from pixels or states.
+- :func:`~mspp_torchrl.replay.make_sequence_replay`: ``[B, L]`` single-episode slices.
+- ``RSSMWorldModel``, ``WorldModelLoss``, ``RSSMWorldModelEnv``: the world model (paper Sec. 3.2).
+- ``ActionRepeat``, ``PruningActorsLoss``: the pruning agents (Sec. 3.3).
+- :mod:`mspp_torchrl.tabular`: the pruning-policy theory on finite MDPs (Sec. 3.3.1-3.3.3).
+"""
+
+from mspp_torchrl.envs import MIN_IMAGE_SIZE, make_env
+from mspp_torchrl.functional import lambda_return
+from mspp_torchrl.objectives import PruningActors, PruningActorsLoss, PruningValues
+from mspp_torchrl.replay import make_sequence_replay, sample_sequences
+from mspp_torchrl.transforms import ActionRepeat
+from mspp_torchrl.world_model import RSSMWorldModel, RSSMWorldModelEnv, WorldModelLoss
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "MIN_IMAGE_SIZE",
+    "ActionRepeat",
+    "PruningActors",
+    "PruningActorsLoss",
+    "PruningValues",
+    "RSSMWorldModel",
+    "RSSMWorldModelEnv",
+    "WorldModelLoss",
+    "lambda_return",
+    "make_env",
+    "make_sequence_replay",
+    "sample_sequences",
+]

@@ -213,7 +213,9 @@ class RSSMWorldModel(nn.Module):
 
     # ----------------------------------------------------------------------------------------
     # Transitions
-    def initial(self, batch_shape: tuple[int, ...], device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    def initial(
+        self, batch_shape: tuple[int, ...], device=None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Zero state and belief: the latent before the first observation of an episode."""
         device = device if device is not None else next(self.parameters()).device
         return (

@@ -1,0 +1,238 @@
+"""Sequence replay: fixed-length, single-episode slices for world-model training.
+
+[`make_sequence_replay`][mspp_torchrl.replay.make_sequence_replay] builds a TorchRL
+``TensorDictReplayBuffer`` with a ``SliceSampler(slice_len=L, strict_length=True)``;
+[`sample_sequences`][mspp_torchrl.replay.sample_sequences] draws ``B`` slices and returns them
+as a ``[B, L]`` TensorDict. Every slice is ``L`` consecutive transitions of one episode:
+episodes shorter than ``L`` are never sampled, and no slice crosses an episode boundary or
+the ring buffer's write cursor.
+
+How episodes are identified (checked at sampling time, by TorchRL's ``SliceSampler``):
+
+1. by the trajectory id under ``traj_key`` when the stored data has it. TorchRL collectors
+   write ``("collector", "traj_ids")`` (the default), unique per episode and per env. A new
+   episode starts wherever the id changes between two consecutive storage rows.
+2. otherwise by the end flags under ``end_key`` (default ``("next", "done")``): an episode
+   ends at a row whose flag is ``True``. This needs the data written in time order from a
+   single env stream (``env.rollout`` output, or one chunk after another of the same env): two
+   chunks from different envs written back to back would be taken for one episode. Use
+   trajectory ids for multi-env collectors.
+
+Data must be written as 1-D batches in time order, e.g. ``rb.extend(batch.reshape(-1))`` for a
+``[n_envs, T]`` collector batch (each env's ``T`` steps then stay contiguous).
+
+Pixel replays (``pixel_obs=True``) live in a ``LazyMemmapStorage`` on disk, so a 1e6-step
+64 x 64 replay (about 12 GB per stored pixel entry) does not need that much RAM; state replays
+use an in-memory ``LazyTensorStorage``.
+"""
+
+from __future__ import annotations
+
+import functools
+import numbers
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import (
+    LazyMemmapStorage,
+    LazyTensorStorage,
+    SliceSampler,
+    TensorDictReplayBuffer,
+)
+
+__all__ = ["make_sequence_replay", "sample_sequences"]
+
+_SCRATCH_PREFIX = "mspp_replay_"
+
+
+def _check_positive_int(name: str, value: Any) -> int:
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _to_device(data: TensorDictBase, *, device: torch.device) -> TensorDictBase:
+    return data.to(device)
+
+
+def make_sequence_replay(
+    capacity: int,
+    *,
+    slice_len: int,
+    batch_size: int,
+    pixel_obs: bool = False,
+    scratch_dir: str | os.PathLike | None = None,
+    traj_key: NestedKey | None = ("collector", "traj_ids"),
+    end_key: NestedKey = ("next", "done"),
+    device: torch.device | str = "cpu",
+) -> TensorDictReplayBuffer:
+    """Builds a replay buffer that samples ``batch_size`` single-episode slices of ``slice_len``.
+
+    The buffer's own ``batch_size`` is ``batch_size * slice_len``: ``rb.sample()`` returns the
+    ``B`` slices concatenated along one dim (TorchRL's convention), and
+    ``sample_sequences(rb)`` returns them as ``[B, L]``. The sampler is
+    ``SliceSampler(slice_len=slice_len, traj_key=traj_key, end_key=end_key,
+    strict_length=True, cache_values=True, truncated_key=None)``:
+
+    * ``strict_length=True``: only windows of exactly ``slice_len`` steps inside one stored
+      episode are drawn (uniformly over the stored windows of each episode, episodes drawn
+      uniformly); shorter episodes are skipped.
+    * ``truncated_key=None``: the sampled ``done`` / ``terminated`` / ``truncated`` entries are
+      the stored environment flags; slice ends are not re-labelled as truncated.
+    * ``cache_values=True``: episode boundaries are computed once per storage write, not on
+      every sample.
+    * when the stored data has ``is_init`` (``InitTracker``), the sampler sets it ``True`` at
+      the first step of every slice (TorchRL's ``init_key`` default), so a recurrent model
+      restarts its state at each slice start.
+
+    Storage: ``LazyTensorStorage(capacity, device=device)`` for states; for
+    ``pixel_obs=True`` a ``LazyMemmapStorage`` (CPU, on disk) in a fresh directory
+    (``rb.storage.scratch_dir``) whose files are created on the first ``extend``; sampled
+    batches are then moved to ``device`` by a sample-time transform. With
+    ``scratch_dir=None`` that directory is a new temporary one, deleted when the storage is
+    garbage-collected or the process exits; with a ``scratch_dir`` it is a new
+    ``mspp_replay_*`` sub-directory, created there and kept (nothing already in
+    ``scratch_dir`` is read, overwritten or deleted). ``scratch_dir`` is ignored for state
+    replays. Every stored entry of a pixel replay is memory-mapped, ``("next", "pixels")``
+    included (two frames per transition on disk).
+
+    Args:
+        capacity: maximum number of transitions kept (oldest overwritten first).
+        slice_len: ``L``, the length of every sampled slice; at most ``capacity``.
+        batch_size: ``B``, the number of slices per sample.
+        pixel_obs: store on disk with ``LazyMemmapStorage`` (use for pixel observations).
+        scratch_dir: parent directory of the memmap files (pixel replays only); created if
+            missing. ``None``: a temporary directory, cleaned up automatically.
+        traj_key: key of per-episode ids, used when the stored data has it; ``None`` to
+            always use ``end_key``.
+        end_key: key of the end-of-episode flags, used when ``traj_key`` is ``None`` or
+            missing from the data.
+        device: device of the sampled batches.
+
+    Returns:
+        A ``TensorDictReplayBuffer``. Sample it with ``sample_sequences(rb)`` for ``[B, L]``
+        batches (or ``rb.sample()`` for the flat ``[B * L]`` layout).
+
+    Raises:
+        ValueError: ``capacity``, ``slice_len`` or ``batch_size`` not a positive integer,
+            ``slice_len > capacity``, ``pixel_obs`` not a bool, or ``scratch_dir`` an
+            existing file.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from mspp_torchrl.replay import make_sequence_replay, sample_sequences
+        >>> rb = make_sequence_replay(1000, slice_len=4, batch_size=3)
+        >>> ep = lambda i, n: TensorDict({
+        ...     "step_count": torch.arange(n),
+        ...     ("collector", "traj_ids"): torch.full((n,), i),
+        ...     ("next", "done"): torch.arange(n) == n - 1,
+        ... }, batch_size=[n])
+        >>> _ = rb.extend(ep(0, 10)); _ = rb.extend(ep(1, 2)); _ = rb.extend(ep(2, 6))
+        >>> batch = sample_sequences(rb)
+        >>> batch.batch_size
+        torch.Size([3, 4])
+        >>> bool((batch["step_count"].diff(dim=1) == 1).all())  # consecutive steps
+        True
+        >>> bool((batch["collector", "traj_ids"] != 1).all())  # episode 1 is too short
+        True
+    """
+    capacity = _check_positive_int("capacity", capacity)
+    slice_len = _check_positive_int("slice_len", slice_len)
+    batch_size = _check_positive_int("batch_size", batch_size)
+    if slice_len > capacity:
+        raise ValueError(
+            f"slice_len must be <= capacity, got slice_len={slice_len} and capacity={capacity}"
+        )
+    if not isinstance(pixel_obs, bool):
+        raise ValueError(f"pixel_obs must be a bool, got {pixel_obs!r}")
+    device = torch.device(device)
+    sampler = SliceSampler(
+        slice_len=slice_len,
+        traj_key=traj_key,
+        end_key=end_key,
+        strict_length=True,
+        cache_values=True,
+        truncated_key=None,
+    )
+    if pixel_obs:
+        if scratch_dir is None:
+            path = tempfile.mkdtemp(prefix=_SCRATCH_PREFIX)
+            auto_cleanup = True
+        else:
+            parent = Path(scratch_dir)
+            if parent.exists() and not parent.is_dir():
+                raise ValueError(f"scratch_dir must be a directory, got file {str(parent)!r}")
+            parent.mkdir(parents=True, exist_ok=True)
+            path = tempfile.mkdtemp(prefix=_SCRATCH_PREFIX, dir=parent)
+            auto_cleanup = False
+        storage = LazyMemmapStorage(
+            capacity, scratch_dir=path, device="cpu", existsok=False, auto_cleanup=auto_cleanup
+        )
+    else:
+        storage = LazyTensorStorage(capacity, device=device)
+    rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size * slice_len)
+    if pixel_obs and device.type != "cpu":
+        rb.append_transform(functools.partial(_to_device, device=device))
+    return rb
+
+
+def sample_sequences(rb: TensorDictReplayBuffer) -> TensorDictBase:
+    """Samples ``B`` single-episode slices of ``L`` steps as a ``[B, L]`` TensorDict.
+
+    ``L`` is the sampler's ``slice_len`` and ``B = rb.batch_size // L``. Along dim 1 the steps
+    are consecutive transitions of one episode; every stored entry keeps its trailing shape
+    (e.g. ``pixels`` ``[B, L, 3, 64, 64]`` uint8, ``("next", "reward")`` ``[B, L, 1]``) and
+    TorchRL adds ``index`` ``[B, L, 1]`` (storage rows). With stored ``is_init``,
+    ``batch["is_init"][:, 0]`` is ``True``.
+
+    Args:
+        rb: a buffer from ``make_sequence_replay`` (any ``TensorDictReplayBuffer`` whose
+            sampler is a ``SliceSampler`` with ``slice_len`` set works).
+
+    Returns:
+        The ``[B, L]`` batch.
+
+    Raises:
+        ValueError: the buffer's sampler is not a ``SliceSampler`` with ``slice_len``.
+        RuntimeError: the buffer is empty, or no stored episode has ``L`` steps yet.
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> from mspp_torchrl.replay import make_sequence_replay, sample_sequences
+        >>> env = make_env("dmc:cartpole-balance", seed=0)
+        >>> rb = make_sequence_replay(100, slice_len=5, batch_size=2)
+        >>> _ = rb.extend(env.rollout(20))  # no traj ids: episodes end at ("next", "done")
+        >>> batch = sample_sequences(rb)
+        >>> batch["observation"].shape, batch["next", "reward"].shape
+        (torch.Size([2, 5, 5]), torch.Size([2, 5, 1]))
+        >>> bool((batch["next", "observation"][:, :-1] == batch["observation"][:, 1:]).all())
+        True
+        >>> env.close()
+    """
+    sampler = getattr(rb, "sampler", None)
+    slice_len = getattr(sampler, "slice_len", None)
+    if not isinstance(sampler, SliceSampler) or slice_len is None:
+        raise ValueError(
+            f"rb must use a SliceSampler with slice_len set (see make_sequence_replay), "
+            f"got sampler {sampler!r}"
+        )
+    if len(rb) == 0:
+        raise RuntimeError(
+            f"cannot sample sequences of slice_len={slice_len}: the replay buffer is empty"
+        )
+    try:
+        flat = rb.sample()
+    except RuntimeError as err:
+        if "sufficient length" not in str(err):
+            raise
+        raise RuntimeError(
+            f"cannot sample sequences of slice_len={slice_len}: no stored episode has "
+            f"{slice_len} steps yet ({len(rb)} transitions stored); collect more data first"
+        ) from err
+    return flat.reshape(-1, slice_len)

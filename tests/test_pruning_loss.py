@@ -1,0 +1,242 @@
+"""PruningActorsLoss: isolation, frozen world model, Theorem 2, fast == reference, learning."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.envs import StepCounter, TransformedEnv
+
+from mspp_torchrl.functional import lambda_return
+from mspp_torchrl.objectives import PruningActorsLoss
+from mspp_torchrl.transforms import ActionRepeat
+from mspp_torchrl.world_model import RSSMWorldModel, RSSMWorldModelEnv
+
+REPEATS = (1, 2, 3, 4)
+H = 7
+
+
+@pytest.fixture()
+def world_model():
+    torch.manual_seed(0)
+    return RSSMWorldModel(obs_shape=(4,), action_dim=2, state_dim=3, belief_dim=6,
+                          hidden_dim=16, embedding_dim=8)
+
+
+@pytest.fixture()
+def loss_fn(world_model):
+    torch.manual_seed(1)
+    return PruningActorsLoss(world_model, repeats=REPEATS, horizon=H, actor_hidden=16,
+                             value_hidden=16, init_std=1.0)
+
+
+def start_td(n=5):
+    return TensorDict({"state": torch.randn(n, 3), "belief": torch.randn(n, 6)}, [n])
+
+
+def _agent_grad_norms(module, n):
+    """[n] gradient norm of each agent's slice of a stacked module."""
+    sq = torch.zeros(n)
+    for p in module.parameters():
+        if p.grad is not None:
+            sq += p.grad.reshape(n, -1).pow(2).sum(-1)
+    return sq.sqrt()
+
+
+def test_output_keys_and_metrics_are_detached(loss_fn):
+    out = loss_fn(start_td())
+    for r in REPEATS:
+        for name in ("loss_actor", "loss_value"):
+            assert out[f"{name}_{r}"].requires_grad
+        for name in ("imagined_return", "entropy"):
+            assert not out[f"{name}_{r}"].requires_grad
+    assert out.batch_size == torch.Size([])
+
+
+@pytest.mark.parametrize("k", range(len(REPEATS)))
+def test_gradient_of_agent_k_reaches_only_agent_k(loss_fn, k):
+    out = loss_fn(start_td())
+    r = REPEATS[k]
+    out[f"loss_actor_{r}"].backward(retain_graph=True)
+    actor_norms = _agent_grad_norms(loss_fn.actors, len(REPEATS))
+    assert actor_norms[k] > 0
+    assert torch.count_nonzero(actor_norms) == 1
+    assert all(p.grad is None or not p.grad.any() for p in loss_fn.values.parameters())
+    loss_fn.zero_grad()
+    out[f"loss_value_{r}"].backward()
+    value_norms = _agent_grad_norms(loss_fn.values, len(REPEATS))
+    assert value_norms[k] > 0 and torch.count_nonzero(value_norms) == 1
+    assert all(p.grad is None or not p.grad.any() for p in loss_fn.actors.parameters())
+
+
+def test_world_model_gets_no_gradient_and_is_not_changed(loss_fn, world_model):
+    before = {k: v.clone() for k, v in world_model.state_dict().items()}
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=1e-2)
+    for _ in range(3):
+        out = loss_fn(start_td())
+        optim.zero_grad()
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        optim.step()
+    assert all(p.grad is None for p in world_model.parameters())
+    for k, v in world_model.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    # The world model is not part of the loss's parameters: optimisers never see it.
+    wm_ids = {id(p) for p in world_model.parameters()}
+    assert not wm_ids & {id(p) for p in loss_fn.parameters()}
+
+
+def test_leapfrog_gradient_only_at_decision_steps(loss_fn):
+    """Theorem 2: the actor's sample enters only at decision steps; a repeated action is the
+    decision-step action, so the noise of non-decision steps gets exactly zero gradient while
+    every decision step gets a gradient (including the contributions of its repeats)."""
+    n, num = len(REPEATS), 5
+    td = start_td(num)
+    action_noise = torch.randn(n, num, H, 2, requires_grad=True)
+    imag = loss_fn.imagine(td["state"], td["belief"], action_noise=action_noise)
+    out = loss_fn.losses(imag)
+    sum(out[f"loss_actor_{r}"] for r in REPEATS).backward()
+    grad_per_step = action_noise.grad.abs().sum(dim=(1, 3))  # [n, H]
+    for k, r in enumerate(REPEATS):
+        for tau in range(H):
+            if tau % r == 0:
+                assert grad_per_step[k, tau] > 0, (r, tau)
+            else:
+                assert grad_per_step[k, tau] == 0, (r, tau)
+        # Actions are constant within each block of r steps (Eq. 19).
+        for tau in range(H):
+            if tau % r:
+                assert torch.equal(imag.action[k, :, tau], imag.action[k, :, tau - 1])
+
+
+def test_decision_mask_matches_schedule(loss_fn):
+    expected = torch.tensor([[tau % r == 0 for tau in range(H)] for r in REPEATS])
+    assert torch.equal(loss_fn.decision, expected)
+
+
+class _AgentActor(TensorDictModuleBase):
+    """Agent k's actor as a TensorDict policy, reading the step's noise by step_count."""
+
+    def __init__(self, loss_fn, k, action_noise):
+        super().__init__()
+        self.loss_fn, self.k, self.noise = loss_fn, k, action_noise
+        self.in_keys, self.out_keys = ["state", "belief", "step_count"], ["action"]
+
+    def forward(self, td):
+        tau = int(td["step_count"][0])
+        loc, scale = self.loss_fn.actors(td["state"], td["belief"])
+        td.set("action", torch.tanh(loc[self.k] + scale[self.k] * self.noise[self.k, :, tau]))
+        return td
+
+
+class _PriorNoise(TensorDictModuleBase):
+    def __init__(self, k, prior_noise):
+        super().__init__()
+        self.k, self.noise = k, prior_noise
+        self.in_keys, self.out_keys = ["step_count"], ["prior_noise"]
+
+    def forward(self, td):
+        td.set("prior_noise", self.noise[self.k, :, int(td["step_count"][0])])
+        return td
+
+
+def test_fast_path_equals_reference_env_rollout(loss_fn, world_model):
+    """One batched imagination == per-agent RSSMWorldModelEnv.rollout with ActionRepeat."""
+    n, num = len(REPEATS), 6
+    td = start_td(num)
+    action_noise = torch.randn(n, num, H, 2)
+    prior_noise = torch.randn(n, num, H, 3)
+    fast = loss_fn.losses(
+        loss_fn.imagine(td["state"], td["belief"], action_noise=action_noise,
+                        prior_noise=prior_noise)
+    )
+    env = TransformedEnv(RSSMWorldModelEnv(world_model, noise_key="prior_noise"), StepCounter())
+    for k, r in enumerate(REPEATS):
+        policy = TensorDictSequential(
+            ActionRepeat(_AgentActor(loss_fn, k, action_noise), r), _PriorNoise(k, prior_noise)
+        )
+        traj = env.rollout(H, policy, auto_reset=False, tensordict=env.reset(td.clone()))
+        reward = traj["next", "reward"]
+        next_value = loss_fn.values(traj["next", "state"], traj["next", "belief"])[k]
+        target = lambda_return(reward, next_value, gamma=loss_fn.gamma, lmbda=loss_fn.lmbda)
+        value = loss_fn.values(traj["state"], traj["belief"])[k]
+        torch.testing.assert_close(fast[f"loss_actor_{r}"], -target.mean())
+        torch.testing.assert_close(
+            fast[f"loss_value_{r}"], (0.5 * (value - target.detach()).pow(2)).mean()
+        )
+        torch.testing.assert_close(fast[f"imagined_return_{r}"], target[:, 0].mean())
+
+
+def test_per_agent_gradient_clipping(loss_fn):
+    out = loss_fn(start_td())
+    (100.0 * sum(v for k, v in out.items() if k.startswith("loss_"))).backward()
+    before = _agent_grad_norms(loss_fn.actors, len(REPEATS))
+    norms = loss_fn.clip_grad_norm_(max_norm=0.5)
+    torch.testing.assert_close(norms[0], before)
+    after = _agent_grad_norms(loss_fn.actors, len(REPEATS))
+    expected = torch.minimum(before, torch.full_like(before, 0.5))
+    torch.testing.assert_close(after, expected, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(repeats=(1, 1)), "duplicates"),
+        (dict(repeats=(0, 2)), "repeats"),
+        (dict(repeats=()), "repeats"),
+        (dict(horizon=0), "horizon"),
+        (dict(gamma=1.2), "gamma"),
+        (dict(lmbda=-0.5), "lmbda"),
+    ],
+)
+def test_bad_arguments_are_named(world_model, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        PruningActorsLoss(world_model, **kwargs)
+
+
+def test_set_keys_reads_renamed_latents(loss_fn):
+    loss_fn.set_keys(state="post_state", belief="post_belief")
+    td = start_td()
+    td.rename_key_("state", "post_state")
+    td.rename_key_("belief", "post_belief")
+    out = loss_fn(td)
+    assert torch.isfinite(out["loss_actor_1"])
+
+
+class ToyLatentModel(nn.Module):
+    """Known optimum: the state integrates the action (s' = s + 0.3 a, clipped) and the reward
+    is -(s - 0.8)^2 per dim, so the best action drives the state to 0.8 and holds it there."""
+
+    state_dim, belief_dim, action_dim = 2, 1, 2
+
+    def __init__(self):
+        super().__init__()
+        self.dummy = nn.Parameter(torch.zeros(()))
+
+    def prior_step(self, state, belief, action, noise=None):
+        nxt = (state + 0.3 * action).clamp(-2, 2)
+        return nxt, torch.ones_like(nxt), nxt, belief
+
+    def reward(self, state, belief):
+        return -(state - 0.8).pow(2).sum(-1, keepdim=True)
+
+
+@pytest.mark.slow
+def test_every_agent_learns_on_a_toy_latent_problem():
+    torch.manual_seed(0)
+    model = ToyLatentModel()
+    loss_fn = PruningActorsLoss(model, repeats=REPEATS, horizon=10, actor_hidden=32,
+                                value_hidden=32, actor_layers=2, value_layers=2, init_std=1.0)
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=5e-3)
+    start = TensorDict({"state": torch.zeros(64, 2) - 0.5, "belief": torch.zeros(64, 1)}, [64])
+    returns = []
+    for _ in range(150):
+        out = loss_fn(start)
+        optim.zero_grad()
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        loss_fn.clip_grad_norm_(100.0)
+        optim.step()
+        returns.append(torch.stack([out[f"imagined_return_{r}"] for r in REPEATS]))
+    returns = torch.stack(returns)
+    first, last = returns[:10].mean(0), returns[-10:].mean(0)
+    # Every agent's imagined return rises by at least 40% of its initial regret.
+    assert (last - first > 0.4 * first.abs()).all(), (first, last)
