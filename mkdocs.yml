@@ -29,8 +29,13 @@ nav:
   - Home: index.md
   - Install: install.md
   - Guides:
+      - Pruning agents: guides/pruning_agents.md
       - Pruning policy theory (tabular): guides/tabular.md
   - API reference:
       - mspp_torchrl.envs: api/envs.md
       - mspp_torchrl.replay: api/replay.md
+      - mspp_torchrl.world_model: api/world_model.md
+      - mspp_torchrl.functional: api/functional.md
+      - mspp_torchrl.transforms: api/transforms.md
+      - mspp_torchrl.objectives: api/objectives.md
       - mspp_torchrl.tabular: api/tabular.md

@@ -10,6 +10,7 @@ on that target (Eq. 21).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -28,7 +29,7 @@ __all__ = ["PruningActorsLoss", "Imagination", "validate_repeats"]
 _HALF_LOG_2PI_E = 0.5 * math.log(2 * math.pi * math.e)
 
 
-def validate_repeats(repeats) -> tuple[int, ...]:
+def validate_repeats(repeats: Sequence[int]) -> tuple[int, ...]:
     """Checks a set of repeats: non-empty, integers >= 1, no duplicates.
 
     Examples:
@@ -149,7 +150,7 @@ class PruningActorsLoss(LossModule):
         self,
         world_model: RSSMWorldModel,
         *,
-        repeats=(1, 2, 3, 4),
+        repeats: Sequence[int] = (1, 2, 3, 4),
         horizon: int = 15,
         gamma: float = 0.99,
         lmbda: float = 0.95,
