@@ -180,6 +180,40 @@ class _FrameSkipEnv(EnvBase):
     def _close_sim(self) -> None:
         raise NotImplementedError
 
+    def _render_sized(self, size: int) -> np.ndarray:
+        raise NotImplementedError
+
+    # -- public rendering --------------------------------------------------------------------
+    def render_rgb(self, size: int | None = None) -> np.ndarray:
+        """Renders the current simulator state as an RGB frame, for state and pixel envs alike.
+
+        Does not step or otherwise change the simulation, and does not touch the frames a
+        pixel env observes. DMC tasks render through camera 0 and Gymnasium tasks through the
+        env's default camera, as pixel observations do. Renderers for sizes other than a pixel
+        env's own ``image_size`` are built on first use, kept, and freed by ``close()``.
+
+        Args:
+            size: height and width in pixels, an integer >= ``MIN_IMAGE_SIZE`` (16) and no
+                larger than the model's offscreen buffer; ``None`` means ``image_size``.
+
+        Returns:
+            A new ``numpy`` array, uint8 ``[size, size, 3]``.
+
+        Raises:
+            ValueError: ``size`` is not an integer in the range above.
+            RuntimeError: the env is closed.
+        """
+        size = self.image_size if size is None else size
+        if not _is_int(size) or size < MIN_IMAGE_SIZE:
+            raise ValueError(f"size must be an integer >= {MIN_IMAGE_SIZE}, got {size!r}")
+        if self.__dict__.get("is_closed", True):
+            raise RuntimeError("render_rgb() called on a closed env")
+        if self.from_pixels and size == self.image_size:
+            frame = self._render()
+        else:
+            frame = self._render_sized(int(size))
+        return np.array(frame, dtype=np.uint8, copy=True)
+
     # -- EnvBase API -------------------------------------------------------------------------
     def _observe(self) -> torch.Tensor:
         if self.from_pixels:
@@ -267,6 +301,7 @@ class _DMCEnv(_FrameSkipEnv):
         self.observation_layout = layout
         self._last_obs = None
         self._camera = None
+        self._extra_cameras: dict[int, Any] = {}  # render_rgb() at other sizes
         if from_pixels:
             from dm_control.mujoco import engine
 
@@ -318,8 +353,24 @@ class _DMCEnv(_FrameSkipEnv):
     def _render(self) -> np.ndarray:
         return self._camera.render()
 
+    def _render_sized(self, size: int) -> np.ndarray:
+        camera = self._extra_cameras.get(size)
+        if camera is None:
+            from dm_control.mujoco import engine
+
+            offscreen = self._env.physics.model.vis.global_
+            if size > min(offscreen.offwidth, offscreen.offheight):
+                raise ValueError(
+                    f"size={size} exceeds the model's offscreen buffer "
+                    f"({offscreen.offwidth}x{offscreen.offheight})"
+                )
+            camera = engine.Camera(self._env.physics, height=size, width=size, camera_id=0)
+            self._extra_cameras[size] = camera
+        return camera.render()
+
     def _close_sim(self) -> None:
         self._camera = None
+        self._extra_cameras = {}
         physics = getattr(self._env, "physics", None)
         free = getattr(physics, "free", None)
         if free is not None:
@@ -375,6 +426,7 @@ class _GymEnv(_FrameSkipEnv):
         self._act_dtype = act.dtype
         self._pending_seed = seed
         self._last_obs = None
+        self._extra_renderers: dict[int, Any] = {}  # render_rgb() at other sizes
         if from_pixels:
             try:
                 self._env.reset(seed=seed)
@@ -425,7 +477,49 @@ class _GymEnv(_FrameSkipEnv):
     def _render(self) -> np.ndarray:
         return self._env.render()
 
+    def _render_sized(self, size: int) -> np.ndarray:
+        unwrapped = self._env.unwrapped
+        own = getattr(unwrapped, "mujoco_renderer", None)
+        if own is None or not hasattr(unwrapped, "model"):
+            raise ValueError(
+                f"render_rgb(size={size}): {unwrapped.__class__.__name__} is not a MuJoCo env"
+            )
+        renderer = self._extra_renderers.get(size)
+        if renderer is None:
+            from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
+
+            offscreen = unwrapped.model.vis.global_
+            if size > min(offscreen.offwidth, offscreen.offheight):
+                raise ValueError(
+                    f"size={size} exceeds the model's offscreen buffer "
+                    f"({offscreen.offwidth}x{offscreen.offheight})"
+                )
+            renderer = MujocoRenderer(
+                unwrapped.model,
+                unwrapped.data,
+                default_cam_config=own.default_cam_config,
+                width=size,
+                height=size,
+                max_geom=own.max_geom,
+                camera_id=own.camera_id,
+                visual_options=dict(own._vopt),
+            )
+            self._extra_renderers[size] = renderer
+        # Each renderer has its own GL context: make ours current, then give the env's own
+        # renderer (pixel envs) its context back so its next frame goes to the right buffer.
+        renderer._get_viewer("rgb_array").make_context_current()
+        try:
+            return renderer.render("rgb_array")
+        finally:
+            if own.viewer is not None:
+                own.viewer.make_context_current()
+
     def _close_sim(self) -> None:
+        renderers = self.__dict__.get("_extra_renderers", {})  # close() may run mid-__init__
+        self._extra_renderers = {}
+        for renderer in renderers.values():
+            for viewer in renderer._viewers.values():
+                viewer.free()
         self._env.close()
 
 
