@@ -39,3 +39,4 @@ nav:
       - mspp_torchrl.transforms: api/transforms.md
       - mspp_torchrl.objectives: api/objectives.md
       - mspp_torchrl.tabular: api/tabular.md
+      - mspp_torchrl.reporting: api/reporting.md

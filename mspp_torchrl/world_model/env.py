@@ -21,6 +21,11 @@ class RSSMWorldModelEnv(ModelBasedEnvBase):
     a training batch, any batch shape: the env is batch-unlocked); ``reset()`` without a
     tensordict starts from the zero latent. Imagined episodes never terminate.
 
+    As every TorchRL env, ``reset(td)`` and ``rollout(..., tensordict=td)`` write into ``td``
+    (``done``/``terminated``, ``action``, ``next``): pass
+    ``batch["next"].select("state", "belief")`` rather than a replay batch itself, whose
+    real ``done`` flags would be overwritten.
+
     Args:
         world_model: the :class:`~mspp_torchrl.world_model.RSSMWorldModel`.
         sample_prior: sample ``s_{t+1}`` from the prior (``True``, as in Dreamer's imagination)

@@ -136,17 +136,19 @@ class WorldModelLoss(LossModule):
                 f"{tuple(tensordict.batch_size)}"
             )
         time_dim = -1 - len(wm.obs_shape)
-        obs0 = tensordict.get(keys.observation).narrow(time_dim, 0, 1)
-        next_obs = tensordict.get(("next", keys.observation))
-        action = tensordict.get(keys.action)
-        reward = tensordict.get(("next", keys.reward))
+        # Indexing (not .get) so that a missing entry raises a KeyError naming it.
+        obs0 = tensordict[keys.observation].narrow(time_dim, 0, 1)
+        next_obs = tensordict["next", keys.observation]
+        action = tensordict[keys.action]
+        reward = tensordict["next", keys.reward]
 
-        # Encode o_0 .. o_L in one batched call (the encoder is most of a pixel model's cost).
-        embedding = wm.encode(torch.cat([obs0, next_obs], dim=time_dim))
-        post = wm.observe(embedding, action)
+        # Preprocess o_0 .. o_L once: the encoder sees the same (dequantised) frames that are
+        # the reconstruction targets, and the encoder runs in one batched call.
+        frames = wm.preprocess(torch.cat([obs0, next_obs], dim=time_dim))
+        post = wm.observe(wm.embed(frames), action)
 
         # Reconstruction: NLL of o_{t+1} under N(decoder(s, h), I), summed over obs dims only.
-        target = wm.preprocess(next_obs)
+        target = frames.narrow(time_dim, 1, frames.shape[time_dim] - 1)
         obs_dims = tuple(range(-len(wm.obs_shape), 0))
         reco = 0.5 * (wm.decode(post.state, post.belief) - target).pow(2).sum(obs_dims)
         # Reward: NLL of r_{t+1} under N(reward(s, h), 1).

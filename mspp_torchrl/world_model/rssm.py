@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 from torchrl.data import Bounded
 from torchrl.modules import ObsDecoder, ObsEncoder, RSSMPosterior, RSSMPrior
 
@@ -47,6 +48,11 @@ def preprocess_pixels(
         >>> preprocess_pixels(x, dequantize=False)
         tensor([-0.4844, -0.4531,  0.4844])
     """
+    if pixels.is_floating_point() and bool((pixels != pixels.round()).any()):
+        raise ValueError(
+            "pixels must hold integer values in [0, 255] (uint8 frames, as make_env stores "
+            f"them), got floating values in [{float(pixels.min()):.3g}, {float(pixels.max()):.3g}]"
+        )
     bins = 2**bit_depth
     x = torch.floor(pixels.float() / 2 ** (8 - bit_depth)) / bins - 0.5
     if dequantize:
@@ -196,7 +202,10 @@ class RSSMWorldModel(nn.Module):
 
     def encode(self, observation: torch.Tensor, *, dequantize: bool = True) -> torch.Tensor:
         """Embedding ``e(o)`` of observations of any batch shape ``[*batch, *obs_shape]``."""
-        x = self.preprocess(observation, dequantize=dequantize)
+        return self.embed(self.preprocess(observation, dequantize=dequantize))
+
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        """Embedding of already preprocessed observations (see :meth:`preprocess`)."""
         batch = x.shape[: x.ndim - len(self.obs_shape)]
         emb = self.encoder(x.reshape(-1, *self.obs_shape))
         return emb.reshape(*batch, self.embedding_dim)
@@ -296,9 +305,17 @@ class RSSMWorldModel(nn.Module):
                 f"embedding must have L = {seq_len} steps with a start latent, "
                 f"got {embedding.shape[-2]}"
             )
+        # The posterior's first Linear reads [h_t, e(o_t)]: apply its embedding half to all
+        # steps in one matmul, leaving only the belief half inside the loop. unbind() (not
+        # indexing) keeps the backward pass from filling a full-size zero gradient per step.
+        first = self.posterior.obs_rnn_to_post_projector[0]
+        w_belief = first.weight[:, : self.belief_dim]
+        embedded = F.linear(embedding, first.weight[:, self.belief_dim :], first.bias)
+        rest = self.posterior.obs_rnn_to_post_projector[1:]
         out: list[tuple[torch.Tensor, ...]] = []
-        for t in range(seq_len):
-            p_mean, p_std, _, belief = self.prior_step(state, belief, action[..., t, :])
-            q_mean, q_std, state = self.posterior_step(belief, embedding[..., t, :])
+        for act_t, emb_t in zip(action.unbind(-2), embedded.unbind(-2)):
+            p_mean, p_std, _, belief = self.prior_step(state, belief, act_t)
+            q_mean, q_std = rest(emb_t + F.linear(belief, w_belief))
+            state = q_mean + torch.randn_like(q_std) * q_std
             out.append((state, belief, p_mean, p_std, q_mean, q_std))
         return Posterior(*(torch.stack(x, dim=-2) for x in zip(*out)))

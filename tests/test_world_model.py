@@ -1,0 +1,634 @@
+"""Tests of the RSSM world model and its loss (paper Sec. 3.2, Eq. 1).
+
+Values are checked, not only shapes: the free-nats clamp against hand-made KLs, the loss
+terms against hand computations, batch-size invariance with identical per-sample noise,
+gradients reaching every parameter, 5-bit pixel preprocessing, and learning on real
+cartpole transitions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch.distributions import Normal, kl_divergence
+from torchrl.modules import RSSMRollout, WorldModelWrapper
+from torchrl.objectives import DreamerModelLoss
+
+from mspp_torchrl.world_model import (
+    Posterior,
+    RSSMWorldModel,
+    WorldModelLoss,
+    gaussian_kl,
+    preprocess_pixels,
+)
+
+OBS_DIM, ACT_DIM = 5, 1
+SIZES = dict(state_dim=4, belief_dim=8, hidden_dim=16, embedding_dim=16)
+PIXELS = (3, 64, 64)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """These models are tiny: one intra-op thread is as fast, and on a shared 2-core machine
+    two spinning OpenMP threads per process slow a busy run down 5-10x (measured: the learning
+    test took 8 s with one thread and 67 s with two while another process used both cores)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+# ------------------------------------------------------------------------------------------
+# Helpers
+def _state_model(**kwargs) -> RSSMWorldModel:
+    return RSSMWorldModel(obs_shape=(OBS_DIM,), action_dim=ACT_DIM, **{**SIZES, **kwargs})
+
+
+def _pixel_model(**kwargs) -> RSSMWorldModel:
+    sizes = dict(state_dim=4, belief_dim=8, hidden_dim=16, embedding_dim=32)
+    return RSSMWorldModel(obs_shape=PIXELS, action_dim=ACT_DIM, **{**sizes, **kwargs})
+
+
+def _batch(batch: int, seq_len: int, *, pixels: bool = False, obs_key=None) -> TensorDict:
+    """A ``[batch, seq_len]`` batch of consecutive transitions (o_t, a_t, o_{t+1}, r_{t+1})."""
+    if pixels:
+        obs = torch.randint(0, 256, (batch, seq_len + 1, *PIXELS), dtype=torch.uint8)
+        obs_key = obs_key or "pixels"
+    else:
+        obs = torch.randn(batch, seq_len + 1, OBS_DIM)
+        obs_key = obs_key or "observation"
+    return TensorDict(
+        {
+            obs_key: obs[:, :-1],
+            "action": torch.rand(batch, seq_len, ACT_DIM) * 2 - 1,
+            "next": {obs_key: obs[:, 1:], "reward": torch.randn(batch, seq_len, 1)},
+        },
+        batch_size=[batch, seq_len],
+    )
+
+
+@contextlib.contextmanager
+def _zero_noise():
+    """Posterior/prior sampling noise and pixel dequantisation noise set to zero.
+
+    TorchRL's ``RSSMPrior``/``RSSMPosterior`` draw with ``torch.randn_like`` and
+    :func:`preprocess_pixels` with ``torch.rand_like``; both are looked up on ``torch`` at call
+    time, so patching them makes the whole loss deterministic (states = means).
+    """
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch, "randn_like", lambda x, *a, **k: torch.zeros_like(x))
+        mp.setattr(torch, "rand_like", lambda x, *a, **k: torch.zeros_like(x))
+        yield
+
+
+@contextlib.contextmanager
+def _tiled_noise(period: int):
+    """Real (non-zero) noise that is identical for samples ``j`` and ``j + period``.
+
+    The n-th ``randn_like``/``rand_like`` call inside the block draws from a generator seeded
+    with n a tensor of leading size ``period`` and tiles it along dim 0. Every noise draw of
+    the loss has the batch as its leading dim (the RSSM loop works on ``[B, dim]`` slices, the
+    pixel dequantisation on ``[B, L + 1, C, H, W]``), so a batch made of ``k`` copies of the
+    same ``period`` sequences gets, copy for copy, the same noise as the original batch: the
+    two losses must agree up to float summation order. Fresh blocks restart the count.
+    """
+    counter = itertools.count()
+
+    def tiled(draw):
+        def noise_like(x, *args, **kwargs):
+            assert x.shape[0] % period == 0, (x.shape, period)
+            g = torch.Generator().manual_seed(next(counter))
+            base = draw((period, *x.shape[1:]), generator=g, dtype=x.dtype)
+            return base.repeat(x.shape[0] // period, *([1] * (x.ndim - 1)))
+
+        return noise_like
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch, "randn_like", tiled(torch.randn))
+        mp.setattr(torch, "rand_like", tiled(torch.rand))
+        yield
+
+
+def _values(losses: TensorDict) -> dict[str, float]:
+    keys = ("loss_model_reco", "loss_model_reward", "loss_model_kl", "kl")
+    return {k: losses[k].item() for k in keys}
+
+
+def _fake_posterior(wm: RSSMWorldModel, kl_per_step: torch.Tensor) -> Posterior:
+    """Prior N(0, 2^2) and posterior N(m, 2^2) with m chosen so KL(q || p) is ``kl_per_step``.
+
+    With equal stds, KL = 0.5 * ((m_q - m_p) / std)^2 per dim; putting all of it in dim 0 gives
+    m = std * sqrt(2 * KL).
+    """
+    batch, seq_len = kl_per_step.shape
+    s = wm.state_dim
+    prior_mean = torch.zeros(batch, seq_len, s)
+    std = torch.full((batch, seq_len, s), 2.0)
+    post_mean = torch.zeros(batch, seq_len, s)
+    post_mean[..., 0] = 2.0 * torch.sqrt(2.0 * kl_per_step)
+    post_mean.requires_grad_(True)
+    return Posterior(
+        state=torch.zeros(batch, seq_len, s),
+        belief=torch.zeros(batch, seq_len, wm.belief_dim),
+        prior_mean=prior_mean,
+        prior_std=std,
+        posterior_mean=post_mean,
+        posterior_std=std.clone(),
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# (a) free nats
+KL_STEPS = torch.tensor([[0.0, 1.0, 2.5, 3.2, 4.0], [3.5, 6.0, 2.0, 10.0, 0.5]])
+# max(kl, 3): row 0 -> 3, 3, 3, 3.2, 4 (16.2); row 1 -> 3.5, 6, 3, 10, 3 (25.5)
+KL_CLAMPED_MEAN = (16.2 + 25.5) / 10  # 4.17
+KL_MEAN = float(KL_STEPS.sum()) / 10  # 3.27
+
+
+@pytest.mark.parametrize(
+    "free_nats, kl_scale, expected",
+    [(3.0, 1.0, KL_CLAMPED_MEAN), (3.0, 2.0, 2 * KL_CLAMPED_MEAN), (0.0, 1.0, KL_MEAN)],
+)
+def test_free_nats_clamp_per_step(monkeypatch, free_nats, kl_scale, expected):
+    wm = _state_model()
+    post = _fake_posterior(wm, KL_STEPS)
+    monkeypatch.setattr(wm, "observe", lambda embedding, action: post)
+    loss_fn = WorldModelLoss(wm, free_nats=free_nats, kl_scale=kl_scale)
+    out = loss_fn(_batch(*KL_STEPS.shape))
+    assert out["loss_model_kl"].item() == pytest.approx(expected, abs=1e-5)
+    # The metric is the unclipped, unscaled mean, and it is detached.
+    assert out["kl"].item() == pytest.approx(KL_MEAN, abs=1e-5)
+    assert not out["kl"].requires_grad
+    # Clamped steps get no gradient; the others get d(mean)/d(kl_t) = kl_scale / (B * L).
+    out["loss_model_kl"].backward()
+    grad = post.posterior_mean.grad[..., 0]
+    clamped = KL_STEPS < free_nats
+    assert torch.all(grad[clamped] == 0)
+    assert torch.all(grad[~clamped & (KL_STEPS > 0)] > 0)
+
+
+def test_kl_matches_torch_distributions(monkeypatch):
+    """Random prior/posterior stats: the clamp mean equals torch.distributions' KL, clamped."""
+    wm = _state_model()
+    batch, seq_len, s = 3, 7, wm.state_dim
+    g = torch.Generator().manual_seed(1)
+    stats = [torch.randn(batch, seq_len, s, generator=g) for _ in range(2)]
+    stds = [0.1 + torch.rand(batch, seq_len, s, generator=g) * 2 for _ in range(2)]
+    (p_mean, q_mean), (p_std, q_std) = stats, stds
+    post = Posterior(
+        torch.zeros(batch, seq_len, s),
+        torch.zeros(batch, seq_len, wm.belief_dim),
+        p_mean,
+        p_std,
+        q_mean,
+        q_std,
+    )
+    monkeypatch.setattr(wm, "observe", lambda embedding, action: post)
+    kl_ref = kl_divergence(Normal(q_mean, q_std), Normal(p_mean, p_std)).sum(-1)
+    assert (kl_ref < 3).any() and (kl_ref > 3).any()  # both sides of the clamp are exercised
+    torch.testing.assert_close(gaussian_kl(q_mean, q_std, p_mean, p_std), kl_ref)
+    out = WorldModelLoss(wm, free_nats=3.0)(_batch(batch, seq_len))
+    torch.testing.assert_close(out["loss_model_kl"], kl_ref.clamp_min(3.0).mean())
+    torch.testing.assert_close(out["kl"], kl_ref.mean())
+
+
+def test_negative_free_nats_rejected():
+    with pytest.raises(ValueError, match="free_nats"):
+        WorldModelLoss(_state_model(), free_nats=-1.0)
+
+
+# ------------------------------------------------------------------------------------------
+# (b) loss values: hand computation, batch-size invariance, TorchRL's scaling
+def test_loss_terms_match_hand_computation():
+    """Zero noise: the posterior is its mean, so each term can be recomputed from the nets."""
+    wm = _state_model()
+    batch_size, seq_len = 3, 6
+    batch = _batch(batch_size, seq_len)
+    with _zero_noise():
+        out = WorldModelLoss(wm, free_nats=0.0)(batch)
+        obs = torch.cat([batch["observation"][:, :1], batch["next", "observation"]], dim=1)
+        emb = wm.encoder.net(obs)
+        # o_0 filtered from the zero belief, then L prior/posterior steps.
+        belief = torch.zeros(batch_size, wm.belief_dim)
+        state = wm.posterior(belief, emb[:, 0])[0]
+        states, beliefs, kls = [], [], []
+        for t in range(seq_len):
+            p_mean, p_std, _, belief = wm.prior(state, belief, batch["action"][:, t])
+            q_mean, q_std, state = wm.posterior(belief, emb[:, t + 1])
+            kls.append(kl_divergence(Normal(q_mean, q_std), Normal(p_mean, p_std)).sum(-1))
+            states.append(state)
+            beliefs.append(belief)
+        latent = torch.cat([torch.stack(states, 1), torch.stack(beliefs, 1)], dim=-1)
+        reco_err = wm.decoder.net(latent) - batch["next", "observation"]
+        reward_err = wm.reward_head.net(latent) - batch["next", "reward"]
+    # 0.5 * sum over the observation's dims, mean over batch and time.
+    expected_reco = sum(
+        0.5 * sum(reco_err[b, t, d].item() ** 2 for d in range(OBS_DIM))
+        for b in range(batch_size)
+        for t in range(seq_len)
+    ) / (batch_size * seq_len)
+    assert out["loss_model_reco"].item() == pytest.approx(expected_reco, rel=1e-5)
+    assert out["loss_model_reward"].item() == pytest.approx(
+        0.5 * reward_err.pow(2).mean().item(), rel=1e-5
+    )
+    assert out["loss_model_kl"].item() == pytest.approx(torch.stack(kls).mean().item(), rel=1e-5)
+
+
+def test_loss_scales_weight_their_terms():
+    wm = _state_model()
+    batch = _batch(2, 4)
+    with _zero_noise():
+        base = _values(WorldModelLoss(wm)(batch))
+        scaled = _values(WorldModelLoss(wm, reco_scale=2.0, reward_scale=3.0, kl_scale=0.5)(batch))
+    assert scaled["loss_model_reco"] == pytest.approx(2.0 * base["loss_model_reco"], rel=1e-6)
+    assert scaled["loss_model_reward"] == pytest.approx(3.0 * base["loss_model_reward"], rel=1e-6)
+    assert scaled["loss_model_kl"] == pytest.approx(0.5 * base["loss_model_kl"], rel=1e-6)
+    assert scaled["kl"] == pytest.approx(base["kl"], rel=1e-6)
+
+
+@pytest.mark.parametrize("pixels", [False, True], ids=["states", "pixels"])
+@pytest.mark.parametrize("copies", [2, 3])
+def test_loss_invariant_to_batch_size(pixels, copies):
+    """The same B sequences repeated k times give the same four figures as the B sequences.
+
+    Sampling and dequantisation noise are real but tiled (see ``_tiled_noise``), so copy j of
+    a sequence sees exactly the noise the original saw: any difference would come from the
+    reduction over the batch, which must be a mean.
+    """
+    wm = _pixel_model() if pixels else _state_model()
+    base_batch = 2
+    batch = _batch(base_batch, 3 if pixels else 5, pixels=pixels)
+    loss_fn = WorldModelLoss(wm)
+    with _tiled_noise(base_batch):
+        small = _values(loss_fn(batch))
+    with _tiled_noise(base_batch):
+        big = _values(loss_fn(torch.cat([batch] * copies, dim=0)))
+    for key in small:
+        assert big[key] == pytest.approx(small[key], rel=1e-5, abs=1e-6), key
+    # The noise is not degenerate: two fresh draws of the same batch give different losses.
+    assert _values(loss_fn(batch))["loss_model_reco"] != pytest.approx(
+        _values(loss_fn(batch))["loss_model_reco"], rel=1e-6
+    )
+
+
+def _torchrl_view(wm: RSSMWorldModel) -> WorldModelWrapper:
+    """Our networks wired the way TorchRL's Dreamer example wires its world model."""
+    prior = TensorDictModule(
+        wm.prior,
+        in_keys=["state", "belief", "action"],
+        out_keys=[("next", "prior_mean"), ("next", "prior_std"), "_", ("next", "belief")],
+    )
+    posterior = TensorDictModule(
+        wm.posterior,
+        in_keys=[("next", "belief"), ("next", "encoded_latents")],
+        out_keys=[("next", "posterior_mean"), ("next", "posterior_std"), ("next", "state")],
+    )
+    transition = TensorDictSequential(
+        TensorDictModule(
+            wm.encoder, in_keys=[("next", "observation")], out_keys=[("next", "encoded_latents")]
+        ),
+        RSSMRollout(prior, posterior),
+        TensorDictModule(
+            wm.decoder,
+            in_keys=[("next", "state"), ("next", "belief")],
+            out_keys=[("next", "reco_observation")],
+        ),
+    )
+    reward = TensorDictModule(
+        wm.reward_head,
+        in_keys=[("next", "state"), ("next", "belief")],
+        out_keys=[("next", "reward")],
+    )
+    return WorldModelWrapper(transition, reward)
+
+
+def test_torchrl_dreamer_loss_sums_vector_obs_over_batch_and_time():
+    """Documents the defect we fix (pitfalls item 3) on identical latents.
+
+    TorchRL's ``DreamerModelLoss`` sums ``(o - o_hat)^2`` over dims (-3, -2, -1): for ``[B, L, D]``
+    state observations that is batch, time and obs dims, with no 1/2. Ours is
+    ``0.5 * sum_D``, averaged over batch and time, so theirs = 2 * B * L * ours; its reward
+    term (no 1/2) is 2x ours and the clamped KL is the same.
+    """
+    wm = _state_model()
+    batch_size, seq_len = 3, 4
+    batch = _batch(batch_size, seq_len)
+    theirs_loss = DreamerModelLoss(_torchrl_view(wm), free_nats=3)
+    theirs_loss.set_keys(pixels="observation", reco_pixels="reco_observation")
+    with _zero_noise():
+        ours = _values(WorldModelLoss(wm, free_nats=3.0)(batch.clone()))
+        # TorchRL's rollout starts from the given (state, belief) of step 0; give it the state
+        # we filter from o_0 (zero belief), so both filters see the same latents.
+        belief0 = torch.zeros(batch_size, wm.belief_dim)
+        state0 = wm.posterior(belief0, wm.encode(batch["observation"][:, 0]))[2]
+        td = batch.clone()
+        td["state"] = state0.unsqueeze(1).expand(batch_size, seq_len, -1).clone()
+        td["belief"] = torch.zeros(batch_size, seq_len, wm.belief_dim)
+        theirs, _ = theirs_loss(td)
+    factor = 2 * batch_size * seq_len
+    assert theirs["loss_model_reco"].item() == pytest.approx(
+        factor * ours["loss_model_reco"], rel=1e-5
+    )
+    assert theirs["loss_model_reward"].item() == pytest.approx(
+        2 * ours["loss_model_reward"], rel=1e-5
+    )
+    assert theirs["loss_model_kl"].item() == pytest.approx(ours["loss_model_kl"], rel=1e-5)
+
+
+# ------------------------------------------------------------------------------------------
+# (c) gradients
+@pytest.mark.parametrize(
+    "make, pixels",
+    [
+        (_state_model, False),
+        (_pixel_model, True),  # embedding 32: conv encoder + a Linear to 32
+        (lambda: _pixel_model(embedding_dim=1024), True),  # the conv encoder's own 1024
+    ],
+    ids=["states", "pixels-emb32", "pixels-emb1024"],
+)
+def test_gradients_reach_every_parameter(make, pixels):
+    wm = make()
+    loss_fn = WorldModelLoss(wm, free_nats=0.0)  # no clamp: the KL reaches prior and posterior
+    out = loss_fn(_batch(2, 3, pixels=pixels))
+    total = out["loss_model_reco"] + out["loss_model_reward"] + out["loss_model_kl"]
+    total.backward()
+    names = [n for n, _ in wm.named_parameters()]
+    assert any(n.startswith("prior.rnn") for n in names) and any("encoder" in n for n in names)
+    for name, param in wm.named_parameters():
+        assert param.grad is not None, name
+        assert torch.isfinite(param.grad).all(), name
+        assert param.grad.abs().sum() > 0, name
+    # The loss module exposes the same parameters (TorchRL optimisers read loss.parameters()).
+    assert {id(p) for p in loss_fn.parameters()} == {id(p) for p in wm.parameters()}
+
+
+# ------------------------------------------------------------------------------------------
+# (d) pixel preprocessing
+def test_preprocess_pixels_five_bit_levels():
+    values = torch.arange(256, dtype=torch.uint8)
+    centres = preprocess_pixels(values, dequantize=False)
+    assert centres.dtype == torch.float32
+    levels = torch.unique(centres)
+    assert levels.numel() == 32
+    # Level k = floor(v / 8) sits at the centre of its bin: (k + 0.5) / 32 - 0.5.
+    k = torch.arange(256) // 8
+    torch.testing.assert_close(centres, (k + 0.5) / 32 - 0.5, rtol=0, atol=1e-7)
+    assert centres.min().item() == pytest.approx(-0.5 + 1 / 64)
+    assert centres.max().item() == pytest.approx(0.5 - 1 / 64)
+    # Integer-valued floats are read like uint8.
+    torch.testing.assert_close(preprocess_pixels(values.float(), dequantize=False), centres)
+    # Other bit depths: 8 bits keeps every value.
+    assert torch.unique(preprocess_pixels(values, bit_depth=8, dequantize=False)).numel() == 256
+
+
+def test_dequantisation_noise_stays_in_its_bin():
+    pixels = torch.arange(256, dtype=torch.uint8).repeat(200)
+    noisy = preprocess_pixels(pixels)
+    low = (pixels.long() // 8) / 32 - 0.5
+    offset = noisy - low
+    assert offset.min() >= 0 and offset.max() < 1 / 32
+    # Uniform over the bin: mean at the bin centre, std (1/32) / sqrt(12).
+    assert offset.mean().item() == pytest.approx(1 / 64, rel=0.02)
+    assert offset.std().item() == pytest.approx(1 / 32 / math.sqrt(12), rel=0.02)
+    assert noisy.min() >= -0.5 and noisy.max() < 0.5
+
+
+def test_pixel_model_reads_uint8_and_replay_keeps_uint8():
+    wm = _pixel_model()
+    batch = _batch(2, 3, pixels=True)
+    before = batch["pixels"].clone(), batch["next", "pixels"].clone()
+    WorldModelLoss(wm)(batch)
+    assert batch["pixels"].dtype == torch.uint8 and batch["next", "pixels"].dtype == torch.uint8
+    assert torch.equal(batch["pixels"], before[0])
+    assert torch.equal(batch["next", "pixels"], before[1])
+    # The model preprocesses inside: uint8 in = its 5-bit float view in.
+    obs = batch["pixels"][:, 0]
+    torch.testing.assert_close(
+        wm.preprocess(obs, dequantize=False), preprocess_pixels(obs, dequantize=False)
+    )
+    with torch.no_grad():
+        torch.testing.assert_close(
+            wm.encode(obs, dequantize=False),
+            wm.encoder(preprocess_pixels(obs, dequantize=False)),
+        )
+
+
+# ------------------------------------------------------------------------------------------
+# (e) learning on real cartpole transitions
+def _cartpole_dataset(episodes: int, seed: int = 0) -> TensorDict:
+    """``[episodes, 500]`` random-action transitions of dmc:cartpole-balance at frame skip 2."""
+    from mspp_torchrl.envs import make_env
+
+    env = make_env("dmc:cartpole-balance", from_pixels=False, frame_skip=2, seed=seed)
+    torch.manual_seed(seed)  # the random policy samples the action spec with torch
+    try:
+        data = torch.stack([env.rollout(500, break_when_any_done=False) for _ in range(episodes)])
+    finally:
+        env.close()
+    return data.select("observation", "action", ("next", "observation"), ("next", "reward"))
+
+
+def test_world_model_learns_cartpole():
+    """150 Adam steps (lr 1e-3, batch 16 x 20) on 3000 real transitions: the loss falls.
+
+    Margins (seeded run: total 15.2 -> 4.5, reconstruction 11.9 -> 1.5): the mean total loss
+    of the last 10 steps is at most 50% of the first 10 steps' mean, and the reconstruction
+    term at most 25%. The total cannot go below 3 (free nats), so it is the harder figure.
+    """
+    data = _cartpole_dataset(episodes=6)
+    assert data.shape == torch.Size([6, 500])
+    assert data["observation"].shape[-1] == OBS_DIM
+    torch.manual_seed(0)
+    wm = RSSMWorldModel(
+        obs_shape=(OBS_DIM,),
+        action_dim=ACT_DIM,
+        state_dim=8,
+        belief_dim=32,
+        hidden_dim=64,
+        embedding_dim=32,
+    )
+    loss_fn = WorldModelLoss(wm, free_nats=3.0)
+    opt = torch.optim.Adam(loss_fn.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    batch_size, seq_len, steps = 16, 20, 150
+    total, reco = [], []
+    for _ in range(steps):
+        episode = torch.randint(0, data.shape[0], (batch_size, 1), generator=g)
+        start = torch.randint(0, data.shape[1] - seq_len + 1, (batch_size, 1), generator=g)
+        batch = data[episode, start + torch.arange(seq_len)]  # windows within one episode
+        out = loss_fn(batch)
+        loss = out["loss_model_reco"] + out["loss_model_reward"] + out["loss_model_kl"]
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), 100.0)
+        opt.step()
+        total.append(loss.item())
+        reco.append(out["loss_model_reco"].item())
+    first, last = sum(total[:10]) / 10, sum(total[-10:]) / 10
+    assert last <= 0.5 * first, (first, last)
+    assert sum(reco[-10:]) <= 0.25 * sum(reco[:10]), (reco[:10], reco[-10:])
+
+
+# ------------------------------------------------------------------------------------------
+# (f) input checks
+def test_batch_without_time_dim_raises():
+    wm = _state_model()
+    single = _batch(1, 1)[0, 0]  # batch_size [] : one transition, no time dim
+    assert single.batch_size == torch.Size([])
+    with pytest.raises(ValueError, match="time dim"):
+        WorldModelLoss(wm)(single)
+
+
+def test_unbatched_sequence_is_accepted():
+    """``[L]`` (one sequence, no batch dim) is a valid input: the time dim is the last one."""
+    wm = _state_model()
+    batch = _batch(1, 5)
+    with _zero_noise():
+        one = _values(WorldModelLoss(wm)(batch[0]))
+        batched = _values(WorldModelLoss(wm)(batch))
+    for key in one:
+        assert one[key] == pytest.approx(batched[key], rel=1e-5, abs=1e-6), key
+
+
+# ------------------------------------------------------------------------------------------
+# (g) configurable keys
+def test_default_keys():
+    keys = WorldModelLoss(_state_model()).tensor_keys
+    assert (keys.observation, keys.action, keys.reward) == ("observation", "action", "reward")
+    assert (keys.state, keys.belief) == ("state", "belief")
+    assert WorldModelLoss(_pixel_model()).tensor_keys.observation == "pixels"
+
+
+@pytest.mark.parametrize("obs_key", ["obs_vec", ("agents", "obs")], ids=["flat", "nested"])
+def test_set_keys_renamed(obs_key):
+    wm = _state_model()
+    batch = _batch(2, 4)
+    renamed = _batch(2, 4, obs_key=obs_key)
+    renamed.set(obs_key, batch["observation"])
+    renamed.set(("next", obs_key), batch["next", "observation"])
+    renamed.rename_key_("action", "act")
+    renamed.rename_key_(("next", "reward"), ("next", "rew"))
+    renamed.set(("next", "rew"), batch["next", "reward"])
+    renamed.set("act", batch["action"])
+
+    loss_fn = WorldModelLoss(wm)
+    loss_fn.set_keys(observation=obs_key, reward="rew", action="act", state="s", belief="h")
+    assert loss_fn.tensor_keys.observation == obs_key
+    assert loss_fn.tensor_keys.reward == "rew"
+    torch.manual_seed(3)
+    ours = _values(loss_fn(renamed))
+    torch.manual_seed(3)
+    ref = _values(WorldModelLoss(wm)(batch))
+    assert ours == ref
+    assert ("next", "s") in renamed.keys(True) and ("next", "h") in renamed.keys(True)
+    assert ("next", "state") not in renamed.keys(True)
+    torch.testing.assert_close(renamed["next", "s"], batch["next", "state"])
+
+
+def test_observation_key_argument_and_bad_key():
+    wm = _state_model()
+    loss_fn = WorldModelLoss(wm, observation_key="obs_vec")
+    assert loss_fn.tensor_keys.observation == "obs_vec"
+    with pytest.raises(ValueError):
+        loss_fn.set_keys(not_a_key="x")
+
+
+@pytest.mark.parametrize("missing", ["observation", ("next", "reward")], ids=str)
+def test_missing_entry_names_the_key(missing):
+    batch = _batch(2, 3)
+    del batch[missing]
+    with pytest.raises(KeyError, match="observation|reward"):
+        WorldModelLoss(_state_model())(batch)
+
+
+# ------------------------------------------------------------------------------------------
+# (h) posterior written to the input
+def test_posterior_written_detached():
+    wm = _state_model()
+    batch_size, seq_len = 3, 5
+    batch = _batch(batch_size, seq_len)
+    with _zero_noise():
+        out = WorldModelLoss(wm)(batch)
+        obs = torch.cat([batch["observation"][:, :1], batch["next", "observation"]], dim=1)
+        ref = wm.observe(wm.encode(obs), batch["action"])
+    state, belief = batch["next", "state"], batch["next", "belief"]
+    assert state.shape == (batch_size, seq_len, wm.state_dim)
+    assert belief.shape == (batch_size, seq_len, wm.belief_dim)
+    assert not state.requires_grad and not belief.requires_grad
+    assert state.grad_fn is None and belief.grad_fn is None
+    torch.testing.assert_close(state, ref.state.detach())
+    torch.testing.assert_close(belief, ref.belief.detach())
+    assert out["loss_model_reco"].requires_grad  # the loss itself still carries gradients
+    # Nothing else is written at the root.
+    assert "state" not in batch.keys() and "belief" not in batch.keys()
+
+
+# ------------------------------------------------------------------------------------------
+# model construction
+def test_model_rejects_bad_shapes_and_sizes():
+    with pytest.raises(ValueError, match="obs_shape"):
+        RSSMWorldModel(obs_shape=(3, 32, 32), action_dim=1)
+    with pytest.raises(ValueError, match="state_dim"):
+        RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=0)
+    with pytest.raises(ValueError, match="min_std"):
+        RSSMWorldModel(obs_shape=(5,), action_dim=1, min_std=0.0)
+
+
+def test_observe_with_start_latent_and_min_std():
+    wm = _state_model(min_std=0.3)
+    emb = torch.randn(2, 4, wm.embedding_dim)
+    action = torch.rand(2, 4, ACT_DIM)
+    state, belief = torch.randn(2, wm.state_dim), torch.randn(2, wm.belief_dim)
+    post = wm.observe(emb, action, state=state, belief=belief)
+    assert post.state.shape == (2, 4, wm.state_dim)
+    assert post.prior_std.min() >= 0.3 and post.posterior_std.min() >= 0.3
+    with pytest.raises(ValueError, match="L = 4"):
+        wm.observe(torch.randn(2, 5, wm.embedding_dim), action, state=state, belief=belief)
+    with pytest.raises(ValueError, match="L \\+ 1 = 5"):
+        wm.observe(emb, action)
+
+
+# ------------------------------------------------------------------------------------------
+# benchmark wiring
+def test_benchmark_runs_at_tiny_sizes(tmp_path):
+    """benchmarks/bench_world_model.py end to end at toy sizes: TorchRL's Dreamer wiring and
+    our prototypes stay valid (the prototypes' losses and gradients are checked against ours)."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_world_model.py"
+    spec = importlib.util.spec_from_file_location("bench_world_model", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "bench.json"
+    args = (
+        "--cases states pixels --repeats-states 1 --repeats-pixels 1 --warmup 0 "
+        "--states-batch 2 3 --pixels-batch 1 2 --threads 1"
+    ).split()
+    report = bench.main([*args, "--json", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["results"][0]["case"] == "states" and saved["results"][1]["case"] == "pixels"
+    for res in report["results"]:
+        assert res["median_s"]["ours"] > 0 and res["median_s"]["torchrl"] > 0
+        assert all(diff < 1e-4 for diff in res["prototype_max_rel_diff"].values())
+    # Same architectures and sizes on both sides: identical parameter counts.
+    for res in report["results"]:
+        assert len(set(res["parameters"].values())) == 1, res["parameters"]
+
+
+def test_float_frames_in_unit_range_are_rejected():
+    # ToTensorImage-style [0, 1] floats would quantise to one constant level: refuse them.
+    from mspp_torchrl.world_model import preprocess_pixels
+
+    with pytest.raises(ValueError, match="pixels must hold integer values"):
+        preprocess_pixels(torch.rand(3, 8, 8))
+    whole = torch.randint(0, 256, (3, 8, 8)).float()
+    assert torch.equal(preprocess_pixels(whole, dequantize=False),
+                       preprocess_pixels(whole.to(torch.uint8), dequantize=False))
