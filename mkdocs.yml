@@ -31,6 +31,10 @@ nav:
   - Guides:
       - Pruning agents: guides/pruning_agents.md
       - Pruning policy theory (tabular): guides/tabular.md
+      - MSPP in your TorchRL pipeline: guides/compose.md
+      - How the paper maps to the code: guides/paper_map.md
+      - Examples: guides/examples.md
+  - Deviations from the paper: deviations.md
   - API reference:
       - mspp_torchrl.envs: api/envs.md
       - mspp_torchrl.replay: api/replay.md

@@ -1,0 +1,204 @@
+"""Imagined rollouts of every pruning agent in a world model, with ``ActionRepeat``.
+
+Loads a training checkpoint of ``mspp-train`` (``--checkpoint RUN_DIR`` or
+``RUN_DIR/checkpoint.pt``), or builds a fresh world model and agents and trains them briefly
+on random-action data. It then filters a short real episode prefix into the posterior latent
+(s_t, h_t), wraps each agent i in ``ActionRepeat(policy, repeat=i)`` and rolls it out in
+``RSSMWorldModelEnv`` (the learned prior as a TorchRL env). For each agent it prints the
+imagined actions, so the repeat schedule is visible (agent i re-decides every i steps), and
+the predicted rewards. For pixel models it also writes the decoded imagined frames, one
+column per agent, as an mp4 (open-loop prediction: no observation after the start)::
+
+    python examples/imagine.py                          # fresh state model, brief training
+    python examples/imagine.py --pixels --video out.mp4  # fresh pixel model
+    python examples/imagine.py --checkpoint runs/<run>   # a trained run (states or pixels)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from tensordict.nn import TensorDictModule  # noqa: E402
+
+from mspp_torchrl import ActionRepeat, RSSMWorldModelEnv  # noqa: E402
+from mspp_torchrl.envs import make_env  # noqa: E402
+from mspp_torchrl.objectives import PruningActorsLoss  # noqa: E402
+from mspp_torchrl.reporting import write_video  # noqa: E402
+from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss  # noqa: E402
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--checkpoint", default=None,
+                   help="mspp-train run directory or its checkpoint.pt (else: a fresh model)")
+    p.add_argument("--env", default="dmc:cartpole-balance", help="task of a fresh model")
+    p.add_argument("--pixels", action="store_true", help="fresh model: 64x64 pixel observations")
+    p.add_argument("--repeats", type=int, nargs="+", default=[1, 2, 3, 4],
+                   help="fresh model: the agents' repeats I")
+    p.add_argument("--state-dim", type=int, default=16)
+    p.add_argument("--belief-dim", type=int, default=64)
+    p.add_argument("--hidden", type=int, default=64)
+    p.add_argument("--collect-steps", type=int, default=200,
+                   help="fresh model: random-action env steps to train on")
+    p.add_argument("--train-updates", type=int, default=None,
+                   help="fresh model: world-model + agent updates on them (default: 50 for "
+                   "states, 10 for pixels, about 3 s each on a CPU)")
+    p.add_argument("--context", type=int, default=5,
+                   help="real steps filtered into the start latent")
+    p.add_argument("--steps", type=int, default=12, help="imagined steps per agent")
+    p.add_argument("--deterministic", action="store_true",
+                   help="act with tanh(loc) instead of sampling the actors")
+    p.add_argument("--video", default="imagined.mp4", help="mp4 of a pixel model's imagination")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    return p.parse_args(argv)
+
+
+# -------------------------------------------------------------------------------------------
+# World model and agents: from a checkpoint, or fresh and briefly trained
+def load_checkpoint(path: str):
+    from mspp_torchrl.checkpoint import load_checkpoint as load
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "checkpoint.pt"
+    saved = load(path)
+    cfg = saved["config"]
+    if saved.get("agents") is None:
+        raise SystemExit(f"{path}: algo={cfg['algo']!r} has no pruning agents to imagine with")
+    env = make_env(cfg["env"], from_pixels=cfg["from_pixels"], frame_skip=cfg["frame_skip"],
+                   seed=cfg["seed"] + 1, image_size=cfg["image_size"])
+    obs_key = env.base_env.obs_key
+    wm = RSSMWorldModel(
+        obs_shape=tuple(env.observation_spec[obs_key].shape),
+        action_dim=int(env.action_spec.shape[-1]), state_dim=cfg["state_dim"],
+        belief_dim=cfg["belief_dim"], hidden_dim=cfg["hidden_dim"],
+        embedding_dim=cfg["embedding_dim"])
+    wm.load_state_dict(saved["world_model"])
+    repeats = cfg["repeats"] if cfg["algo"] == "mspp" else [1]
+    agents = PruningActorsLoss(wm, repeats=repeats, horizon=cfg["imagination_horizon"],
+                               actor_hidden=cfg["actor_hidden"], value_hidden=cfg["actor_hidden"])
+    agents.load_state_dict(saved["agents"])
+    print(f"loaded {path} ({cfg['algo']}, {cfg['env']}, pixels={cfg['from_pixels']}, "
+          f"{saved['state']['env_steps']} env steps)")
+    return wm, agents, env
+
+
+def fresh_model(args):
+    env = make_env(args.env, from_pixels=args.pixels, seed=args.seed)
+    obs_key = env.base_env.obs_key
+    wm = RSSMWorldModel(obs_shape=tuple(env.observation_spec[obs_key].shape),
+                        action_dim=int(env.action_spec.shape[-1]), state_dim=args.state_dim,
+                        belief_dim=args.belief_dim, hidden_dim=args.hidden,
+                        embedding_dim=args.hidden)
+    agents = PruningActorsLoss(wm, repeats=args.repeats, horizon=15,
+                               actor_hidden=args.hidden, value_hidden=args.hidden)
+    if args.train_updates is None:
+        args.train_updates = 10 if args.pixels else 50
+    if args.train_updates > 0:
+        # Random-action data, cut into [B, L] windows (each filtered from a zero belief).
+        data = env.rollout(args.collect_steps, break_when_any_done=False)
+        seq_len = min(16, data.shape[0])
+        n = data.shape[0] // seq_len
+        batch = data[: n * seq_len].reshape(n, seq_len)
+        model_loss = WorldModelLoss(wm)
+        model_opt = torch.optim.Adam(wm.parameters(), lr=1e-3, eps=1e-7)
+        agent_opt = torch.optim.Adam(agents.parameters(), lr=8e-5, eps=1e-7)
+        for u in range(args.train_updates):
+            losses = model_loss(batch)
+            total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+            model_opt.zero_grad()
+            total.backward()
+            model_opt.step()
+            ac = agents(batch["next"])
+            agent_opt.zero_grad()
+            sum(v for k, v in ac.items() if k.startswith("loss_")).backward()
+            agents.clip_grad_norm_(100.0)
+            agent_opt.step()
+            if u == 0 or u == args.train_updates - 1:
+                print(f"train update {u + 1}/{args.train_updates}: world-model loss "
+                      f"{float(total.detach()):.3f}")
+    return wm, agents, env
+
+
+# -------------------------------------------------------------------------------------------
+@torch.no_grad()
+def start_latent(wm: RSSMWorldModel, env, steps: int):
+    """Posterior (s_t, h_t) after filtering ``steps`` real random-action steps."""
+    obs_key = env.base_env.obs_key
+    traj = env.rollout(steps, break_when_any_done=False)
+    obs = torch.cat([traj[obs_key][:1], traj["next", obs_key]], 0)  # o_0 .. o_steps
+    post = wm.observe(wm.encode(obs, dequantize=False), traj["action"])
+    return post.state[-1:], post.belief[-1:], traj["next", obs_key][-1]
+
+
+def agent_policy(agents: PruningActorsLoss, k: int, deterministic: bool) -> TensorDictModule:
+    """Agent k's actor as a TensorDict module: ``(state, belief) -> action``."""
+    index = torch.tensor([k])
+
+    def act(state, belief):
+        loc, scale = agents.actors(state, belief, agents=index)  # pre-tanh, [1, *batch, A]
+        if deterministic:
+            return torch.tanh(loc[0])
+        return torch.tanh(loc[0] + scale[0] * torch.randn_like(loc[0]))
+
+    return TensorDictModule(act, in_keys=["state", "belief"], out_keys=["action"])
+
+
+def to_uint8(decoded: torch.Tensor) -> torch.Tensor:
+    """Decoder output (preprocessed space, about [-0.5, 0.5]) back to uint8 pixels."""
+    return ((decoded + 0.5) * 256.0).clamp(0, 255).to(torch.uint8)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    t0 = time.time()
+    wm, agents, env = load_checkpoint(args.checkpoint) if args.checkpoint else fresh_model(args)
+    wm.eval()
+    state, belief, _ = start_latent(wm, env, args.context)
+    env.close()
+
+    imagination = RSSMWorldModelEnv(wm)  # the learned prior as a TorchRL env
+    start = TensorDict({"state": state, "belief": belief}, batch_size=[1])
+    results, frames = {}, []
+    with torch.no_grad():
+        for k, repeat in enumerate(agents.repeats):
+            policy = ActionRepeat(agent_policy(agents, k, args.deterministic), repeat=repeat)
+            traj = imagination.rollout(args.steps, policy, auto_reset=False,
+                                       tensordict=imagination.reset(start.clone()))
+            actions = traj["action"][0]  # [steps, A]
+            phase = traj["action_repeat", "phase"][0, :, 0]
+            reward = traj["next", "reward"][0, :, 0]
+            results[repeat] = {"actions": actions, "phase": phase, "reward": reward}
+            print(f"agent i={repeat}: imagined return {float(reward.sum()):+.3f}")
+            print(f"  decide  i={repeat}: "
+                  + " ".join("D" if int(p) == 0 else "." for p in phase))
+            print(f"  actions i={repeat}: "
+                  + " ".join(",".join(f"{a:+.4f}" for a in step.tolist()) for step in actions))
+            if wm.from_pixels:
+                states = torch.cat([state, traj["next", "state"][0]], 0)
+                beliefs = torch.cat([belief, traj["next", "belief"][0]], 0)
+                frames.append(to_uint8(wm.decode(states, beliefs)))  # [steps + 1, 3, 64, 64]
+    out = {"results": results, "video": None}
+    if frames:
+        video = torch.cat(frames, dim=-1)  # agents side by side: [steps + 1, 3, 64, 64 * n]
+        path = write_video(video, args.video, fps=10, overwrite=True)
+        print(f"wrote {path}: {video.shape[0]} frames of {video.shape[-2]}x{video.shape[-1]} "
+              f"(agents {', '.join(f'i={r}' for r in agents.repeats)} left to right)")
+        out["video"] = str(path)
+    print(f"done in {time.time() - t0:.1f}s")
+    return out
+
+
+if __name__ == "__main__":
+    main()
