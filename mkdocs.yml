@@ -30,6 +30,9 @@ nav:
   - Install: install.md
   - Guides:
       - Pruning agents: guides/pruning_agents.md
+      - The MSPP planner: guides/planner.md
+      - Presets and configuration: guides/presets.md
+      - Run outputs, checkpoints and resume: guides/outputs.md
       - Pruning policy theory (tabular): guides/tabular.md
       - MSPP in your TorchRL pipeline: guides/compose.md
       - How the paper maps to the code: guides/paper_map.md
@@ -42,5 +45,8 @@ nav:
       - mspp_torchrl.functional: api/functional.md
       - mspp_torchrl.transforms: api/transforms.md
       - mspp_torchrl.objectives: api/objectives.md
+      - mspp_torchrl.planners: api/planners.md
+      - mspp_torchrl.policy: api/policy.md
+      - mspp_torchrl.pipeline: api/pipeline.md
       - mspp_torchrl.tabular: api/tabular.md
       - mspp_torchrl.reporting: api/reporting.md

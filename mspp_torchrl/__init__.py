@@ -6,12 +6,17 @@ The public pieces, in the order data flows through them:
 - :func:`~mspp_torchrl.replay.make_sequence_replay`: ``[B, L]`` single-episode slices.
 - ``RSSMWorldModel``, ``WorldModelLoss``, ``RSSMWorldModelEnv``: the world model (paper Sec. 3.2).
 - ``ActionRepeat``, ``PruningActorsLoss``: the pruning agents (Sec. 3.3).
+- ``MSPPPlanner``, ``make_real_world_policy``: cross-entropy fusion and the acting policy
+  (Sec. 3.4, Algorithm 1).
+- ``train(cfg)``: the whole training loop (Algorithm 2), also the ``mspp-train`` command.
 - :mod:`mspp_torchrl.tabular`: the pruning-policy theory on finite MDPs (Sec. 3.3.1-3.3.3).
 """
 
 from mspp_torchrl.envs import MIN_IMAGE_SIZE, make_env
 from mspp_torchrl.functional import lambda_return
 from mspp_torchrl.objectives import PruningActors, PruningActorsLoss, PruningValues
+from mspp_torchrl.planners import MSPPPlanner
+from mspp_torchrl.policy import RealWorldPolicy, make_real_world_policy
 from mspp_torchrl.replay import make_sequence_replay, sample_sequences
 from mspp_torchrl.transforms import ActionRepeat
 from mspp_torchrl.world_model import RSSMWorldModel, RSSMWorldModelEnv, WorldModelLoss
@@ -21,6 +26,8 @@ __version__ = "0.1.0"
 __all__ = [
     "MIN_IMAGE_SIZE",
     "ActionRepeat",
+    "MSPPPlanner",
+    "RealWorldPolicy",
     "PruningActors",
     "PruningActorsLoss",
     "PruningValues",
@@ -29,6 +36,17 @@ __all__ = [
     "WorldModelLoss",
     "lambda_return",
     "make_env",
+    "make_real_world_policy",
     "make_sequence_replay",
     "sample_sequences",
+    "train",
 ]
+
+
+def __getattr__(name: str):
+    # ``mspp_torchrl.train(cfg)`` without importing Hydra and the pipeline at package import.
+    if name == "train":
+        from mspp_torchrl.pipeline import train
+
+        return train
+    raise AttributeError(f"module 'mspp_torchrl' has no attribute {name!r}")

@@ -1,0 +1,325 @@
+"""Crash-safe checkpoints: atomic writes, every RNG state, replay contents, log positions.
+
+A checkpoint is one ``torch.save`` file written atomically by :func:`atomic_save`: the bytes
+go to a temporary file in the same directory, are ``fsync``-ed, and ``os.replace`` swaps it
+for the old file (then the directory is ``fsync``-ed). A process killed at any moment, even
+half-way through a write, leaves either the previous checkpoint or the new one, never a
+torn file; stray ``*.tmp`` files are ignored and removed by the next write.
+
+What a training checkpoint holds (see :mod:`mspp_torchrl.pipeline`): model and optimiser
+state dicts, the replay (:func:`replay_state`), every RNG (:func:`rng_state`: torch CPU and
+CUDA, numpy's global, python ``random``, and each env's own initial-state sampler via
+:func:`env_rng_state`), the loop counters, and the byte length of every CSV log file
+(:func:`log_positions`) so that a resumed run truncates them back (:func:`truncate_logs`)
+before appending, leaving no duplicated rows.
+
+Replays: a state (in-memory) replay is saved whole with TorchRL's ``rb.state_dict()``. A
+pixel replay's ``LazyMemmapStorage`` already lives on disk inside the run directory; the
+checkpoint stores only its directory, length and write cursor, after ``fsync``-ing its files
+(:func:`flush_memmap`). Rows written after a checkpoint are simply overwritten by the resumed
+run; exact resumption therefore needs the ring buffer not to have wrapped over older rows
+since the checkpoint (always true while fewer than ``capacity`` transitions are stored).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "atomic_save",
+    "env_rng_state",
+    "flush_memmap",
+    "load_checkpoint",
+    "load_replay_state",
+    "log_positions",
+    "replay_state",
+    "rng_state",
+    "set_env_rng_state",
+    "set_rng_state",
+    "truncate_logs",
+]
+
+_TMP_SUFFIX = ".tmp"
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # e.g. platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save(obj)`` to ``path`` atomically (temporary file, fsync, ``os.replace``).
+
+    Args:
+        obj: anything ``torch.save`` accepts.
+        path: destination; its directory must exist.
+
+    Returns:
+        The destination path.
+
+    Examples:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = atomic_save({"step": 1}, d / "ckpt.pt")
+        >>> _ = atomic_save({"step": 2}, d / "ckpt.pt")
+        >>> load_checkpoint(d / "ckpt.pt")["step"], sorted(p.name for p in d.iterdir())
+        (2, ['ckpt.pt'])
+    """
+    path = Path(path)
+    directory = path.parent
+    for stale in directory.glob(f".{path.name}.*{_TMP_SUFFIX}"):
+        stale.unlink(missing_ok=True)  # left by a writer that was killed
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=_TMP_SUFFIX, dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(directory)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Loads a checkpoint written by :func:`atomic_save` (on the CPU).
+
+    ``weights_only=False``: checkpoints hold numpy RNG states and python objects; load only
+    files you wrote yourself.
+    """
+    return torch.load(Path(path), map_location="cpu", weights_only=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# RNG states
+def env_rng_state(env) -> dict[str, Any]:
+    """The env's own random state (its initial-state sampler), for envs of ``make_env``.
+
+    DMC: the task's ``np.random.RandomState`` (``env.base_env._env.task._random``);
+    Gymnasium: the unwrapped env's ``np_random`` generator state and the pending reset seed.
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> env = make_env("dmc:cartpole-balance", seed=0)
+        >>> state = env_rng_state(env)
+        >>> first = env.reset()["observation"]
+        >>> set_env_rng_state(env, state)
+        >>> bool((env.reset()["observation"] == first).all())
+        True
+        >>> env.close()
+    """
+    base = getattr(env, "base_env", env)
+    inner = base._env
+    task = getattr(inner, "task", None)
+    if task is not None and isinstance(getattr(task, "_random", None), np.random.RandomState):
+        return {"kind": "dmc", "state": task._random.get_state()}
+    unwrapped = getattr(inner, "unwrapped", inner)
+    gen = getattr(unwrapped, "_np_random", None)
+    return {
+        "kind": "gym",
+        "pending_seed": getattr(base, "_pending_seed", None),
+        "state": None if gen is None else gen.bit_generator.state,
+    }
+
+
+def set_env_rng_state(env, state: dict[str, Any]) -> None:
+    """Restores :func:`env_rng_state` output (the next reset draws what it would have)."""
+    base = getattr(env, "base_env", env)
+    inner = base._env
+    if state["kind"] == "dmc":
+        inner.task._random.set_state(state["state"])
+        return
+    base._pending_seed = state["pending_seed"]
+    if state["state"] is not None:
+        import gymnasium as gym
+
+        unwrapped = inner.unwrapped
+        gen, _ = gym.utils.seeding.np_random(0)
+        gen.bit_generator.state = state["state"]
+        unwrapped._np_random = gen
+
+
+def rng_state(envs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Every RNG state: torch (CPU, all CUDA devices), numpy global, ``random``, envs.
+
+    Args:
+        envs: named envs whose own RNGs are saved too (:func:`env_rng_state`).
+
+    Examples:
+        >>> state = rng_state()
+        >>> a = torch.rand(2), np.random.rand(), random.random()
+        >>> set_rng_state(state)
+        >>> b = torch.rand(2), np.random.rand(), random.random()
+        >>> bool((a[0] == b[0]).all()) and a[1:] == b[1:]
+        True
+    """
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+        "numpy": np.random.get_state(),
+        "random": random.getstate(),
+        "envs": {name: env_rng_state(env) for name, env in (envs or {}).items()},
+    }
+
+
+def set_rng_state(state: dict[str, Any], envs: dict[str, Any] | None = None) -> None:
+    """Restores :func:`rng_state` output (and the RNGs of the named ``envs``)."""
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["random"])
+    for name, env in (envs or {}).items():
+        set_env_rng_state(env, state["envs"][name])
+
+
+# ---------------------------------------------------------------------------------------------
+# Replay
+def _is_memmap(rb) -> bool:
+    from torchrl.data import LazyMemmapStorage
+
+    return isinstance(rb.storage, LazyMemmapStorage)
+
+
+def flush_memmap(directory: str | os.PathLike) -> None:
+    """``fsync`` every file under a memmap storage directory (writes reach the disk)."""
+    for path in Path(directory).rglob("*"):
+        if path.is_file():
+            fd = os.open(path, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+
+
+def replay_state(rb, *, root: str | os.PathLike | None = None) -> dict[str, Any]:
+    """What a checkpoint needs of a replay from ``make_sequence_replay``.
+
+    In-memory storage: ``rb.state_dict()`` (the data included). Memory-mapped storage: its
+    directory (relative to ``root`` when given, so a moved run directory still resumes),
+    length and writer cursor only, after :func:`flush_memmap`; the data stay where they are.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from mspp_torchrl.replay import make_sequence_replay
+        >>> rb = make_sequence_replay(100, slice_len=2, batch_size=1)
+        >>> _ = rb.extend(TensorDict({"x": torch.arange(5.)}, [5]))
+        >>> state = replay_state(rb)
+        >>> rb2 = make_sequence_replay(100, slice_len=2, batch_size=1)
+        >>> load_replay_state(rb2, state)
+        >>> len(rb2), rb2[:]["x"].tolist()
+        (5, [0.0, 1.0, 2.0, 3.0, 4.0])
+    """
+    if not _is_memmap(rb):
+        return {"kind": "memory", "state_dict": rb.state_dict()}
+    storage = rb.storage
+    directory = Path(storage.scratch_dir)
+    if storage.initialized:
+        flush_memmap(directory)
+    if root is not None:
+        try:
+            directory = directory.resolve().relative_to(Path(root).resolve())
+        except ValueError:
+            pass
+    return {
+        "kind": "memmap",
+        "directory": str(directory),
+        "initialized": bool(storage.initialized),
+        "len": int(len(storage)),
+        "writer": rb._writer.state_dict(),
+    }
+
+
+def load_replay_state(rb, state: dict[str, Any], *, root: str | os.PathLike | None = None):
+    """Restores :func:`replay_state` output into a fresh buffer of the same configuration.
+
+    For a memmap state the fresh buffer's (still empty) storage is re-pointed at the saved
+    directory; rows beyond the saved length are ignored and later overwritten.
+    """
+    if state["kind"] == "memory":
+        rb.load_state_dict(state["state_dict"])
+        return
+    from tensordict import TensorDict
+
+    storage = rb.storage
+    directory = Path(state["directory"])
+    if root is not None and not directory.is_absolute():
+        directory = Path(root) / directory
+    fresh = Path(storage.scratch_dir)
+    if fresh != directory and fresh.is_dir() and not any(fresh.iterdir()):
+        fresh.rmdir()
+    storage.scratch_dir = str(directory)
+    if state["initialized"]:
+        storage._storage = TensorDict.load_memmap(directory)
+        storage.initialized = True
+    storage._len = state["len"]
+    storage._bump_mutation_revision()
+    rb._writer.load_state_dict(state["writer"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Log positions
+def log_positions(directory: str | os.PathLike) -> dict[str, int]:
+    """Byte length of every ``*.csv`` under ``directory`` (keys relative to it).
+
+    Examples:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "a.csv").write_text("1,2.0\\n")
+        >>> log_positions(d)
+        {'a.csv': 6}
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        return {}
+    return {
+        str(p.relative_to(directory)): p.stat().st_size for p in sorted(directory.rglob("*.csv"))
+    }
+
+
+def truncate_logs(directory: str | os.PathLike, positions: dict[str, int]) -> None:
+    """Cuts every CSV under ``directory`` back to its length in ``positions``.
+
+    Files absent from ``positions`` (created after the checkpoint) are removed.
+
+    Examples:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "a.csv").write_text("1,2.0\\n")
+        >>> pos = log_positions(d)
+        >>> with open(d / "a.csv", "a") as f:
+        ...     _ = f.write("2,3.0\\n")
+        >>> _ = (d / "b.csv").write_text("1,1.0\\n")
+        >>> truncate_logs(d, pos)
+        >>> (d / "a.csv").read_text(), (d / "b.csv").exists()
+        ('1,2.0\\n', False)
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        return
+    for path in directory.rglob("*.csv"):
+        key = str(path.relative_to(directory))
+        if key not in positions:
+            path.unlink()
+            continue
+        with open(path, "r+b") as f:
+            f.truncate(positions[key])
+            f.flush()
+            os.fsync(f.fileno())

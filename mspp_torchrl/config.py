@@ -1,0 +1,622 @@
+"""Training configuration: a Hydra structured config, three presets, validation.
+
+:class:`TrainConfig` is a dataclass registered in Hydra's ``ConfigStore`` (as TorchRL's own
+example scripts register theirs). Command lines are Hydra overrides::
+
+    mspp-train env=dmc:cartpole-balance algo=dreamer seed=3 preset=cpu total_env_steps=20000
+
+``env=dmc:cartpole-balance`` needs no quoting: ``:`` and ``-`` are legal in an unquoted
+Hydra value. A preset (``paper``, ``cpu``, ``debug``; :data:`PRESETS`) sets the defaults of
+the fields it lists; every field given explicitly on the command line (or as a keyword of
+:func:`make_config`) wins over the preset, wherever it appears on the line.
+
+:func:`validate_config` checks every field before any work starts and raises
+:class:`ConfigError` whose one-line message starts with ``<field>=<value>``; the console
+script prints it and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import numbers
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+__all__ = [
+    "ALGOS",
+    "LOGGERS",
+    "PRESETS",
+    "ConfigError",
+    "TrainConfig",
+    "RESUMABLE_OVERRIDES",
+    "config_from_dict",
+    "default_run_name",
+    "episode_limit",
+    "help_text",
+    "config_to_dict",
+    "make_config",
+    "parse_overrides",
+    "validate_config",
+]
+
+#: The training algorithms: MSPP, and the two baselines on the same code path.
+ALGOS = ("mspp", "dreamer", "planet")
+#: The supported TorchRL loggers.
+LOGGERS = ("csv", "tensorboard", "wandb")
+
+_CONFIG_NAME = "mspp_train"
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value; the message names the field and the value."""
+
+
+def _help(text: str, default: Any) -> Any:
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata={"help": text})
+    return field(default=default, metadata={"help": text})
+
+
+@dataclass
+class TrainConfig:
+    """Every setting of a training run (see ``docs/guides/presets.md`` for the table).
+
+    The dataclass defaults are the ``paper`` preset; :func:`make_config` (and the command
+    line) apply a preset on top of them, then the explicit overrides. Each field's help text
+    is in ``dataclasses.fields(TrainConfig)[i].metadata["help"]``.
+
+    Examples:
+        >>> cfg = TrainConfig()
+        >>> cfg.algo, cfg.batch_size, cfg.seq_len, cfg.repeats
+        ('mspp', 50, 50, [1, 2, 3, 4])
+        >>> all("help" in f.metadata for f in dataclasses.fields(TrainConfig))
+        True
+    """
+
+    # -- what to run -----------------------------------------------------------------------
+    env: str = _help("Task, 'dmc:<domain>-<task>' or 'gym:<EnvId>'.", "dmc:cartpole-balance")
+    algo: str = _help(
+        "'mspp' (pruning agents + fused CEM planner), 'dreamer' (one agent, i = 1, acts "
+        "with its actor) or 'planet' (no agents, CEM from N(0, I)).",
+        "mspp",
+    )
+    preset: str = _help("Defaults to start from: 'paper', 'cpu' or 'debug'.", "cpu")
+    seed: int = _help("Seed of torch, numpy, random and the environments.", 0)
+    # -- environment -----------------------------------------------------------------------
+    from_pixels: bool = _help("Observe 64x64 RGB pixels instead of the state vector.", True)
+    image_size: int = _help("Frame height and width (the world model needs 64).", 64)
+    frame_skip: int = _help("Simulator steps per agent step (env action repeat).", 2)
+    # -- budget and schedule (Algorithm 2) ------------------------------------------------
+    total_env_steps: int = _help(
+        "Training budget in agent steps of training episodes (seed episodes included, "
+        "evaluation episodes not). Training stops after the episode that reaches it.",
+        500_000,
+    )
+    seed_episodes: int = _help("S: random-action episodes collected first.", 5)
+    collect_interval: int = _help("C: update steps between two collected episodes.", 100)
+    batch_size: int = _help("B: sequences per update batch.", 50)
+    seq_len: int = _help("L: steps per sequence (at most the episode length).", 50)
+    replay_capacity: int = _help("Transitions kept in the replay (oldest dropped).", 1_000_000)
+    # -- world model ---------------------------------------------------------------------
+    state_dim: int = _help("Size of the stochastic RSSM state s_t.", 30)
+    belief_dim: int = _help("Size of the deterministic RSSM belief h_t.", 200)
+    hidden_dim: int = _help("Width of the RSSM and head MLPs.", 200)
+    embedding_dim: int = _help("Size of the observation embedding.", 1024)
+    free_nats: float = _help("Lower clip of the per-step KL.", 3.0)
+    model_lr: float = _help("Adam learning rate of the world model.", 1e-3)
+    # -- pruning agents (actor-critic in imagination) -------------------------------------
+    repeats: list[int] = _help("I: the repeat i of each pruning agent (algo=mspp).", [1, 2, 3, 4])
+    training_repeats: int = _help("G: actor-critic updates per update step.", 5)
+    imagination_horizon: int = _help("H: imagined steps per actor-critic update.", 15)
+    gamma: float = _help("Discount of the lambda-returns.", 0.99)
+    lmbda: float = _help("TD(lambda) parameter.", 0.95)
+    actor_hidden: int = _help("Hidden width of the actor and value MLPs.", 200)
+    actor_lr: float = _help("Adam learning rate of the actors.", 8e-5)
+    value_lr: float = _help("Adam learning rate of the value networks.", 8e-5)
+    adam_eps: float = _help("Adam epsilon of every optimiser.", 1e-7)
+    grad_clip: float = _help("Gradient-norm clip (world model; each agent separately).", 100.0)
+    # -- planner (Algorithm 1) -----------------------------------------------------------
+    planning_horizon: int = _help("Planning horizon of the CEM planner.", 8)
+    optim_steps: int = _help("U: CEM iterations per action.", 10)
+    num_candidates: int = _help("J: CEM candidates per iteration.", 1200)
+    top_k: int = _help("K: candidates kept to refit the CEM Gaussian (2 <= K <= J).", 100)
+    exploration_noise: float = _help("Std of the Gaussian action noise while training.", 0.3)
+    # -- evaluation, outputs, checkpoints ------------------------------------------------
+    eval_every: int = _help("Evaluate every N training episodes (and at the end).", 10)
+    eval_episodes: int = _help("Deterministic evaluation episodes per evaluation.", 5)
+    video: bool = _help("Write an mp4 of the first episode of every evaluation.", True)
+    checkpoint_every: int = _help("Checkpoint every N training episodes (and at the end).", 10)
+    logger: str = _help("'csv', 'tensorboard' or 'wandb' (offline unless WANDB_MODE).", "csv")
+    runs_root: str = _help("Parent directory of the default run directories.", "runs")
+    name: str | None = _help(
+        "Run directory name under runs_root (an absolute path is used as is); default "
+        "'<env>_<algo>_seed<seed>_<YYYYmmdd-HHMMSS>'. An existing directory is refused.",
+        None,
+    )
+    resume: str | None = _help("RUN_DIR to continue from its last checkpoint.", None)
+    stop_after_episodes: int | None = _help(
+        "Debugging: stop (checkpoint, exit 0, resumable) once this many training episodes "
+        "have been collected, as if interrupted at that episode boundary.",
+        None,
+    )
+    # -- machine -------------------------------------------------------------------------
+    device: str = _help("'auto' (CUDA when present), 'cpu', 'cuda' or 'cuda:<n>'.", "auto")
+    num_threads: int = _help("torch CPU threads; 0 = all cores.", 0)
+    deterministic: bool = _help("torch.use_deterministic_algorithms (warn-only on CUDA).", True)
+    progress: bool = _help("Show a tqdm progress bar over environment steps.", True)
+
+
+#: Fields that are part of a run's identity: ``resume=RUN_DIR`` may not change them.
+RESUMABLE_OVERRIDES = ("total_env_steps", "stop_after_episodes", "progress", "num_threads")
+
+_PAPER = {f.name: (f.default_factory() if f.default_factory is not dataclasses.MISSING
+                   else f.default)
+          for f in dataclasses.fields(TrainConfig)
+          if f.name not in ("env", "algo", "preset", "seed", "logger", "runs_root", "name",
+                            "resume", "stop_after_episodes", "device", "num_threads",
+                            "deterministic", "progress")}
+
+#: Presets as data: each maps field names to the defaults it sets. ``paper`` is the paper's
+#: setting (/work/shared/notes/algorithm.md), ``cpu`` state observations sized for a 2-core
+#: CPU (50k steps of cartpole-balance in about an hour), ``debug`` a few seconds.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": _PAPER,
+    "cpu": {
+        "from_pixels": False,
+        "frame_skip": 2,
+        "total_env_steps": 50_000,
+        "seed_episodes": 5,
+        "collect_interval": 20,
+        "batch_size": 16,
+        "seq_len": 32,
+        "replay_capacity": 100_000,
+        "state_dim": 20,
+        "belief_dim": 100,
+        "hidden_dim": 100,
+        "embedding_dim": 100,
+        "training_repeats": 1,
+        "imagination_horizon": 15,
+        "actor_hidden": 100,
+        "planning_horizon": 8,
+        "optim_steps": 4,
+        "num_candidates": 100,
+        "top_k": 10,
+        "eval_every": 10,
+        "eval_episodes": 2,
+        "checkpoint_every": 10,
+        "num_threads": 1,
+    },
+    "debug": {
+        "from_pixels": False,
+        "frame_skip": 8,
+        "total_env_steps": 750,
+        "seed_episodes": 2,
+        "collect_interval": 5,
+        "batch_size": 8,
+        "seq_len": 10,
+        "replay_capacity": 10_000,
+        "state_dim": 8,
+        "belief_dim": 32,
+        "hidden_dim": 32,
+        "embedding_dim": 32,
+        "training_repeats": 1,
+        "imagination_horizon": 5,
+        "actor_hidden": 32,
+        "planning_horizon": 4,
+        "optim_steps": 2,
+        "num_candidates": 32,
+        "top_k": 4,
+        "eval_every": 2,
+        "eval_episodes": 1,
+        "checkpoint_every": 2,
+        "num_threads": 1,
+    },
+}
+
+_FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
+
+
+def _register() -> None:
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=_CONFIG_NAME, node=TrainConfig)
+
+
+def _fail(name: str, value: Any, why: str) -> ConfigError:
+    return ConfigError(f"{name}={value!r}: {why}")
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip() or type(err).__name__
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())
+
+
+def parse_overrides(argv: list[str]) -> TrainConfig:
+    """Builds a config from Hydra command-line overrides (``key=value`` strings).
+
+    The preset named by ``preset=...`` (default ``cpu``) fills every field it lists that is
+    not given explicitly; then the overrides are applied by Hydra's ``compose`` on the
+    structured :class:`TrainConfig` (types are checked by OmegaConf). ``resume=RUN_DIR``
+    reads the run's saved config instead; only :data:`RESUMABLE_OVERRIDES` may change
+    with it (other fields may be repeated with their saved values).
+
+    Args:
+        argv: the overrides, e.g. ``["env=dmc:cartpole-balance", "preset=debug"]``.
+
+    Returns:
+        The (not yet validated) config.
+
+    Raises:
+        ConfigError: an unknown key, a value of the wrong type, an unknown preset, a
+            malformed override, or a resume with overrides it does not allow.
+
+    Examples:
+        >>> cfg = parse_overrides(["env=dmc:cartpole-balance", "preset=debug", "batch_size=4"])
+        >>> cfg.env, cfg.preset, cfg.batch_size, cfg.seq_len == PRESETS["debug"]["seq_len"]
+        ('dmc:cartpole-balance', 'debug', 4, True)
+        >>> parse_overrides(["batch_size=4", "preset=debug"]).batch_size  # explicit wins
+        4
+        >>> parse_overrides(["nope=1"])
+        Traceback (most recent call last):
+        ...
+        mspp_torchrl.config.ConfigError: nope='1': unknown field (see mspp-train --help)
+    """
+    from hydra import compose, initialize
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    explicit: dict[str, Any] = {}
+    for item in argv:
+        try:
+            override = parser.parse_override(item)
+        except Exception as err:  # Hydra's grammar errors
+            key = item.split("=", 1)[0]
+            why = _first_line(err)
+            raise ConfigError(f"{key}: cannot parse override {item!r}: {why}") from None
+        key = override.key_or_group
+        if key not in _FIELDS:
+            value = item.split("=", 1)[1] if "=" in item else None
+            raise _fail(key, value, "unknown field (see mspp-train --help)")
+        if override.is_sweep_override():
+            raise _fail(key, item.split("=", 1)[1], "sweeps are not supported")
+        explicit[key] = override.value()
+
+    if explicit.get("resume") is not None:
+        return _resume_config(explicit)
+
+    _register()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize(version_base=None, config_path=None):
+            composed = compose(config_name=_CONFIG_NAME, overrides=list(argv))
+    except Exception as err:  # type errors, missing values
+        raise ConfigError(_first_line(err)) from None
+    finally:
+        GlobalHydra.instance().clear()
+    cfg = OmegaConf.to_object(composed)
+    return _apply_preset(cfg, explicit.keys())
+
+
+def _apply_preset(cfg: TrainConfig, explicit) -> TrainConfig:
+    preset = cfg.preset
+    if preset not in PRESETS:
+        raise _fail("preset", preset, f"unknown preset; choose one of {', '.join(PRESETS)}")
+    values = {k: v for k, v in PRESETS[preset].items() if k not in explicit}
+    values = {k: list(v) if isinstance(v, list) else v for k, v in values.items()}
+    return dataclasses.replace(cfg, **values)
+
+
+def _resume_config(explicit: dict[str, Any]) -> TrainConfig:
+    run_dir = Path(str(explicit["resume"]))
+    path = run_dir / "config.json"
+    if not path.is_file():
+        raise _fail("resume", str(run_dir), "no config.json there: not a run directory")
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise _fail("resume", str(run_dir), f"unreadable config.json: {_first_line(err)}") from None
+    # Overrides that repeat the saved value are harmless; any other change is refused.
+    extra = sorted(
+        k for k in set(explicit) - {"resume", *RESUMABLE_OVERRIDES}
+        if explicit[k] != saved.get(k)
+    )
+    if extra:
+        raise _fail(
+            extra[0], explicit[extra[0]],
+            f"cannot be changed when resuming (allowed: {', '.join(RESUMABLE_OVERRIDES)})",
+        )
+    saved["stop_after_episodes"] = None  # a debugging stop applies to one session only
+    saved.update({k: v for k, v in explicit.items() if k != "resume"})
+    saved["resume"] = str(run_dir)
+    return config_from_dict(saved)
+
+
+def make_config(preset: str = "cpu", **overrides: Any) -> TrainConfig:
+    """A config from a preset and keyword overrides (the Python twin of the command line).
+
+    Args:
+        preset: ``"paper"``, ``"cpu"`` or ``"debug"``.
+        **overrides: field values; they win over the preset.
+
+    Returns:
+        The (not yet validated) config.
+
+    Raises:
+        ConfigError: an unknown preset or field.
+
+    Examples:
+        >>> cfg = make_config("debug", algo="planet", seed=3)
+        >>> cfg.algo, cfg.seed, cfg.from_pixels, cfg.top_k
+        ('planet', 3, False, 4)
+        >>> make_config("paper").from_pixels
+        True
+    """
+    for key in overrides:
+        if key not in _FIELDS:
+            raise _fail(key, overrides[key], "unknown field")
+    cfg = dataclasses.replace(TrainConfig(preset=preset), **overrides)
+    return _apply_preset(cfg, overrides.keys())
+
+
+def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """The config as a plain dict (JSON/YAML-ready).
+
+    Examples:
+        >>> config_to_dict(make_config("debug"))["batch_size"]
+        8
+    """
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(values: dict[str, Any] | DictConfig) -> TrainConfig:
+    """Rebuilds a config from :func:`config_to_dict` output (type-checked by OmegaConf).
+
+    Examples:
+        >>> cfg = make_config("debug", seed=7)
+        >>> config_from_dict(config_to_dict(cfg)) == cfg
+        True
+    """
+    if isinstance(values, DictConfig):
+        values = OmegaConf.to_container(values, resolve=True)
+    unknown = sorted(set(values) - set(_FIELDS))
+    if unknown:
+        raise _fail(unknown[0], values[unknown[0]], "unknown field")
+    try:
+        node = OmegaConf.merge(OmegaConf.structured(TrainConfig), values)
+    except Exception as err:
+        raise ConfigError(_first_line(err)) from None
+    return OmegaConf.to_object(node)
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation
+def _is_int(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _positive_int(cfg: TrainConfig, name: str, minimum: int = 1) -> None:
+    value = getattr(cfg, name)
+    if not _is_int(value) or value < minimum:
+        raise _fail(name, value, f"must be an integer >= {minimum}")
+
+
+def _positive_float(cfg: TrainConfig, name: str, *, allow_zero: bool = False) -> None:
+    value = getattr(cfg, name)
+    ok = isinstance(value, numbers.Real) and math.isfinite(value) and (
+        value >= 0 if allow_zero else value > 0
+    )
+    if not ok:
+        raise _fail(name, value, "must be a finite number " + (">= 0" if allow_zero else "> 0"))
+
+
+def episode_limit(env) -> int:
+    """Agent steps of a full episode of a :func:`~mspp_torchrl.envs.make_env` env.
+
+    DMC tasks end after their step limit (1000 simulator steps for the suite's tasks);
+    Gymnasium tasks after their ``TimeLimit`` (they may terminate earlier).
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=2, seed=0)
+        >>> episode_limit(env)
+        500
+        >>> env.close()
+    """
+    base = env.base_env
+    inner = base._env
+    limit = getattr(inner, "_step_limit", None)  # dm_control's control.Environment
+    if limit is None:
+        spec = getattr(inner, "spec", None)
+        limit = getattr(spec, "max_episode_steps", None) or 1000
+    return int(math.ceil(float(limit) / base.frame_skip))
+
+
+def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
+    """Checks every field; raises :class:`ConfigError` naming the first bad one.
+
+    Checked: ``env`` (builds it once when ``check_env``; ``from_pixels=True`` also renders a
+    frame), ``algo``, ``preset``, ``repeats`` (via
+    :func:`~mspp_torchrl.objectives.validate_repeats`), positive sizes and budgets,
+    ``2 <= top_k <= num_candidates``, ``num_candidates >= len(repeats)`` for ``mspp``,
+    ``seq_len`` at most the episode length and the replay capacity, learning rates and
+    clips, ``gamma``/``lmbda`` in [0, 1], ``device`` (CUDA present when asked for),
+    ``logger`` (its package installed), ``image_size`` 64 for pixels.
+
+    Args:
+        cfg: the config.
+        check_env: build the env to check its name and, for pixels, that it renders.
+
+    Raises:
+        ConfigError: with a one-line message ``<field>=<value>: <why>``.
+
+    Examples:
+        >>> validate_config(make_config("debug"), check_env=False)
+        >>> validate_config(make_config("debug", top_k=64), check_env=False)
+        Traceback (most recent call last):
+        ...
+        mspp_torchrl.config.ConfigError: top_k=64: must be <= num_candidates (32)
+        >>> validate_config(make_config("debug", repeats=[1, 1]), check_env=False)
+        ... # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        mspp_torchrl.config.ConfigError: repeats=[1, 1]: ...duplicates, got (1, 1)
+    """
+    from mspp_torchrl.objectives import validate_repeats
+
+    if cfg.algo not in ALGOS:
+        raise _fail("algo", cfg.algo, f"unknown algorithm; choose one of {', '.join(ALGOS)}")
+    if cfg.preset not in PRESETS:
+        raise _fail("preset", cfg.preset, f"unknown preset; choose one of {', '.join(PRESETS)}")
+    if not isinstance(cfg.env, str) or ":" not in cfg.env:
+        raise _fail("env", cfg.env, "expected 'dmc:<domain>-<task>' or 'gym:<EnvId>'")
+    try:
+        validate_repeats(cfg.repeats)
+    except ValueError as err:
+        raise _fail("repeats", cfg.repeats, str(err)) from None
+    if not _is_int(cfg.seed) or not 0 <= cfg.seed < 2**32:
+        raise _fail("seed", cfg.seed, "must be an integer in [0, 2**32)")
+    for name in (
+        "total_env_steps", "seed_episodes", "collect_interval", "batch_size", "seq_len",
+        "replay_capacity", "state_dim", "belief_dim", "hidden_dim", "embedding_dim",
+        "training_repeats", "imagination_horizon", "actor_hidden", "planning_horizon",
+        "optim_steps", "num_candidates", "eval_every", "eval_episodes", "checkpoint_every",
+        "frame_skip",
+    ):
+        _positive_int(cfg, name)
+    _positive_int(cfg, "top_k", 2)
+    _positive_int(cfg, "image_size", 16)
+    _positive_int(cfg, "num_threads", 0)
+    if cfg.stop_after_episodes is not None:
+        _positive_int(cfg, "stop_after_episodes")
+    if cfg.top_k > cfg.num_candidates:
+        raise _fail("top_k", cfg.top_k, f"must be <= num_candidates ({cfg.num_candidates})")
+    if cfg.algo == "mspp" and cfg.num_candidates < len(cfg.repeats):
+        raise _fail(
+            "num_candidates", cfg.num_candidates,
+            f"must be >= the number of agents ({len(cfg.repeats)})",
+        )
+    if cfg.seq_len > cfg.replay_capacity:
+        raise _fail("seq_len", cfg.seq_len, f"must be <= replay_capacity ({cfg.replay_capacity})")
+    for name in ("model_lr", "actor_lr", "value_lr", "adam_eps", "grad_clip"):
+        _positive_float(cfg, name)
+    for name in ("free_nats", "exploration_noise"):
+        _positive_float(cfg, name, allow_zero=True)
+    for name in ("gamma", "lmbda"):
+        value = getattr(cfg, name)
+        if not (isinstance(value, numbers.Real) and 0.0 <= value <= 1.0):
+            raise _fail(name, value, "must lie in [0, 1]")
+    if cfg.from_pixels and cfg.image_size != 64:
+        raise _fail("image_size", cfg.image_size, "the pixel world model needs 64 (3x64x64)")
+    if cfg.logger not in LOGGERS:
+        raise _fail("logger", cfg.logger, f"unknown logger; choose one of {', '.join(LOGGERS)}")
+    package = {"tensorboard": "tensorboard", "wandb": "wandb"}.get(cfg.logger)
+    if package is not None:
+        import importlib.util
+
+        if importlib.util.find_spec(package) is None:
+            raise _fail("logger", cfg.logger, f"the {package!r} package is not installed "
+                        f"(pip install {package})")
+    _check_device(cfg.device)
+    if check_env:
+        _check_env(cfg)
+
+
+def _check_device(device: str) -> None:
+    import torch
+
+    if device in ("auto", "cpu"):
+        return
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise _fail("device", device, "expected 'auto', 'cpu', 'cuda' or 'cuda:<n>'") from None
+    if dev.type != "cuda":
+        raise _fail("device", device, "expected 'auto', 'cpu', 'cuda' or 'cuda:<n>'")
+    if not torch.cuda.is_available():
+        raise _fail("device", device, "CUDA is not available on this machine")
+    if dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise _fail("device", device, f"only {torch.cuda.device_count()} CUDA device(s)")
+
+
+def _check_env(cfg: TrainConfig) -> None:
+    import gc
+    import sys
+    import warnings
+
+    # Building an env that cannot render makes the GL libraries warn and half-built contexts
+    # complain in __del__; keep the one-line message clean by silencing both meanwhile.
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda *_: None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            _build_envs(cfg)
+    finally:
+        gc.collect()
+        sys.unraisablehook = hook
+
+
+def _build_envs(cfg: TrainConfig) -> None:
+    from mspp_torchrl.envs import make_env
+
+    try:
+        env = make_env(cfg.env, from_pixels=False, frame_skip=cfg.frame_skip, seed=0,
+                       image_size=cfg.image_size)
+    except ValueError as err:
+        raise _fail("env", cfg.env, _first_line(err).replace(f"name={cfg.env!r}: ", "")) from None
+    try:
+        limit = episode_limit(env)
+    finally:
+        env.close()
+    if cfg.seq_len > limit:
+        raise _fail("seq_len", cfg.seq_len, f"must be <= the episode length ({limit} steps)")
+    if cfg.from_pixels:
+        why = None
+        try:
+            env = make_env(cfg.env, from_pixels=True, frame_skip=cfg.frame_skip, seed=0,
+                           image_size=cfg.image_size)
+            env.close()
+        except Exception as err:
+            why = _first_line(err).replace("from_pixels=True: ", "")
+        if why is not None:  # raised outside the except block: the failed env can be freed
+            raise _fail("from_pixels", True, f"env {cfg.env!r} cannot render: {why}")
+
+
+def default_run_name(cfg: TrainConfig, now: str) -> str:
+    """``<env>_<algo>_seed<seed>_<now>`` with the env's ``:`` replaced by ``-``.
+
+    Examples:
+        >>> default_run_name(make_config("debug"), "20250101-120000")
+        'dmc-cartpole-balance_mspp_seed0_20250101-120000'
+    """
+    env = cfg.env.replace(":", "-").replace(os.sep, "-")
+    return f"{env}_{cfg.algo}_seed{cfg.seed}_{now}"
+
+
+def help_text() -> str:
+    """The ``mspp-train --help`` text: usage, presets and every field with its help.
+
+    Examples:
+        >>> "total_env_steps" in help_text()
+        True
+    """
+    lines = [
+        "usage: mspp-train [key=value ...]   (Hydra overrides; e.g. env=dmc:cartpole-balance "
+        "algo=dreamer seed=3 preset=cpu total_env_steps=20000)",
+        "       mspp-train resume=RUN_DIR [total_env_steps=N]",
+        f"presets: {', '.join(PRESETS)} (a preset sets defaults; explicit overrides win)",
+        "fields (default = paper preset):",
+    ]
+    for f in dataclasses.fields(TrainConfig):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else (
+            f.default
+        )
+        lines.append(f"  {f.name}={default!r}: {f.metadata['help']}")
+    return "\n".join(lines)

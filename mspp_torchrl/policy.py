@@ -1,0 +1,221 @@
+"""The acting policy for a real environment: filter the RSSM, plan, carry the belief.
+
+:func:`make_real_world_policy` wraps a world model and a planner (usually an
+:class:`~mspp_torchrl.planners.MSPPPlanner`) into a TensorDict module for TorchRL's
+``env.rollout``, :class:`~torchrl.collectors.Collector` and
+:class:`~torchrl.collectors.MultiSyncCollector` (Algorithm 2, lines 19-21). At step t:
+
+========================  =============================================================
+reads                     ``observation`` o_t, ``is_init``, ``belief`` h_t (carried)
+``belief``                h_t as used: zero where ``is_init`` (or absent at the first step)
+``state``                 s_t = posterior q(s | h_t, e(o_t)): mean (deterministic) or a
+                          sample (exploring)
+``action``                a_t = planner(s_t, h_t)
+``("next", "belief")``    h_{t+1} = GRU(h_t, s_t, a_t), the prior's belief; TorchRL's
+                          ``step_mdp`` carries it to step t + 1
+========================  =============================================================
+
+The env must carry ``belief`` from step to step: append
+:meth:`RealWorldPolicy.make_tensordict_primer` to it (as for TorchRL's ``LSTMModule``), and
+an :class:`~torchrl.envs.transforms.InitTracker` so that the policy sees episode starts.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import nn
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import TensorDictPrimer
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from mspp_torchrl.planners.mspp import eval_mode
+
+__all__ = ["RealWorldPolicy", "make_real_world_policy"]
+
+
+class RealWorldPolicy(TensorDictModuleBase):
+    """Encoder -> posterior -> planner -> prior belief update, for one real env step.
+
+    Everything runs under ``torch.no_grad()`` with the world model (and the planner) in eval
+    mode; their training modes are restored afterwards. Pixel observations are preprocessed
+    without dequantisation noise (the centre of each bin, the noise's mean).
+
+    Args:
+        world_model: the :class:`~mspp_torchrl.world_model.RSSMWorldModel` (``encode``,
+            ``posterior_step``, ``prior_step``, ``belief_dim``).
+        planner: a module with ``plan(state, belief) -> (action, metrics)`` (an
+            :class:`~mspp_torchrl.planners.MSPPPlanner`); its ``metric_keys`` are
+            written too.
+        observation_key: key of o_t (``"pixels"`` for pixel envs).
+        is_init_key: key of the episode-start flag (TorchRL's ``InitTracker``).
+        state_key: output key of s_t.
+        belief_key: key of the carried belief h_t.
+        action_key: output key of a_t.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from mspp_torchrl.planners import MSPPPlanner
+        >>> from mspp_torchrl.world_model import RSSMWorldModel
+        >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4, belief_dim=8,
+        ...                     hidden_dim=16, embedding_dim=16)
+        >>> planner = MSPPPlanner(world_model=wm, mode="planet", planning_horizon=3,
+        ...                       optim_steps=2, num_candidates=16, top_k=4)
+        >>> policy = RealWorldPolicy(wm, planner)
+        >>> td = TensorDict({"observation": torch.randn(2, 5),
+        ...                  "is_init": torch.ones(2, 1, dtype=torch.bool)}, [2])
+        >>> td = policy(td)
+        >>> td["action"].shape, td["state"].shape, td["next", "belief"].shape
+        (torch.Size([2, 1]), torch.Size([2, 4]), torch.Size([2, 8]))
+        >>> bool((td["belief"] == 0).all())
+        True
+    """
+
+    def __init__(
+        self,
+        world_model: nn.Module,
+        planner: nn.Module,
+        *,
+        observation_key: NestedKey = "observation",
+        is_init_key: NestedKey = "is_init",
+        state_key: NestedKey = "state",
+        belief_key: NestedKey = "belief",
+        action_key: NestedKey = "action",
+    ):
+        super().__init__()
+        if not callable(getattr(planner, "plan", None)):
+            raise ValueError(
+                "planner must have a plan(state, belief) method (e.g. MSPPPlanner), got "
+                f"{type(planner).__name__}"
+            )
+        self.world_model = world_model
+        self.planner = planner
+        self.observation_key = unravel_key(observation_key)
+        self.is_init_key = unravel_key(is_init_key)
+        self.state_key = unravel_key(state_key)
+        self.belief_key = unravel_key(belief_key)
+        self.action_key = unravel_key(action_key)
+        self.metric_keys = list(getattr(planner, "metric_keys", []))
+        self.in_keys = [self.observation_key, self.is_init_key, self.belief_key]
+        self.out_keys = [
+            self.state_key,
+            self.belief_key,
+            self.action_key,
+            unravel_key(("next", self.belief_key)),
+            *self.metric_keys,
+        ]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """A :class:`~torchrl.envs.transforms.TensorDictPrimer` that zero-fills ``belief``.
+
+        Append it to the env (or pass it to a collector's env) so that resets allocate and
+        zero the belief and ``step_mdp`` carries ``("next", "belief")`` to the next step.
+
+        Examples:
+            >>> from mspp_torchrl.planners import MSPPPlanner
+            >>> from mspp_torchrl.world_model import RSSMWorldModel
+            >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4,
+            ...                     belief_dim=8, hidden_dim=16, embedding_dim=16)
+            >>> planner = MSPPPlanner(world_model=wm, mode="planet", num_candidates=8,
+            ...                       top_k=2)
+            >>> primer = RealWorldPolicy(wm, planner).make_tensordict_primer()
+            >>> primer.primers["belief"].shape
+            torch.Size([8])
+        """
+        spec = Unbounded(shape=(int(self.world_model.belief_dim),), dtype=torch.float32)
+        return TensorDictPrimer(Composite({self.belief_key: spec}), default_value=0.0)
+
+    def _carried_belief(self, tensordict: TensorDictBase, batch, device) -> torch.Tensor:
+        belief = tensordict.get(self.belief_key, None)
+        is_init = tensordict.get(self.is_init_key, None)
+        if belief is None:
+            if is_init is not None and not bool(is_init.all()):
+                raise KeyError(
+                    f"{self.belief_key!r} is missing at a step that is not an episode start: "
+                    "append policy.make_tensordict_primer() to the env so that it is carried"
+                )
+            return torch.zeros(*batch, int(self.world_model.belief_dim), device=device)
+        if is_init is not None:
+            # Episode start: h_0 = 0 (the RSSM's initial belief).
+            belief = torch.where(is_init.reshape(*batch, 1), torch.zeros_like(belief), belief)
+        return belief
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes ``state``, ``belief``, ``action``, ``("next", "belief")`` and metrics."""
+        wm = self.world_model
+        obs = tensordict.get(self.observation_key)
+        batch = tensordict.batch_size
+        exploring = exploration_type() is ExplorationType.RANDOM
+        with torch.no_grad(), eval_mode(wm, self.planner):
+            belief = self._carried_belief(tensordict, batch, obs.device)
+            embedding = wm.encode(obs, dequantize=False)
+            mean, _, sample = wm.posterior_step(belief, embedding)  # s_t ~ q(s | h_t, e(o_t))
+            state = sample if exploring else mean
+            action, metrics = self.planner.plan(state, belief)  # Algorithm 1
+            _, _, _, next_belief = wm.prior_step(
+                state, belief, action, torch.zeros_like(state)
+            )  # h_{t+1} = GRU(h_t, s_t, a_t); the noise only affects the unused prior sample
+        tensordict.set(self.state_key, state)
+        tensordict.set(self.belief_key, belief)
+        tensordict.set(self.action_key, action)
+        tensordict.set(("next", *_as_tuple(self.belief_key)), next_belief)
+        for key in self.metric_keys:
+            tensordict.set(key, metrics[key[-1]])
+        return tensordict
+
+
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def make_real_world_policy(
+    world_model: nn.Module,
+    planner: nn.Module,
+    *,
+    observation_key: NestedKey = "observation",
+    is_init_key: NestedKey = "is_init",
+    state_key: NestedKey = "state",
+    belief_key: NestedKey = "belief",
+    action_key: NestedKey = "action",
+) -> RealWorldPolicy:
+    """Builds the acting policy for a real env (see :class:`RealWorldPolicy`).
+
+    Args:
+        world_model: the :class:`~mspp_torchrl.world_model.RSSMWorldModel`.
+        planner: the planner (an :class:`~mspp_torchrl.planners.MSPPPlanner`).
+        observation_key: key of o_t (``"pixels"`` for pixel envs).
+        is_init_key: key of the episode-start flag.
+        state_key: output key of s_t.
+        belief_key: key of the carried belief.
+        action_key: output key of the action.
+
+    Returns:
+        The policy; append ``policy.make_tensordict_primer()`` to the env.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from mspp_torchrl.envs import make_env
+        >>> from mspp_torchrl.planners import MSPPPlanner
+        >>> from mspp_torchrl.world_model import RSSMWorldModel
+        >>> env = make_env("dmc:cartpole-balance", seed=0)
+        >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4, belief_dim=8,
+        ...                     hidden_dim=16, embedding_dim=16)
+        >>> planner = MSPPPlanner(world_model=wm, mode="planet", planning_horizon=3,
+        ...                       optim_steps=2, num_candidates=16, top_k=4)
+        >>> policy = make_real_world_policy(wm, planner)
+        >>> env = TransformedEnv(env, policy.make_tensordict_primer())
+        >>> traj = env.rollout(4, policy)
+        >>> traj["belief"].shape, bool((traj["belief"][1:] == traj["next", "belief"][:-1]).all())
+        (torch.Size([4, 8]), True)
+    """
+    return RealWorldPolicy(
+        world_model,
+        planner,
+        observation_key=observation_key,
+        is_init_key=is_init_key,
+        state_key=state_key,
+        belief_key=belief_key,
+        action_key=action_key,
+    )

@@ -1,0 +1,189 @@
+"""Configuration: presets, overrides, validation, and the CLI's exit code 2 on bad values."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mspp_torchrl.config import (
+    PRESETS,
+    ConfigError,
+    TrainConfig,
+    config_from_dict,
+    config_to_dict,
+    make_config,
+    parse_overrides,
+    validate_config,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_every_field_is_documented():
+    fields = dataclasses.fields(TrainConfig)
+    assert all(f.metadata.get("help") for f in fields)
+    page = (ROOT / "docs" / "guides" / "presets.md").read_text()
+    missing = [f.name for f in fields if f"`{f.name}`" not in page]
+    assert not missing, f"fields missing from docs/guides/presets.md: {missing}"
+
+
+def test_paper_preset_is_the_dataclass_defaults():
+    defaults = TrainConfig()
+    for key, value in PRESETS["paper"].items():
+        assert getattr(defaults, key) == value, key
+    paper = make_config("paper")
+    assert paper.from_pixels and (paper.batch_size, paper.seq_len) == (50, 50)
+    assert (paper.num_candidates, paper.top_k, paper.optim_steps) == (1200, 100, 10)
+    assert (paper.model_lr, paper.actor_lr, paper.adam_eps) == (1e-3, 8e-5, 1e-7)
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_presets_are_valid(preset):
+    validate_config(make_config(preset), check_env=False)
+
+
+def test_cli_overrides_win_over_the_preset_in_any_order():
+    a = parse_overrides(["env=dmc:cartpole-balance", "algo=dreamer", "seed=3", "preset=debug",
+                         "total_env_steps=20000", "batch_size=5"])
+    b = parse_overrides(["batch_size=5", "total_env_steps=20000", "preset=debug",
+                         "algo=dreamer", "seed=3", "env=dmc:cartpole-balance"])
+    assert a == b
+    assert (a.env, a.algo, a.seed, a.total_env_steps, a.batch_size) == (
+        "dmc:cartpole-balance", "dreamer", 3, 20000, 5)
+    assert a.seq_len == PRESETS["debug"]["seq_len"]
+    assert parse_overrides([]).preset == "cpu"
+    assert parse_overrides([]).from_pixels is False
+    assert parse_overrides(["repeats=[1,3]"]).repeats == [1, 3]
+    assert parse_overrides(["env=gym:HalfCheetah-v5"]).env == "gym:HalfCheetah-v5"
+
+
+def test_config_round_trips_through_a_dict():
+    cfg = make_config("debug", algo="planet", repeats=[2, 4], name="x")
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+
+
+@pytest.mark.parametrize(
+    ("overrides", "field"),
+    [
+        ({"algo": "sac"}, "algo"),
+        ({"repeats": [1, 1]}, "repeats"),
+        ({"repeats": [0, 2]}, "repeats"),
+        ({"repeats": []}, "repeats"),
+        ({"top_k": 33}, "top_k"),
+        ({"top_k": 1}, "top_k"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"total_env_steps": -5}, "total_env_steps"),
+        ({"collect_interval": 0}, "collect_interval"),
+        ({"model_lr": 0.0}, "model_lr"),
+        ({"gamma": 1.5}, "gamma"),
+        ({"logger": "mlflow"}, "logger"),
+        ({"device": "tpu"}, "device"),
+        ({"seq_len": 200}, "seq_len"),  # > 125 steps per episode at frame_skip 8
+        ({"env": "dmc:nope-nothing"}, "env"),
+        ({"env": "cartpole"}, "env"),
+        ({"from_pixels": True, "image_size": 32}, "image_size"),
+    ],
+)
+def test_invalid_values_name_the_field(overrides, field):
+    cfg = make_config("debug", **overrides)
+    with pytest.raises(ConfigError) as info:
+        validate_config(cfg)
+    message = str(info.value)
+    assert message.startswith(f"{field}="), message
+    assert "\n" not in message
+
+
+def test_unknown_preset_and_field():
+    with pytest.raises(ConfigError, match=r"^preset='fast'"):
+        parse_overrides(["preset=fast"])
+    with pytest.raises(ConfigError, match=r"^bogus="):
+        parse_overrides(["bogus=1"])
+    with pytest.raises(ConfigError, match="seed"):
+        parse_overrides(["seed=abc"])
+
+
+def _cli(*args: str, env: dict | None = None, cwd: Path | None = None):
+    full_env = {**os.environ, **(env or {})}
+    return subprocess.run(
+        [sys.executable, "-m", "mspp_torchrl.pipeline", *args],
+        capture_output=True, text=True, timeout=120, env=full_env, cwd=cwd,
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["env=dmc:nope-nothing"], "env"),
+        (["env=gym:NoSuchEnv-v0"], "env"),
+        (["algo=sac"], "algo"),
+        (["preset=fast"], "preset"),
+        (["repeats=[1,1]"], "repeats"),
+        (["repeats=[0]"], "repeats"),
+        (["top_k=64", "num_candidates=32"], "top_k"),
+        (["batch_size=0"], "batch_size"),
+        (["total_env_steps=0"], "total_env_steps"),
+        (["eval_episodes=-1"], "eval_episodes"),
+        (["bogus=3"], "bogus"),
+        (["seed=abc"], "seed"),
+        (["logger=tensorboard"], "logger"),  # not installed here
+        (["resume=/nonexistent/run"], "resume"),
+    ],
+)
+def test_main_invalid_configuration_returns_2_with_one_line(tmp_path, capsys, args, field):
+    from mspp_torchrl.pipeline import main
+
+    if field == "logger":
+        import importlib.util
+
+        if importlib.util.find_spec("tensorboard") is not None:
+            pytest.skip("tensorboard is installed")
+    assert main(["preset=debug", f"runs_root={tmp_path}", *args]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1, lines
+    assert field in lines[0]
+    assert not any(tmp_path.iterdir()), "no run directory may be created"
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [(["env=dmc:nope-nothing"], "env"), (["repeats=[1,1]"], "repeats"),
+     (["top_k=64"], "top_k")],
+)
+def test_cli_invalid_configuration_exits_2_with_one_line(tmp_path, args, field):
+    proc = _cli("preset=debug", f"runs_root={tmp_path}", *args, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert f"{field}=" in lines[0] and "Traceback" not in proc.stderr
+    assert not any(tmp_path.iterdir()), "no run directory may be created"
+
+
+def test_cli_pixels_with_an_env_that_cannot_render_exits_2(tmp_path):
+    # GLFW needs an X display: without DISPLAY, MuJoCo cannot create a rendering context.
+    env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
+    env["MUJOCO_GL"] = "glfw"
+    proc = subprocess.run(
+        [sys.executable, "-m", "mspp_torchrl.pipeline", "preset=debug", "from_pixels=true",
+         f"runs_root={tmp_path}"],
+        capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path,
+    )
+    if proc.returncode == 0:
+        pytest.skip("GLFW rendering works on this machine")
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "from_pixels=True" in lines[0], proc.stderr
+    assert not any(tmp_path.iterdir())
+
+
+def test_help_lists_every_field(capsys):
+    from mspp_torchrl.pipeline import main
+
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for f in dataclasses.fields(TrainConfig):
+        assert f"  {f.name}=" in out

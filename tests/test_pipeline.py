@@ -1,0 +1,252 @@
+"""End-to-end runs of the training pipeline on the debug preset (subprocesses, CPU)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from mspp_torchrl.checkpoint import load_checkpoint
+
+SCALARS = Path("metrics") / "scalars"
+SUMMARY_FIELDS = {
+    "config", "versions", "git_commit", "device", "wall_time_s", "env_steps", "final_eval",
+    "paths",
+}
+
+
+def run_cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "mspp_torchrl.pipeline", "preset=debug", "progress=false",
+         *args],
+        capture_output=True, text=True, timeout=timeout,
+    )
+
+
+def read_scalars(run_dir: Path) -> dict[str, str]:
+    root = run_dir / SCALARS
+    return {str(p.relative_to(root)): p.read_text() for p in sorted(root.rglob("*.csv"))}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("runs")
+
+
+@pytest.fixture(scope="module")
+def mspp_run(runs) -> Path:
+    """One uninterrupted debug run of algo=mspp, shared by the output and resume tests."""
+    run_dir = runs / "mspp"
+    proc = run_cli("algo=mspp", f"name={run_dir}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "eval return" in proc.stdout
+    return run_dir
+
+
+def check_outputs(run_dir: Path, algo: str) -> None:
+    scalars = read_scalars(run_dir)
+    expected = {"train/episode_return.csv", "eval/return_mean.csv", "eval/return_std.csv",
+                "train/loss_model_reco.csv", "train/loss_model_reward.csv",
+                "train/loss_model_kl.csv", "train/kl.csv"}
+    if algo == "mspp":
+        expected |= {f"train/loss_actor_{i}.csv" for i in (1, 2, 3, 4)}
+        expected |= {f"plan/topk_share_{i}.csv" for i in (1, 2, 3, 4)}
+    elif algo == "dreamer":
+        expected |= {"train/loss_actor_1.csv", "train/loss_value_1.csv"}
+        assert "train/loss_actor_2.csv" not in scalars
+    else:
+        assert not any("loss_actor" in name for name in scalars)
+    assert expected <= set(scalars), sorted(expected - set(scalars))
+    # Debug preset: 2 seed + 4 trained episodes of 125 steps; eval after trained 2 and 4.
+    returns = [line.split(",") for line in scalars["train/episode_return.csv"].split()]
+    assert [int(step) for step, _ in returns] == [125, 250, 375, 500, 625, 750]
+    evals = [line.split(",") for line in scalars["eval/return_mean.csv"].split()]
+    assert [int(step) for step, _ in evals] == [500, 750]
+
+    assert (run_dir / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    videos = sorted((run_dir / "videos").glob("*.mp4"))
+    assert [v.name for v in videos] == ["eval_00004.mp4", "eval_00006.mp4"]
+    assert all(v.stat().st_size > 1000 for v in videos)
+
+    state = load_checkpoint(run_dir / "checkpoint.pt")
+    assert state["state"]["episodes"] == 6 and state["state"]["env_steps"] == 750
+    assert all(torch.isfinite(v).all() for v in state["world_model"].values())
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert SUMMARY_FIELDS <= set(summary)
+    assert summary["config"]["algo"] == algo and summary["env_steps"] == 750
+    assert set(summary["versions"]) >= {"torch", "torchrl", "tensordict", "mspp_torchrl"}
+    assert summary["device"] == "cpu"
+    final = summary["final_eval"]
+    assert float(evals[-1][1]) == pytest.approx(final["return_mean"])
+    assert final["return_std"] >= 0
+    for key in ("plot", "video", "checkpoint"):
+        assert Path(summary["paths"][key]).is_file(), key
+    assert json.loads((run_dir / "config.json").read_text())["algo"] == algo
+
+
+def test_mspp_debug_run_writes_every_output(mspp_run):
+    check_outputs(mspp_run, "mspp")
+
+
+@pytest.mark.parametrize("algo", ["dreamer", "planet"])
+def test_baseline_debug_runs_write_every_output(runs, algo):
+    run_dir = runs / algo
+    proc = run_cli(f"algo={algo}", f"name={run_dir}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    check_outputs(run_dir, algo)
+
+
+def test_a_second_run_with_the_same_name_does_not_overwrite(mspp_run):
+    before = {p: p.stat().st_mtime_ns for p in mspp_run.rglob("*") if p.is_file()}
+    proc = run_cli(f"name={mspp_run}")
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "name=" in lines[0] and "already exists" in lines[0]
+    after = {p: p.stat().st_mtime_ns for p in mspp_run.rglob("*") if p.is_file()}
+    assert before == after
+
+
+def test_stopped_and_resumed_run_logs_exactly_what_an_uninterrupted_one_does(runs, mspp_run):
+    run_dir = runs / "resumed"
+    # Stop after the first trained episode (2 seed episodes + 1), i.e. in the middle of the
+    # eval/checkpoint schedule, then continue.
+    proc = run_cli(f"name={run_dir}", "stop_after_episodes=3")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert f"resume={run_dir}" in proc.stdout
+    assert not (run_dir / "summary.json").exists()
+    assert load_checkpoint(run_dir / "checkpoint.pt")["state"]["episodes"] == 3
+    proc = run_cli(f"resume={run_dir}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    expected, got = read_scalars(mspp_run), read_scalars(run_dir)
+    assert sorted(expected) == sorted(got)
+    different = [name for name in expected if expected[name] != got[name]]
+    assert not different, different
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["final_eval"] == json.loads((mspp_run / "summary.json").read_text())[
+        "final_eval"]
+
+
+def test_resume_refuses_identity_changes(mspp_run):
+    proc = subprocess.run(
+        [sys.executable, "-m", "mspp_torchrl.pipeline", f"resume={mspp_run}", "batch_size=3"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2 and "batch_size=" in proc.stderr
+
+
+def test_sigterm_writes_a_loadable_checkpoint_and_exits_0(runs):
+    run_dir = runs / "sigterm"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mspp_torchrl.pipeline", "preset=debug", "progress=false",
+         f"name={run_dir}", "total_env_steps=100000", "video=false"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    returns = run_dir / SCALARS / "train" / "episode_return.csv"
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        if returns.exists() and len(returns.read_text().split()) >= 3:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()[1][-3000:]
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-3000:]
+    assert "SIGTERM" in out and f"resume={run_dir}" in out
+    state = load_checkpoint(run_dir / "checkpoint.pt")
+    assert state["state"]["episodes"] >= 3
+    rows = len(returns.read_text().split())
+    assert state["logs"]["scalars/train/episode_return.csv"] == returns.stat().st_size
+    assert rows == state["state"]["episodes"]
+
+
+def test_non_finite_loss_stops_with_exit_3_and_keeps_the_checkpoint(tmp_path, monkeypatch):
+    from mspp_torchrl import pipeline
+    from mspp_torchrl.world_model import WorldModelLoss
+
+    calls = {"n": 0}
+    original = WorldModelLoss.forward
+
+    def poisoned(self, tensordict):
+        out = original(self, tensordict)
+        calls["n"] += 1
+        if calls["n"] >= 8:  # update step 8: after the checkpoint of episode 3
+            out["loss_model_reward"] = out["loss_model_reward"] * float("nan")
+        return out
+
+    monkeypatch.setattr(WorldModelLoss, "forward", poisoned)
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    run_dir = tmp_path / "nan"
+    try:
+        code = pipeline.main(["preset=debug", "progress=false", "video=false",
+                              f"name={run_dir}", "checkpoint_every=1"])
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
+    assert code == pipeline.EXIT_NON_FINITE == 3
+    state = load_checkpoint(run_dir / "checkpoint.pt")
+    assert state["state"]["episodes"] == 3 and state["state"]["updates"] == 5
+    assert all(torch.isfinite(v).all() for v in state["world_model"].values())
+    assert not (run_dir / "summary.json").exists()
+
+
+def test_non_finite_message_names_the_loss_and_step(tmp_path, monkeypatch, capsys):
+    from mspp_torchrl import pipeline
+    from mspp_torchrl.world_model import WorldModelLoss
+
+    original = WorldModelLoss.forward
+
+    def poisoned(self, tensordict):
+        out = original(self, tensordict)
+        out["loss_model_kl"] = out["loss_model_kl"] + float("inf")
+        return out
+
+    monkeypatch.setattr(WorldModelLoss, "forward", poisoned)
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    try:
+        code = pipeline.main(["preset=debug", "progress=false", "video=false",
+                              f"name={tmp_path / 'inf'}"])
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
+    err = capsys.readouterr().err
+    assert code == 3
+    assert "loss_model_kl=inf" in err and "update step 1" in err
+
+
+@pytest.mark.slow
+def test_debug_preset_learns_cartpole_balance(tmp_path):
+    """A learning check (not a timing check): the trained policy beats random actions."""
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.envs import make_env
+
+    cfg = make_config("debug")
+    env = make_env("dmc:cartpole-balance", frame_skip=cfg.frame_skip, seed=123)
+    torch.manual_seed(123)
+    random_returns = [float(env.rollout(1000)["next", "reward"].sum()) for _ in range(5)]
+    env.close()
+    random_mean = sum(random_returns) / len(random_returns)
+
+    run_dir = tmp_path / "learn"
+    proc = run_cli(f"name={run_dir}", *LEARNING_OVERRIDES, "video=false", timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    final = json.loads((run_dir / "summary.json").read_text())["final_eval"]
+    assert final["return_mean"] > random_mean + 50, (final, random_returns)
+
+
+#: The learning check: the debug preset with more world-model updates per episode, a larger
+#: planner and a 20-episode budget (PlaNet, the cheapest of the three per update; measured: eval
+#: return 604 +- 82 against a random policy's ~280, 2 min of CPU time, 7.7 min wall on a
+#: heavily loaded 2-core machine).
+LEARNING_OVERRIDES = (
+    "algo=planet", "total_env_steps=2500", "collect_interval=100", "batch_size=16",
+    "seq_len=20", "num_candidates=200", "top_k=20", "optim_steps=5", "planning_horizon=8",
+    "hidden_dim=64", "belief_dim=64", "embedding_dim=64", "state_dim=16", "eval_every=100",
+    "eval_episodes=3",
+)

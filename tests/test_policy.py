@@ -1,0 +1,187 @@
+"""The real-world acting policy: filter values, belief carry and resets, TorchRL collectors."""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import StepCounter
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from mspp_torchrl.envs import make_env
+from mspp_torchrl.objectives.networks import PruningActors
+from mspp_torchrl.planners import MSPPPlanner
+from mspp_torchrl.policy import RealWorldPolicy, make_real_world_policy
+from mspp_torchrl.world_model import RSSMWorldModel
+
+OBS, ACT, STATE, BELIEF = 5, 1, 4, 8  # cartpole-balance: 5 observations, 1 action
+MAX_STEPS = 4  # short episodes: boundaries inside a small batch
+
+
+def _world_model(obs_shape=(OBS,)):
+    return RSSMWorldModel(obs_shape=obs_shape, action_dim=ACT, state_dim=STATE,
+                          belief_dim=BELIEF, hidden_dim=16, embedding_dim=16)
+
+
+def _policy(mode="mspp", wm=None):
+    wm = wm if wm is not None else _world_model()
+    agents = PruningActors((1, 2, 3, 4), state_dim=STATE, belief_dim=BELIEF, action_dim=ACT,
+                           hidden=16)
+    planner = MSPPPlanner(world_model=wm, agents=agents if mode != "planet" else None,
+                          mode=mode, planning_horizon=3, optim_steps=2, num_candidates=24,
+                          top_k=4)
+    return make_real_world_policy(wm, planner)
+
+
+def _short_env(primer=None, seed=0):
+    env = make_env("dmc:cartpole-balance", from_pixels=False, seed=seed)
+    env.append_transform(StepCounter(max_steps=MAX_STEPS, step_count_key="short_count"))
+    if primer is not None:
+        env.append_transform(primer)
+    return env
+
+
+def test_one_step_values_and_keys():
+    policy = _policy()
+    wm = policy.world_model
+    belief = torch.randn(3, BELIEF)
+    td = TensorDict(
+        {"observation": torch.randn(3, OBS), "belief": belief.clone(),
+         "is_init": torch.tensor([[True], [False], [False]]), "other": torch.ones(3)},
+        [3],
+    )
+    before = set(td.keys(True, True))
+    torch.manual_seed(0)
+    out = policy(td)
+    assert set(out.keys(True, True)) == before | set(policy.out_keys)
+    expected_belief = belief.clone()
+    expected_belief[0] = 0  # the episode start uses the zero belief
+    torch.testing.assert_close(out["belief"], expected_belief)
+    with torch.no_grad():
+        mean, _, _ = wm.posterior_step(expected_belief, wm.encode(td["observation"]))
+        _, _, _, nxt = wm.prior_step(mean, expected_belief, out["action"])
+    torch.testing.assert_close(out["state"], mean)  # deterministic: the posterior mean
+    torch.testing.assert_close(out["next", "belief"], nxt)
+    assert out["action"].shape == (3, ACT) and out["action"].abs().max() <= 1
+    assert out["planner", "top_k_share"].shape == (3, 4)
+    assert not out["action"].requires_grad and not out["next", "belief"].requires_grad
+
+
+def test_exploring_samples_the_posterior_and_restores_modes():
+    policy = _policy()
+    wm = policy.world_model
+    wm.train()
+    td = TensorDict({"observation": torch.randn(64, OBS),
+                     "is_init": torch.ones(64, 1, dtype=torch.bool)}, [64])
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = policy(td.clone())
+    with torch.no_grad():
+        mean, std, _ = wm.posterior_step(torch.zeros(64, BELIEF), wm.encode(td["observation"]))
+    z = (out["state"] - mean) / std
+    assert 0.8 < float(z.std()) < 1.2  # a posterior sample, not the mean
+    assert wm.training and policy.planner.world_model.training
+
+
+def test_missing_belief_after_the_first_step_is_an_error():
+    policy = _policy(mode="planet")
+    td = TensorDict({"observation": torch.randn(2, OBS),
+                     "is_init": torch.tensor([[True], [False]])}, [2])
+    with pytest.raises(KeyError, match="make_tensordict_primer"):
+        policy(td)
+
+
+def test_pixel_observations():
+    wm = RSSMWorldModel(obs_shape=(3, 64, 64), action_dim=ACT, state_dim=STATE,
+                        belief_dim=BELIEF, hidden_dim=16)
+    planner = _policy(mode="dreamer", wm=wm).planner
+    policy = make_real_world_policy(wm, planner, observation_key="pixels")
+    assert policy.in_keys == ["pixels", "is_init", "belief"]
+    td = TensorDict({"pixels": torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)}, [2])
+    out = policy(td)
+    assert out["action"].shape == (2, ACT) and out["state"].shape == (2, STATE)
+
+
+def test_rollout_carries_the_belief():
+    policy = _policy()
+    env = _short_env(policy.make_tensordict_primer())
+    traj = env.rollout(MAX_STEPS, policy)
+    assert traj["belief"].shape == (MAX_STEPS, BELIEF)
+    assert (traj["belief"][0] == 0).all()
+    torch.testing.assert_close(traj["belief"][1:], traj["next", "belief"][:-1])
+    assert traj["next", "done"][-1].all()
+
+
+def _check_batch(batch, n_agents=4):
+    flat = batch.reshape(-1)
+    assert flat["action"].shape == (flat.numel(), ACT)
+    assert flat["state"].shape == (flat.numel(), STATE)
+    assert flat["belief"].shape == (flat.numel(), BELIEF)
+    assert flat["planner", "top_k_share"].shape == (flat.numel(), n_agents)
+    assert flat["action"].abs().max() <= 1
+    init = flat["is_init"].squeeze(-1)
+    assert init.any() and (~init).any()
+    assert (flat["belief"][init] == 0).all()  # reset at every episode start
+    # Inside an episode, the belief is the previous step's ("next", "belief").
+    nxt = batch["next", "belief"]
+    cur, later = batch["belief"], batch["is_init"].squeeze(-1)
+    same_episode = ~later[..., 1:]
+    torch.testing.assert_close(cur[..., 1:, :][same_episode], nxt[..., :-1, :][same_episode])
+    assert (flat["belief"][~init].abs().sum(-1) > 0).all()
+
+
+def test_collector_batches_have_beliefs_reset_at_boundaries():
+    policy = _policy()
+    collector = Collector(
+        functools.partial(_short_env, policy.make_tensordict_primer()), policy,
+        frames_per_batch=10, total_frames=20,
+    )
+    try:
+        batches = list(collector)
+    finally:
+        collector.shutdown()
+    assert len(batches) == 2
+    for batch in batches:
+        assert batch.batch_size == (10,)
+        _check_batch(batch)
+
+
+def test_collector_registers_the_primer_itself():
+    policy = _policy(mode="planet")
+    collector = Collector(functools.partial(_short_env), policy, frames_per_batch=8,
+                          total_frames=8, auto_register_policy_transforms=True)
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+    init = batch["is_init"].squeeze(-1)
+    assert (batch["belief"][init] == 0).all() and (batch["belief"][~init] != 0).any()
+
+
+@pytest.mark.slow
+def test_multisync_collector_with_two_workers():
+    policy = _policy()
+    make = functools.partial(_short_env, policy.make_tensordict_primer())
+    collector = MultiSyncCollector(
+        [make, functools.partial(_short_env, policy.make_tensordict_primer(), seed=1)],
+        policy, frames_per_batch=16, total_frames=32, cat_results="stack",
+    )
+    try:
+        batches = list(collector)
+    finally:
+        collector.shutdown()
+    assert len(batches) == 2
+    for batch in batches:
+        assert batch.batch_size == (2, 8)
+        _check_batch(batch)
+
+
+def test_make_real_world_policy_returns_the_module():
+    policy = _policy(mode="dreamer")
+    assert isinstance(policy, RealWorldPolicy)
+    assert policy.in_keys == ["observation", "is_init", "belief"]
+    assert policy.out_keys == ["state", "belief", "action", ("next", "belief")]
+    with pytest.raises(ValueError, match="planner"):
+        make_real_world_policy(policy.world_model, torch.nn.Linear(2, 2))
