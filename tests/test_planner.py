@@ -228,11 +228,18 @@ def test_dreamer_mode_acts_with_agent_one():
     td = planner(_latents((500,)))
     torch.testing.assert_close(td["action"], torch.tensor([0.3, -0.2]).expand(500, 2))
     assert "planner" not in td.keys()
+    quiet = _planner(mode="dreamer", agents=agents, exploration_noise=0.0)
     with set_exploration_type(ExplorationType.RANDOM):
-        sample = planner(_latents((500,)))["action"]
-    expected = torch.tanh(agents.loc[1] + 0.5 * torch.randn(100_000, 2)).mean(0)
-    assert (sample.mean(0) - expected).abs().max() < 0.05
+        sample = quiet(_latents((500,)))["action"]
+        noisy = planner(_latents((4000,)))["action"]
+    expected = torch.tanh(agents.loc[1] + 0.5 * torch.randn(100_000, 2))
+    assert (sample.mean(0) - expected.mean(0)).abs().max() < 0.05
     assert sample.std(0).min() > 0.2
+    # Exploring adds N(0, 0.3^2) to the sample and clips (Dreamer-v1's additive exploration).
+    reference = (expected + 0.3 * torch.randn_like(expected)).clamp(-1, 1)
+    assert (noisy.std(0) - reference.std(0)).abs().max() < 0.03
+    assert (noisy.mean(0) - reference.mean(0)).abs().max() < 0.04
+    assert noisy.abs().max() <= 1
 
 
 def test_accepts_an_object_holding_actors():

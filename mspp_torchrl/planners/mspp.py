@@ -296,7 +296,9 @@ class MSPPPlanner(MPCPlannerBase):
     ``False`` it follows the prior mean. The reward head is never sampled.
 
     ``mode="dreamer"`` runs no search: the action is agent i = 1's ``tanh(loc)``
-    (deterministic) or a sample ``tanh(loc + scale * eps)`` (exploring).
+    (deterministic) or, while exploring, a sample ``tanh(loc + scale * eps)`` plus
+    ``exploration_noise * N(0, I)``, clipped (Dreamer-v1's additive Gaussian exploration, as
+    in the paper's reference code).
 
     Diagnostics (``mspp`` and ``planet``), written under ``metrics_key`` and kept in
     :attr:`last_metrics`:
@@ -585,9 +587,12 @@ class MSPPPlanner(MPCPlannerBase):
     def _dreamer_action(self, s0, h0, exploring: bool) -> torch.Tensor:
         loc, scale = self._actor_params(s0, h0)
         loc, scale = loc[self.dreamer_agent], scale[self.dreamer_agent]
-        if exploring:
-            return torch.tanh(loc + scale * torch.randn_like(loc))
-        return torch.tanh(loc)
+        if not exploring:
+            return torch.tanh(loc)
+        action = torch.tanh(loc + scale * torch.randn_like(loc))
+        if self.exploration_noise > 0:
+            action = self._clip(action + self.exploration_noise * torch.randn_like(action))
+        return action
 
     def _clip(self, x: torch.Tensor) -> torch.Tensor:
         return torch.maximum(torch.minimum(x, self.high), self.low)
