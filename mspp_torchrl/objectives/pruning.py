@@ -59,14 +59,18 @@ class Imagination(NamedTuple):
 
     ``state``/``belief`` hold ``s_0 .. s_H`` (H + 1 steps), ``action`` and ``reward`` hold
     ``a_0 .. a_{H-1}`` and ``r_0 .. r_{H-1}`` (``r_tau`` is the mean predicted reward of
-    ``s_{tau+1}``), ``decision`` is the ``[n_agents, H]`` schedule, ``entropy`` the mean
-    action entropy of each agent over its decision steps.
+    ``s_{tau+1}``), ``next_value`` holds ``v(s_1) .. v(s_H)`` with the value parameters held
+    out (gradients reach the states only), ``value`` holds ``v(s_0) .. v(s_{H-1})`` on detached
+    states (the regression of Eq. 21), ``decision`` is the ``[n_agents, H]`` schedule and
+    ``entropy`` the mean action entropy of each agent over its decision steps.
     """
 
     state: torch.Tensor
     belief: torch.Tensor
     action: torch.Tensor
     reward: torch.Tensor
+    next_value: torch.Tensor
+    value: torch.Tensor
     decision: torch.Tensor
     entropy: torch.Tensor
 
@@ -228,7 +232,7 @@ class PruningActorsLoss(LossModule):
             prior_noise = torch.randn(n, num, horizon, wm.state_dim, device=s.device)
         decision = self.decision.to(s.device)
 
-        states, beliefs, actions = [s], [h], []
+        states, beliefs, actions, rewards, next_values, values = [s], [h], [], [], [], []
         entropy = torch.zeros(n, device=s.device)
         action = s.new_zeros(n, num, wm.action_dim)
         with hold_out_net(wm):
@@ -246,30 +250,39 @@ class PruningActorsLoss(LossModule):
                         -new.pow(2) + 1e-6
                     ).sum(-1)
                     entropy += torch.where(decide, ent.mean(-1), torch.zeros_like(entropy))
+                # Regression input of Eq. 21: v(s_tau) on the detached state.
+                values.append(self.values(s.detach(), h.detach(), agent_dim=True))
                 # Step the frozen prior: every imagined step has its own state and reward.
                 _, _, s, h = wm.prior_step(s, h, action, prior_noise[:, :, tau])
+                # The heads run step by step: one pass over [n, N] rows per step is faster on
+                # CPU than one pass over the stacked [n, N, H] sequence (smaller buffers).
+                rewards.append(wm.reward(s, h))
+                with hold_out_net(self.values):
+                    next_values.append(self.values(s, h, agent_dim=True))
                 states.append(s)
                 beliefs.append(h)
                 actions.append(action)
-            state_seq = torch.stack(states, dim=-2)  # [n, N, H + 1, S]
-            belief_seq = torch.stack(beliefs, dim=-2)
-            reward = wm.reward(state_seq[..., 1:, :], belief_seq[..., 1:, :])
         entropy = entropy / self.decision.sum(-1).to(entropy.dtype)
         return Imagination(
-            state_seq, belief_seq, torch.stack(actions, dim=-2), reward, self.decision, entropy
+            torch.stack(states, dim=-2),  # [n, N, H + 1, S]
+            torch.stack(beliefs, dim=-2),
+            torch.stack(actions, dim=-2),
+            torch.stack(rewards, dim=-2),  # [n, N, H, 1]
+            torch.stack(next_values, dim=-2),
+            torch.stack(values, dim=-2),
+            self.decision,
+            entropy,
         )
 
     def losses(self, imagination: Imagination) -> TensorDict:
         """The output tensordict of :meth:`forward` from a given :class:`Imagination`."""
-        state, belief, reward = imagination.state, imagination.belief, imagination.reward
-        # Value of s_1..s_H for the targets: gradients reach the states (Dreamer's actor
-        # gradient) but not the value parameters.
-        with hold_out_net(self.values):
-            next_value = self.values(state[..., 1:, :], belief[..., 1:, :], agent_dim=True)
-        target = lambda_return(reward, next_value, gamma=self.gamma, lmbda=self.lmbda)
+        # Targets from the mean rewards and v(s_1..s_H): gradients reach the states (Dreamer's
+        # actor gradient through the dynamics) but not the value parameters.
+        target = lambda_return(
+            imagination.reward, imagination.next_value, gamma=self.gamma, lmbda=self.lmbda
+        )
         actor_loss = -target.mean(dim=(1, 2, 3))  # Eq. 20, one entry per agent
-        value = self.values(state[..., :-1, :].detach(), belief[..., :-1, :].detach(),
-                            agent_dim=True)
+        value = imagination.value
         value_loss = (0.5 * (value - target.detach()).pow(2)).mean(dim=(1, 2, 3))  # Eq. 21
         imagined_return = target[:, :, 0].detach().mean(dim=(1, 2))
         out = {}
