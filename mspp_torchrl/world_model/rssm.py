@@ -54,10 +54,11 @@ def preprocess_pixels(
             f"them), got floating values in [{float(pixels.min()):.3g}, {float(pixels.max()):.3g}]"
         )
     bins = 2**bit_depth
-    x = torch.floor(pixels.float() / 2 ** (8 - bit_depth)) / bins - 0.5
+    # In place on one fresh float copy: frames are the largest tensors of a pixel update.
+    x = pixels.to(torch.float32, copy=True).div_(2 ** (8 - bit_depth)).floor_().div_(bins)
     if dequantize:
-        return x + torch.rand_like(x) / bins
-    return x + 0.5 / bins
+        return x.add_(torch.rand_like(x).div_(bins)).sub_(0.5)
+    return x.sub_(0.5 - 0.5 / bins)
 
 
 class Posterior(NamedTuple):
