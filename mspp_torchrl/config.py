@@ -376,11 +376,16 @@ def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
 
 
 def config_from_dict(values: dict[str, Any] | DictConfig) -> TrainConfig:
-    """Rebuilds a config from :func:`config_to_dict` output (type-checked by OmegaConf).
+    """A config from a (possibly partial) dict, type-checked by OmegaConf.
+
+    The dict's ``preset`` (default: the dataclass default) supplies every field the dict does
+    not give, exactly as :func:`make_config` does; :func:`config_to_dict` output round-trips.
 
     Examples:
         >>> cfg = make_config("debug", seed=7)
         >>> config_from_dict(config_to_dict(cfg)) == cfg
+        True
+        >>> config_from_dict({"preset": "debug", "seed": 3}) == make_config("debug", seed=3)
         True
     """
     if isinstance(values, DictConfig):
@@ -392,7 +397,9 @@ def config_from_dict(values: dict[str, Any] | DictConfig) -> TrainConfig:
         node = OmegaConf.merge(OmegaConf.structured(TrainConfig), values)
     except Exception as err:
         raise ConfigError(_first_line(err)) from None
-    return OmegaConf.to_object(node)
+    checked = OmegaConf.to_object(node)
+    given = {k: getattr(checked, k) for k in values if k != "preset"}
+    return make_config(checked.preset, **given)
 
 
 # ---------------------------------------------------------------------------------------------
