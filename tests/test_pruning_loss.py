@@ -240,3 +240,17 @@ def test_every_agent_learns_on_a_toy_latent_problem():
     first, last = returns[:10].mean(0), returns[-10:].mean(0)
     # Every agent's imagined return rises by at least 40% of its initial regret.
     assert (last - first > 0.4 * first.abs()).all(), (first, last)
+
+
+def test_actor_subset_equals_the_full_stacked_call():
+    # PruningActors(agents=idx) runs only the selected agents' networks (used by the examples
+    # and the benchmark's gather variant): it must equal the full call restricted to idx.
+    from mspp_torchrl.objectives import PruningActors
+
+    actors = PruningActors(REPEATS, state_dim=3, belief_dim=6, action_dim=2, hidden=8)
+    s, h = torch.randn(len(REPEATS), 5, 3), torch.randn(len(REPEATS), 5, 6)
+    idx = torch.tensor([0, 2])
+    loc_all, scale_all = actors(s, h, agent_dim=True)
+    loc, scale = actors(s[idx], h[idx], agent_dim=True, agents=idx)
+    torch.testing.assert_close(loc, loc_all[idx])
+    torch.testing.assert_close(scale, scale_all[idx])
