@@ -1,0 +1,408 @@
+"""Sample-efficiency study: MSPP vs Dreamer vs PlaNet on one task, several seeds.
+
+Every run is an ordinary ``mspp-train`` run directory under ``results/<study>/runs/``, run as
+its own process with one torch thread; ``--workers`` of them run at once. Running the command
+again resumes: finished runs are kept, interrupted ones continue from their last checkpoint
+(``resume=RUN_DIR``), a run directory without a checkpoint is renamed aside (never deleted)
+and started again. Ctrl-C is forwarded to the runs, which checkpoint before they exit; the
+report is then written from whatever exists.
+
+The report (written after the runs, or alone with ``--report-only``):
+
+* ``results/<study>/table.md``: final evaluation return (mean +- std over seeds) per algo,
+  the return at 10k/25k/50k environment steps (or the study's own checkpoints), wall time,
+  per-seed values, diagnostics (world-model losses, imagined returns, top-K shares),
+  machine, versions, commit and the exact command;
+* ``results/<study>/sample_efficiency.png``: mean +- std over seeds vs environment steps
+  (the paper's Fig. 4 style), ``results/<study>/topk_shares.png``: each MSPP agent's share of
+  the planner's top-K candidates over training;
+* ``results/<study>/curves.csv``: every run's evaluation curve (the data behind the plot).
+
+Usage::
+
+    python benchmarks/sample_efficiency.py                       # default study, 3 seeds
+    python benchmarks/sample_efficiency.py --study hopper-hop --workers 4
+    python benchmarks/sample_efficiency.py --study paper-pixels --workers 1   # a GPU
+    python benchmarks/sample_efficiency.py --report-only
+    python benchmarks/sample_efficiency.py --dry-run -- total_env_steps=5000  # extra overrides
+
+Evaluation return at a step between two evaluations is the linear interpolation of the two
+(``mspp_torchrl.reporting.aggregate_runs``); std is the population std over seeds (ddof=0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+from mspp_torchrl import reporting
+
+#: The prepared studies. Each is data: the env, the preset, the budget, the steps at which the
+#: table reports the return, and extra overrides. The default runs on a 2-core CPU in hours;
+#: ``paper-pixels`` is the paper's setting (Sec. 4.1-4.2) and needs a GPU.
+STUDIES: dict[str, dict] = {
+    "cartpole-balance": {
+        "env": "dmc:cartpole-balance", "preset": "cpu", "total_env_steps": 50_000,
+        "report_steps": [10_000, 25_000, 50_000], "overrides": [],
+    },
+    "cartpole-swingup": {
+        "env": "dmc:cartpole-swingup", "preset": "cpu", "total_env_steps": 50_000,
+        "report_steps": [10_000, 25_000, 50_000], "overrides": [],
+    },
+    "hopper-hop": {
+        "env": "dmc:hopper-hop", "preset": "cpu", "total_env_steps": 100_000,
+        "report_steps": [25_000, 50_000, 100_000], "overrides": [],
+    },
+    "paper-pixels": {
+        "env": "dmc:cartpole-balance", "preset": "paper", "total_env_steps": 500_000,
+        "report_steps": [100_000, 250_000, 500_000],
+        "overrides": ["from_pixels=true", "device=auto", "num_threads=0"],
+    },
+}
+DEFAULT_STUDY = "cartpole-balance"
+ALGOS = ("mspp", "dreamer", "planet")
+#: Overrides of every study run: no per-evaluation video (rendering costs about 17 s per
+#: 500-step episode on a CPU) and no progress bar (the logs are files).
+COMMON_OVERRIDES = ["video=false", "progress=false"]
+
+
+@dataclass
+class Run:
+    """One (algo, seed) run of a study."""
+
+    algo: str
+    seed: int
+    run_dir: Path
+    log: Path
+    overrides: list[str]
+    process: subprocess.Popen | None = None
+    returncode: int | None = None
+    started: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def label(self) -> str:
+        return f"{self.algo}_seed{self.seed}"
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--study", default=DEFAULT_STUDY, choices=sorted(STUDIES),
+                        help="prepared study (default: %(default)s)")
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--workers", type=int, default=2,
+                        help="runs at once, one process and one torch thread each "
+                             "(default: %(default)s)")
+    parser.add_argument("--results-dir", default="results", type=Path,
+                        help="parent of results/<study>/ (default: %(default)s)")
+    parser.add_argument("--env", default=None, help="another task for the study's settings")
+    parser.add_argument("--name", default=None,
+                        help="study folder name (default: the study, or <study>_<env>)")
+    parser.add_argument("--report-only", action="store_true", help="only write the report")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print the command of every run and exit")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                        help="extra mspp-train overrides for every run (after --)")
+    return parser
+
+
+def _order(runs: list[Run]) -> list[Run]:
+    """Longest first (MSPP plans with several agents, PlaNet plans, Dreamer only acts),
+    seeds interleaved, so that the pool finishes together and every algo gets seeds early."""
+    cost = {"mspp": 0, "planet": 1, "dreamer": 2}
+    return sorted(runs, key=lambda r: (r.seed // 2, cost[r.algo], r.seed))
+
+
+def _status(run: Run) -> str:
+    """'finished', 'resume', 'fresh', or 'stale' (a directory without a checkpoint)."""
+    summary = run.run_dir / "summary.json"
+    if summary.is_file():
+        try:
+            if json.loads(summary.read_text()).get("status") == "finished":
+                return "finished"
+        except (OSError, json.JSONDecodeError):
+            pass
+    if (run.run_dir / "checkpoint.pt").is_file():
+        return "resume"
+    return "stale" if run.run_dir.exists() else "fresh"
+
+
+def _command(run: Run, status: str) -> list[str]:
+    base = [sys.executable, "-m", "mspp_torchrl.pipeline"]
+    if status == "resume":
+        # Only resumable fields may be repeated; the run's identity comes from its config.
+        keep = [o for o in run.overrides if o.split("=", 1)[0] in ("total_env_steps",
+                                                                   "num_threads", "progress")]
+        return [*base, f"resume={run.run_dir}", *keep]
+    return [*base, *run.overrides]
+
+
+def _start(run: Run) -> None:
+    status = _status(run)
+    if status == "stale":
+        aside = run.run_dir.with_name(
+            f"{run.run_dir.name}.incomplete-{datetime.now():%Y%m%d-%H%M%S}")
+        run.run_dir.rename(aside)
+        run.notes.append(f"moved an incomplete directory without checkpoint to {aside.name}")
+        status = "fresh"
+    cmd = _command(run, status)
+    run.log.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env.setdefault("MUJOCO_GL", "egl")
+    with run.log.open("a") as log:  # appended: the log of an earlier session is kept
+        log.write(f"\n# {datetime.now():%Y-%m-%d %H:%M:%S} {shlex.join(cmd)}\n")
+    run.started = time.time()
+    run.process = subprocess.Popen(cmd, stdout=run.log.open("a"), stderr=subprocess.STDOUT,
+                                   env=env, start_new_session=True)
+    print(f"[{datetime.now():%H:%M:%S}] start {run.label} ({status})", flush=True)
+
+
+def run_pool(runs: list[Run], workers: int) -> list[Run]:
+    """Runs ``runs`` with at most ``workers`` at once; returns those that failed."""
+    todo = [r for r in _order(runs) if _status(r) != "finished"]
+    for run in runs:
+        if run not in todo:
+            print(f"finished already: {run.label}", flush=True)
+    active: list[Run] = []
+    failed: list[Run] = []
+    stopping = False
+
+    def forward(signum, _frame):
+        nonlocal stopping
+        stopping = True
+        for r in active:
+            if r.process is not None and r.process.poll() is None:
+                r.process.send_signal(signal.SIGINT)  # each run checkpoints, then exits 0
+        print(f"received {signal.Signals(signum).name}: waiting for the runs to checkpoint",
+              flush=True)
+
+    previous = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while todo or active:
+            while todo and len(active) < workers and not stopping:
+                run = todo.pop(0)
+                _start(run)
+                active.append(run)
+            time.sleep(2.0)
+            for run in list(active):
+                code = run.process.poll()
+                if code is None:
+                    continue
+                active.remove(run)
+                run.returncode = code
+                minutes = (time.time() - run.started) / 60
+                print(f"[{datetime.now():%H:%M:%S}] {run.label} exited {code} after "
+                      f"{minutes:.1f} min (log: {run.log})", flush=True)
+                if code != 0 or (_status(run) != "finished" and not stopping):
+                    failed.append(run)
+            if stopping:
+                todo.clear()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return failed
+
+
+# -- report -------------------------------------------------------------------------------------
+def _summary(run_dir: Path) -> dict:
+    try:
+        return json.loads((run_dir / "summary.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def _tail_mean(scalars: dict, name: str, k: int = 5) -> float | None:
+    frame = scalars.get(name)
+    if frame is None or frame.empty:
+        return None
+    return float(frame["value"].to_numpy(dtype=np.float64)[-k:].mean())
+
+
+def _fmt(mean: float | None, std: float | None = None, digits: int = 1) -> str:
+    if mean is None or not np.isfinite(mean):
+        return "–"
+    return f"{mean:.{digits}f}" if std is None else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _machine() -> str:
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
+
+
+def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command: str) -> Path:
+    """Writes table.md, the plots and curves.csv from the runs' directories."""
+    present = [r for r in runs if (r.run_dir / "metrics").is_dir()]
+    with_eval = [r for r in present if reporting.EVAL_MEAN in reporting.read_scalars(r.run_dir)]
+    steps = spec["report_steps"]
+    lines = [f"# Sample-efficiency study `{study}`", "",
+             f"Task `{spec['env']}`, preset `{spec['preset']}`, budget "
+             f"{spec['total_env_steps']:,} environment (agent) steps, frame skip from the "
+             "preset. Evaluation: deterministic policy, the preset's episodes per evaluation; "
+             "values between two evaluations are linearly interpolated; ± is the population "
+             "std over seeds.", "",
+             f"Command: `{command}`", ""]
+    header = ["algo", "seeds finished", "final eval return",
+              *[f"return at {s // 1000}k" for s in steps], "wall time per run (min)"]
+    lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    per_seed_lines = []
+    diagnostics = []
+    curves = reporting.aggregate_runs([r.run_dir for r in with_eval], grid=steps) \
+        if with_eval else {}
+    for algo in dict.fromkeys(r.algo for r in runs):
+        mine = [r for r in with_eval if r.algo == algo]
+        summaries = {r.seed: _summary(r.run_dir) for r in mine}
+        finished = [r for r in mine if summaries[r.seed].get("status") == "finished"]
+        finals = [summaries[r.seed]["final_eval"]["return_mean"] for r in finished]
+        walls = [summaries[r.seed]["wall_time_s"] / 60 for r in finished]
+        curve = curves.get(algo)
+        at = []
+        for s in steps:
+            row = None if curve is None else curve[curve["step"] == float(s)]
+            if row is None or row.empty:
+                at.append("–")
+            else:
+                n = int(row["n"].iloc[0])
+                at.append(_fmt(float(row["mean"].iloc[0]), float(row["std"].iloc[0]))
+                          + ("" if n == len(mine) else f" (n={n})"))
+        final = _fmt(float(np.mean(finals)), float(np.std(finals))) if finals else "–"
+        wall = _fmt(float(np.mean(walls))) if walls else "–"
+        total = len([r for r in runs if r.algo == algo])
+        lines.append(f"| {algo} | {len(finished)}/{total} | {final} | " + " | ".join(at)
+                     + f" | {wall} |")
+        for r in mine:
+            scalars = reporting.read_scalars(r.run_dir)
+            evals = scalars[reporting.EVAL_MEAN]
+            last = evals.iloc[-1]
+            state = summaries[r.seed].get("status", "running or interrupted")
+            per_seed_lines.append(
+                f"| {algo} | {r.seed} | {state} | {int(last['step']):,} | {last['value']:.1f} | "
+                f"{evals['value'].max():.1f} |")
+            shares = " / ".join(_fmt(_tail_mean(scalars, f"plan/topk_share_{i}", 10), None, 2)
+                                for i in (1, 2, 3, 4) if f"plan/topk_share_{i}" in scalars)
+            diagnostics.append(
+                f"| {algo} | {r.seed}"
+                f" | {_fmt(_tail_mean(scalars, 'train/loss_model_reco'), None, 3)}"
+                f" | {_fmt(_tail_mean(scalars, 'train/loss_model_reward'), None, 4)}"
+                f" | {_fmt(_tail_mean(scalars, 'train/kl'), None, 2)}"
+                f" | {_fmt(_tail_mean(scalars, 'train/imagined_return_1'), None, 1)}"
+                f" | {_fmt(_tail_mean(scalars, 'plan/predicted_return'), None, 1)}"
+                f" | {_fmt(_tail_mean(scalars, 'train/episode_return'), None, 1)}"
+                f" | {shares or '–'} |")
+    lines += ["", "## Per seed", "",
+              "| algo | seed | status | last eval step | last eval return | best eval return |",
+              "| --- | --- | --- | --- | --- | --- |", *per_seed_lines]
+    lines += ["", "## Diagnostics (mean of the last 5 logged values; top-K shares: last 10)", "",
+              "`reco`/`reward`: world-model reconstruction and reward losses per step, `kl`: "
+              "unclipped posterior-prior KL, `imagined return (i=1)`: the first agent's mean "
+              "lambda-return in imagination, `planned return`: the planner's predicted return of "
+              "the chosen plan, `train return`: return of the training episodes (with "
+              "exploration noise), top-K shares of agents i = 1/2/3/4.", "",
+              "| algo | seed | reco | reward | kl | imagined return (i=1) | planned return | "
+              "train return | top-K share i=1/2/3/4 |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |", *diagnostics]
+    # Machine, versions, commit: from the runs themselves (what produced the numbers).
+    first = next((_summary(r.run_dir) for r in present if _summary(r.run_dir)), {})
+    commits = sorted({str(_summary(r.run_dir).get("git_commit")) for r in present
+                      if _summary(r.run_dir)})
+    lines += ["", "## Provenance", "",
+              f"- machine: {_machine()}; one torch thread per run, "
+              f"{first.get('device', 'cpu')}",
+              f"- versions: {json.dumps(first.get('versions', {}))}",
+              f"- commit(s) of the runs: {', '.join(commits) or 'unknown'}",
+              f"- report written {datetime.now():%Y-%m-%d %H:%M:%S}"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = out_dir / "table.md"
+    table.write_text("\n".join(lines) + "\n")
+    if with_eval:
+        reporting.plot_runs([r.run_dir for r in with_eval], out_dir / "sample_efficiency.png",
+                            title=f"{spec['env']} ({spec['preset']} preset)")
+        rows = ["algo,seed,step,eval_return_mean,eval_return_std"]
+        for r in with_eval:
+            scalars = reporting.read_scalars(r.run_dir)
+            mean, std = scalars[reporting.EVAL_MEAN], scalars.get(reporting.EVAL_STD)
+            stds = dict(zip(std["step"], std["value"])) if std is not None else {}
+            rows += [f"{r.algo},{r.seed},{int(s)},{v:.3f},{stds.get(s, float('nan')):.3f}"
+                     for s, v in zip(mean["step"], mean["value"])]
+        (out_dir / "curves.csv").write_text("\n".join(rows) + "\n")
+        mspp = [r.run_dir for r in with_eval if r.algo == "mspp"]
+        if mspp:
+            try:
+                reporting.plot_topk_shares(mspp, out_dir / "topk_shares.png")
+            except ValueError as err:  # no top-K series logged yet
+                print(f"no top-K plot: {err}", flush=True)
+    return table
+
+
+def _merge(overrides: list[str]) -> list[str]:
+    """``key=value`` overrides, a later one replacing an earlier one with the same key."""
+    merged: dict[str, str] = {}
+    for item in overrides:
+        key, sep, _ = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"override {item!r}: expected KEY=VALUE")
+        merged.pop(key, None)
+        merged[key] = item
+    return list(merged.values())
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.workers < 1:
+        print(f"--workers={args.workers}: must be >= 1", file=sys.stderr)
+        return 2
+    spec = dict(STUDIES[args.study])
+    if args.env:
+        spec["env"] = args.env
+    name = args.name or (args.study if not args.env else
+                         f"{args.study}_{args.env.replace(':', '-')}")
+    out_dir = args.results_dir / name
+    runs = [
+        Run(algo, seed, out_dir / "runs" / f"{algo}_seed{seed}",
+            out_dir / "logs" / f"{algo}_seed{seed}.log",
+            _merge([f"env={spec['env']}", f"algo={algo}", f"seed={seed}",
+                    f"preset={spec['preset']}", f"total_env_steps={spec['total_env_steps']}",
+                    *([] if spec["preset"] == "paper" else ["num_threads=1"]),
+                    *COMMON_OVERRIDES, *spec["overrides"], *args.overrides,
+                    f"runs_root={(out_dir / 'runs').resolve()}", f"name={algo}_seed{seed}"]))
+        for algo in args.algos for seed in args.seeds
+    ]
+    command = shlex.join(["python", "benchmarks/sample_efficiency.py", *(argv or sys.argv[1:])])
+    if args.dry_run:
+        for run in _order(runs):
+            print(f"{run.label} [{_status(run)}]: {shlex.join(_command(run, _status(run)))}")
+        return 0
+    failed: list[Run] = []
+    if not args.report_only:
+        t0 = time.time()
+        failed = run_pool(runs, args.workers)
+        print(f"pool done in {(time.time() - t0) / 60:.1f} min", flush=True)
+    table = write_report(name, spec, runs, out_dir, command)
+    print(table.read_text())
+    for run in failed:
+        print(f"FAILED or unfinished: {run.label} (exit {run.returncode}); see {run.log}",
+              file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
