@@ -33,6 +33,7 @@ nav:
       - The MSPP planner: guides/planner.md
       - Presets and configuration: guides/presets.md
       - Run outputs, checkpoints and resume: guides/outputs.md
+      - Parallel and distributed collection: guides/distributed.md
       - Pruning policy theory (tabular): guides/tabular.md
       - MSPP in your TorchRL pipeline: guides/compose.md
       - How the paper maps to the code: guides/paper_map.md
@@ -48,5 +49,6 @@ nav:
       - mspp_torchrl.planners: api/planners.md
       - mspp_torchrl.policy: api/policy.md
       - mspp_torchrl.pipeline: api/pipeline.md
+      - mspp_torchrl.collect: api/collect.md
       - mspp_torchrl.tabular: api/tabular.md
       - mspp_torchrl.reporting: api/reporting.md

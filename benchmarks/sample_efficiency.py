@@ -150,15 +150,22 @@ def _command(run: Run, status: str) -> list[str]:
     return [*base, *run.overrides]
 
 
-def _start(run: Run) -> None:
+def prepare(run: Run) -> tuple[str, list[str]]:
+    """The run's status and the command that continues it. A directory without a checkpoint
+    (a run killed before its first one) is renamed ``<name>.incomplete-<stamp>``, never
+    deleted, and the run starts afresh."""
     status = _status(run)
     if status == "stale":
         aside = run.run_dir.with_name(
-            f"{run.run_dir.name}.incomplete-{datetime.now():%Y%m%d-%H%M%S}")
+            f"{run.run_dir.name}.incomplete-{datetime.now():%Y%m%d-%H%M%S-%f}")
         run.run_dir.rename(aside)
         run.notes.append(f"moved an incomplete directory without checkpoint to {aside.name}")
         status = "fresh"
-    cmd = _command(run, status)
+    return status, _command(run, status)
+
+
+def _start(run: Run) -> None:
+    status, cmd = prepare(run)
     run.log.parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     env.setdefault("MUJOCO_GL", "egl")
@@ -254,10 +261,14 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     present = [r for r in runs if (r.run_dir / "metrics").is_dir()]
     with_eval = [r for r in present if reporting.EVAL_MEAN in reporting.read_scalars(r.run_dir)]
     steps = spec["report_steps"]
+    config = next((_summary(r.run_dir).get("config") for r in present
+                   if _summary(r.run_dir).get("config")), None) or {}
+    budget = config.get("total_env_steps", spec["total_env_steps"])
     lines = [f"# Sample-efficiency study `{study}`", "",
              f"Task `{spec['env']}`, preset `{spec['preset']}`, budget "
-             f"{spec['total_env_steps']:,} environment (agent) steps, frame skip from the "
-             "preset. Evaluation: deterministic policy, the preset's episodes per evaluation; "
+             f"{budget:,} environment (agent) steps, frame skip "
+             f"{config.get('frame_skip', 'of the preset')}. Evaluation: deterministic policy, "
+             f"{config.get('eval_episodes', 'the preset')} episode(s) per evaluation; "
              "values between two evaluations are linearly interpolated; ± is the population "
              "std over seeds.", "",
              f"Command: `{command}`", ""]

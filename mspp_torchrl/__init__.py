@@ -9,9 +9,17 @@ The public pieces, in the order data flows through them:
 - ``MSPPPlanner``, ``make_real_world_policy``: cross-entropy fusion and the acting policy
   (Sec. 3.4, Algorithm 1).
 - ``train(cfg)``: the whole training loop (Algorithm 2), also the ``mspp-train`` command.
+- ``ParallelCollector``, ``EnvFactory``, ``batch_to_replay``: collection with TorchRL's
+  ``MultiSyncCollector`` / ``RayCollector`` (``collector=multi|ray``).
 - :mod:`mspp_torchrl.tabular`: the pruning-policy theory on finite MDPs (Sec. 3.3.1-3.3.3).
 """
 
+from mspp_torchrl.collect import (
+    EnvFactory,
+    ParallelCollector,
+    batch_to_replay,
+    make_env_factories,
+)
 from mspp_torchrl.envs import MIN_IMAGE_SIZE, make_env
 from mspp_torchrl.functional import lambda_return
 from mspp_torchrl.objectives import PruningActors, PruningActorsLoss, PruningValues
@@ -26,7 +34,9 @@ __version__ = "0.1.0"
 __all__ = [
     "MIN_IMAGE_SIZE",
     "ActionRepeat",
+    "EnvFactory",
     "MSPPPlanner",
+    "ParallelCollector",
     "RealWorldPolicy",
     "PruningActors",
     "PruningActorsLoss",
@@ -34,8 +44,10 @@ __all__ = [
     "RSSMWorldModel",
     "RSSMWorldModelEnv",
     "WorldModelLoss",
+    "batch_to_replay",
     "lambda_return",
     "make_env",
+    "make_env_factories",
     "make_real_world_policy",
     "make_sequence_replay",
     "sample_sequences",

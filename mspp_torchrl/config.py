@@ -30,6 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 
 __all__ = [
     "ALGOS",
+    "COLLECTORS",
     "LOGGERS",
     "PRESETS",
     "ConfigError",
@@ -49,6 +50,8 @@ __all__ = [
 ALGOS = ("mspp", "dreamer", "planet")
 #: The supported TorchRL loggers.
 LOGGERS = ("csv", "tensorboard", "wandb")
+#: The collection engines (see :mod:`mspp_torchrl.collect`).
+COLLECTORS = ("sync", "multi", "ray")
 
 _CONFIG_NAME = "mspp_train"
 
@@ -150,17 +153,39 @@ class TrainConfig:
     num_threads: int = _help("torch CPU threads; 0 = all cores.", 0)
     deterministic: bool = _help("torch.use_deterministic_algorithms (warn-only on CUDA).", True)
     progress: bool = _help("Show a tqdm progress bar over environment steps.", True)
+    # -- collection (scale-out; docs/guides/distributed.md) ------------------------------
+    collector: str = _help(
+        "Collection engine: 'sync' (one env in this process, one episode per phase), "
+        "'multi' (TorchRL MultiSyncCollector, num_workers processes) or 'ray' (TorchRL "
+        "RayCollector, num_workers Ray actors).",
+        "sync",
+    )
+    num_workers: int = _help("Collector workers (processes or Ray actors); 1 for 'sync'.", 1)
+    envs_per_worker: int = _help(
+        "Envs each worker steps together (one batched planner call); 1 for 'sync'.", 1
+    )
+    ray_address: str | None = _help(
+        "collector=ray: the Ray cluster to join ('<head>:6379', 'ray://<head>:10001' or "
+        "'auto'); null starts a local cluster with num_workers CPUs.",
+        None,
+    )
 
 
 #: Fields that are part of a run's identity: ``resume=RUN_DIR`` may not change them.
-RESUMABLE_OVERRIDES = ("total_env_steps", "stop_after_episodes", "progress", "num_threads")
+#: The collection fields change how the data are collected, not the algorithm, so they may
+#: change too (a run that collects with ``multi``/``ray`` is not bit-exact on resume anyway).
+RESUMABLE_OVERRIDES = (
+    "total_env_steps", "stop_after_episodes", "progress", "num_threads",
+    "collector", "num_workers", "envs_per_worker", "ray_address",
+)
 
 _PAPER = {f.name: (f.default_factory() if f.default_factory is not dataclasses.MISSING
                    else f.default)
           for f in dataclasses.fields(TrainConfig)
           if f.name not in ("env", "algo", "preset", "seed", "logger", "runs_root", "name",
                             "resume", "stop_after_episodes", "device", "num_threads",
-                            "deterministic", "progress")}
+                            "deterministic", "progress", "collector", "num_workers",
+                            "envs_per_worker", "ray_address")}
 
 #: Presets as data: each maps field names to the defaults it sets. ``paper`` is the paper's
 #: setting (/work/shared/notes/algorithm.md), ``cpu`` state observations sized for a 2-core
@@ -454,7 +479,9 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
     ``2 <= top_k <= num_candidates``, ``num_candidates >= len(repeats)`` for ``mspp``,
     ``seq_len`` at most the episode length and the replay capacity, learning rates and
     clips, ``gamma``/``lmbda`` in [0, 1], ``device`` (CUDA present when asked for),
-    ``logger`` (its package installed), ``image_size`` 64 for pixels.
+    ``logger`` (its package installed), ``image_size`` 64 for pixels, ``collector``,
+    ``num_workers`` and ``envs_per_worker`` (1 each for ``sync``), ``ray_address`` (only
+    with ``collector=ray``; the ``ray`` package installed).
 
     Args:
         cfg: the config.
@@ -531,8 +558,35 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
             raise _fail("logger", cfg.logger, f"the {package!r} package is not installed "
                         f"(pip install {package})")
     _check_device(cfg.device)
+    _check_collector(cfg)
     if check_env:
         _check_env(cfg)
+
+
+def _check_collector(cfg: TrainConfig) -> None:
+    if cfg.collector not in COLLECTORS:
+        raise _fail("collector", cfg.collector,
+                    f"unknown collector; choose one of {', '.join(COLLECTORS)}")
+    _positive_int(cfg, "num_workers")
+    _positive_int(cfg, "envs_per_worker")
+    if cfg.collector == "sync":
+        for name in ("num_workers", "envs_per_worker"):
+            if getattr(cfg, name) != 1:
+                raise _fail(name, getattr(cfg, name), "collector='sync' runs one env in the "
+                            "training process; use collector=multi or collector=ray")
+    if cfg.ray_address is not None:
+        if cfg.collector != "ray":
+            raise _fail("ray_address", cfg.ray_address,
+                        f"only used with collector='ray' (collector={cfg.collector!r})")
+        if not isinstance(cfg.ray_address, str) or not cfg.ray_address.strip():
+            raise _fail("ray_address", cfg.ray_address,
+                        "expected '<head>:6379', 'ray://<head>:10001', 'auto' or null")
+    if cfg.collector == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise _fail("collector", cfg.collector, "the 'ray' package is not installed "
+                        "(pip install mspp_torchrl[ray])")
 
 
 def _check_device(device: str) -> None:

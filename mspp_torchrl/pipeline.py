@@ -1,9 +1,12 @@
 """The MSPP training loop (paper Algorithm 2) and the ``mspp-train`` console script.
 
 :func:`train` reads top to bottom in labelled blocks: *build*, *collect* (TorchRL
-``Collector``, one episode per collection phase), *world model*, *imagine* + *actor-critic*,
-*plan* (the acting policy: encoder -> posterior -> planner -> prior), *evaluate*, *log* and
-*checkpoint*. The three algorithms share it:
+collectors: one episode per phase in this process with ``collector=sync``, or
+``num_workers * envs_per_worker`` episodes' worth per phase from TorchRL's
+``MultiSyncCollector`` / ``RayCollector`` with ``collector=multi|ray``; see
+:mod:`mspp_torchrl.collect`), *world model*, *imagine* + *actor-critic*, *plan* (the acting
+policy: encoder -> posterior -> planner -> prior), *evaluate*, *log* and *checkpoint*. The
+three algorithms share it:
 
 * ``algo=mspp``: pruning agents ``repeats`` (I) trained in imagination, the fused CEM planner
   (Algorithm 1) acts;
@@ -231,11 +234,11 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
         ConfigError: invalid configuration (before any work).
         NonFiniteError: a non-finite loss or gradient norm.
     """
-    from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from tqdm.auto import tqdm
 
     from mspp_torchrl import checkpoint as ckpt
+    from mspp_torchrl import collect as engines
     from mspp_torchrl import reporting
     from mspp_torchrl.envs import make_env
     from mspp_torchrl.objectives import PruningActorsLoss
@@ -304,6 +307,12 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     env.append_transform(policy.make_tensordict_primer())
     eval_env.append_transform(policy.make_tensordict_primer())
     repeats = list(agents.repeats) if agents is not None else []
+    # Envs per collection phase (1 for sync) and update steps between two phases: C update
+    # steps per collected episode, as in Algorithm 2.
+    n_envs = cfg.num_workers * cfg.envs_per_worker
+    updates_per_phase = cfg.collect_interval * n_envs
+    # multi/ray: whole random phases until S episodes' worth (S rounded up to n_envs).
+    seed_frames = -(-cfg.seed_episodes // n_envs) * n_envs * limit
 
     adam = dict(eps=cfg.adam_eps)
     optimizers = {"model": torch.optim.Adam(world_model.parameters(), lr=cfg.model_lr, **adam)}
@@ -320,6 +329,9 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     state: dict[str, Any] = {
         "env_steps": 0,          # agent steps of training episodes (seed episodes included)
         "episodes": 0,           # training episodes collected (seed episodes included)
+        "random_episodes": 0,    # of which collected with random actions (seed episodes)
+        "phases": 0,             # collection phases (sync: episodes)
+        "next_traj_id": 0,       # first unused replay trajectory id
         "updates": 0,            # update steps done (world model + G actor-critic updates)
         "phase_updates": 0,      # update steps done in the current collect interval
         "phase_sums": {},        # running sums of the logged losses of the current interval
@@ -340,6 +352,9 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
             opt.load_state_dict(saved["optimizers"][name])
         ckpt.load_replay_state(replay, saved["replay"], root=run_dir)
         ckpt.truncate_logs(metrics_dir, saved["logs"])
+        episodes = saved["state"]["episodes"]  # defaults for checkpoints without the keys
+        state.update(random_episodes=min(episodes, cfg.seed_episodes), phases=episodes,
+                     next_traj_id=episodes)
         state.update(saved["state"])
         ckpt.set_rng_state(saved["rng"], envs)
     loggers = _Loggers(cfg, run_dir)
@@ -362,37 +377,58 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
         )
 
     # ========================================================================================
-    # Collect: one whole episode with a fresh TorchRL Collector (the random policy for the
-    # seed episodes, the real-world policy with exploration noise afterwards). A fresh
+    # Collect. sync: one whole episode with a fresh TorchRL Collector (the random policy for
+    # the seed episodes, the real-world policy with exploration noise afterwards); a fresh
     # collector per episode makes an interrupted-and-resumed run consume exactly the RNG of
-    # an uninterrupted one (construction resets the env).
+    # an uninterrupted one (construction resets the env). multi/ray: one synchronous batch of
+    # `limit` steps from each of the n_envs envs of the persistent collector.
     # ========================================================================================
-    def collect_episode(random_actions: bool):
-        collector = Collector(
-            env, None if random_actions else policy, frames_per_batch=limit,
-            total_frames=-1, trajs_per_batch=1, traj_format="cat",
-            exploration_type=ExplorationType.RANDOM,
-        )
-        try:
-            batch = next(iter(collector))
-        finally:
-            collector.shutdown(close_env=False)
-        batch = batch.reshape(-1)
-        keep = [obs_key, *_REPLAY_KEYS, *[("next", k) for k in (obs_key, *_NEXT_KEYS)]]
-        data = batch.select(*keep)
-        # Episode ids unique across collectors (each new collector restarts at 0).
-        data.set(("collector", "traj_ids"),
-                 torch.full((data.shape[0],), state["episodes"], dtype=torch.int64,
-                            device=data.device))
-        replay.extend(data)
+    keep = [obs_key, *_REPLAY_KEYS, *[("next", k) for k in (obs_key, *_NEXT_KEYS)]]
+    collection = None  # the persistent multi/ray collector, built in the loop's try block
+
+    def planner_metrics(batch) -> dict[str, float]:
         metrics = {}
         if ("planner", "top_k_share") in batch.keys(True):
-            share = batch.get(("planner", "top_k_share")).float().mean(0)
+            share = batch.get(("planner", "top_k_share")).float()
+            share = share.reshape(-1, share.shape[-1]).mean(0)
             for k, r in enumerate(repeats):
                 metrics[f"plan/topk_share_{r}"] = float(share[k])
         if ("planner", "return") in batch.keys(True):
             metrics["plan/predicted_return"] = float(batch.get(("planner", "return")).mean())
-        return float(batch.get(("next", "reward")).sum()), int(batch.shape[0]), metrics
+        return metrics
+
+    def collect_episode(random_actions: bool):
+        batch = engines.collect_sync_episode(env, None if random_actions else policy, limit)
+        data = batch.select(*keep)
+        # Episode ids unique across collectors (each new collector restarts at 0).
+        data.set(engines.TRAJ_KEY,
+                 torch.full((data.shape[0],), state["next_traj_id"], dtype=torch.int64,
+                            device=data.device))
+        state["next_traj_id"] += 1
+        replay.extend(data)
+        ret, length = float(batch.get(("next", "reward")).sum()), int(batch.shape[0])
+        return [(ret, length)], length, planner_metrics(batch), random_actions
+
+    def collect_phase(random_actions: bool):
+        batch = collection.next()
+        data, state["next_traj_id"] = engines.batch_to_replay(batch, state["next_traj_id"],
+                                                              keep)
+        replay.extend(data)
+        metrics = {} if random_actions else planner_metrics(batch)
+        return engines.completed_episodes(batch), int(batch.numel()), metrics, random_actions
+
+    def start_collection():
+        factories = engines.make_env_factories(
+            cfg.env, num_workers=cfg.num_workers, envs_per_worker=cfg.envs_per_worker,
+            seed=cfg.seed, primer=policy.make_tensordict_primer(), phase=state["phases"],
+            from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip,
+            image_size=cfg.image_size, deterministic=cfg.deterministic,
+        )
+        return engines.ParallelCollector(
+            cfg.collector, factories, policy, frames_per_env=limit,
+            init_random_frames=max(seed_frames - state["env_steps"], 0),
+            ray_address=cfg.ray_address, num_threads=torch.get_num_threads(),
+        )
 
     # ========================================================================================
     # Evaluate: deterministic policy, several episodes, undiscounted return mean and std;
@@ -492,14 +528,25 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
                desc=f"{cfg.algo} {cfg.env}")
     postfix: dict[str, str] = {}
 
-    def after_episode(ret: float, length: int, metrics: dict[str, float]) -> None:
-        """Log the episode (and the update phase before it), evaluate, checkpoint."""
-        state["episodes"] += 1
-        state["env_steps"] += length
+    def after_phase(episodes: list[tuple[float, int]], frames: int,
+                    metrics: dict[str, float], random_actions: bool) -> None:
+        """Log the phase's episodes (and the update phase before), evaluate, checkpoint."""
+        trained_before = state["episodes"] - state["random_episodes"]
+        start = state["env_steps"]
+        state["episodes"] += len(episodes)
+        if random_actions:
+            state["random_episodes"] += len(episodes)
+        state["phases"] += 1
+        state["env_steps"] += frames
         step = state["env_steps"]
         # -- log ------------------------------------------------------------------------------
-        loggers.log("train/episode_return", ret, step)
-        loggers.log("train/episode_length", length, step)
+        # Every finished episode, at the step it would end at had the phase's episodes been
+        # collected one after another (sync: the phase's only episode, at `step`).
+        at = start
+        for ret, length in episodes:
+            at = min(at + length, step)
+            loggers.log("train/episode_return", ret, at)
+            loggers.log("train/episode_length", length, at)
         n = state["phase_updates"]
         for name, total in sorted(state["phase_sums"].items()):
             loggers.log(f"train/{name}", total / max(n, 1), step)
@@ -508,9 +555,15 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
         state["phase_updates"] = 0
         state["phase_sums"] = {}
         # -- evaluate -------------------------------------------------------------------------
-        trained = state["episodes"] - cfg.seed_episodes
+        # Every eval_every / checkpoint_every trained episodes: when the count crosses a
+        # multiple (sync: trained % every == 0).
+        trained = state["episodes"] - state["random_episodes"]
         final = state["env_steps"] >= cfg.total_env_steps
-        if trained > 0 and (trained % cfg.eval_every == 0 or final):
+
+        def due(every: int) -> bool:
+            return trained > 0 and (trained // every > trained_before // every or final)
+
+        if due(cfg.eval_every):
             result = evaluate()
             loggers.log("eval/return_mean", result["mean"], step)
             loggers.log("eval/return_std", result["std"], step)
@@ -520,10 +573,11 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
             state["plot"] = str(reporting.plot_learning_curve(run_dir))
             postfix["eval"] = f"{result['mean']:.1f}"
         # -- checkpoint -----------------------------------------------------------------------
-        if trained > 0 and (trained % cfg.checkpoint_every == 0 or final):
+        if due(cfg.checkpoint_every):
             save_checkpoint()
         elapsed = time.time() - t_session
-        postfix["ret"] = f"{ret:.1f}"
+        if episodes:
+            postfix["ret"] = f"{sum(r for r, _ in episodes) / len(episodes):.1f}"
         postfix["fps"] = f"{(state['env_steps'] - steps_at_start) / max(elapsed, 1e-9):.1f}"
         bar.set_postfix(postfix, refresh=False)
         bar.update(min(step, cfg.total_env_steps) - bar.n)
@@ -536,12 +590,19 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
 
     with _Signals() as signals:
         try:
-            # Collect: S random seed episodes.
-            while state["episodes"] < cfg.seed_episodes and not stop_requested():
-                after_episode(*collect_episode(random_actions=True))
+            sync = cfg.collector == "sync"
+            if not sync and state["env_steps"] < cfg.total_env_steps:
+                collection = start_collection()
+            # Collect: S random seed episodes (multi/ray: whole phases, S rounded up to n_envs).
+            if sync:
+                while state["episodes"] < cfg.seed_episodes and not stop_requested():
+                    after_phase(*collect_episode(random_actions=True))
+            else:
+                while state["env_steps"] < seed_frames and not stop_requested():
+                    after_phase(*collect_phase(random_actions=True))
             while state["env_steps"] < cfg.total_env_steps and not stop_requested():
-                # World model + imagine + actor-critic: C update steps.
-                while state["phase_updates"] < cfg.collect_interval and not stop_requested():
+                # World model + imagine + actor-critic: C update steps per episode to collect.
+                while state["phase_updates"] < updates_per_phase and not stop_requested():
                     values = update_step()
                     state["updates"] += 1
                     state["phase_updates"] += 1
@@ -553,8 +614,13 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
                         postfix["actor"] = f"{values[f'loss_actor_{repeats[0]}']:.3g}"
                 if stop_requested():
                     break
-                # Plan + collect: one episode with the real-world policy and exploration noise.
-                after_episode(*collect_episode(random_actions=False))
+                # Plan + collect: the real-world policy with exploration noise (multi/ray: the
+                # new weights pushed to the workers first).
+                if sync:
+                    after_phase(*collect_episode(random_actions=False))
+                else:
+                    collection.push_weights(policy)
+                    after_phase(*collect_phase(random_actions=False))
             if state["env_steps"] >= cfg.total_env_steps and not stop_requested():
                 if state["last_eval_episode"] != state["episodes"]:
                     result = evaluate()  # a budget reached inside the seed episodes
@@ -570,6 +636,8 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
                 status = "interrupted" if signals.received else "stopped"
                 save_checkpoint()
         finally:
+            if collection is not None:
+                collection.shutdown()
             bar.close()
             loggers.close()
             env.close()
@@ -591,6 +659,11 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
         "env_steps": state["env_steps"],
         "episodes": state["episodes"],
         "updates": state["updates"],
+        "collection": {
+            "collector": cfg.collector, "num_workers": cfg.num_workers,
+            "envs_per_worker": cfg.envs_per_worker,
+            "startup_s": None if collection is None else collection.startup_s,
+        },
         "final_eval": {"return_mean": last.get("mean"), "return_std": last.get("std"),
                        "returns": last.get("returns"), "env_steps": last.get("step")},
         "paths": {

@@ -1,0 +1,493 @@
+"""Collection engines: the in-process loop, TorchRL's ``MultiSyncCollector`` and ``RayCollector``.
+
+``train(cfg)`` acts with the real-world policy (encoder -> posterior -> CEM planner -> prior)
+through one of three engines, chosen by ``collector=`` in the config:
+
+* ``sync`` (default): one env in the training process; every collection phase is one whole
+  episode from a fresh TorchRL ``Collector`` (:func:`collect_sync_episode`).
+* ``multi``: TorchRL's :class:`~torchrl.collectors.MultiSyncCollector`, ``num_workers``
+  spawned processes, each running a ``Collector`` over ``envs_per_worker`` envs (a
+  ``SerialEnv`` when more than one, so the planner plans for all of them in one batched call).
+* ``ray``: TorchRL's :class:`~torchrl.collectors.distributed.RayCollector` with
+  ``num_workers`` Ray actors laid out the same way, on a local Ray cluster or on the one at
+  ``ray_address``.
+
+:class:`ParallelCollector` keeps the ``multi``/``ray`` collector alive across collection
+phases (spawning workers takes seconds), pushes the trained weights to the workers with the
+collector's own ``update_policy_weights_`` and shuts everything down at the end. Each worker
+builds its envs with a picklable :class:`EnvFactory` (own env seeds, the RSSM-belief primer
+appended, so every env carries its own RSSM state), and acts on a *copy* of the policy: the
+workers see new weights only when they are pushed, never half-way through a phase.
+
+:func:`batch_to_replay` turns a collected ``[..., T]`` batch into replay rows whose
+``("collector", "traj_ids")`` are unique across workers, envs and batches: every env's row
+is split at episode starts, and every piece (a whole episode, or the part of an episode that
+falls into this batch) gets a fresh id, so the replay's ``SliceSampler`` never draws a slice
+across workers, envs, episodes or batches.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import functools
+import random
+import signal
+import threading
+import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+
+if TYPE_CHECKING:
+    from torch import nn
+    from torchrl.envs import EnvBase
+    from torchrl.envs.transforms import TensorDictPrimer
+
+__all__ = [
+    "TRAJ_KEY",
+    "EnvFactory",
+    "ParallelCollector",
+    "batch_to_replay",
+    "collect_sync_episode",
+    "completed_episodes",
+    "env_seeds",
+    "init_ray",
+    "make_env_factories",
+    "worker_seed",
+]
+
+#: The replay's trajectory key (what ``SliceSampler`` splits episodes on).
+TRAJ_KEY = ("collector", "traj_ids")
+#: ``total_frames`` of a never-ending ``RayCollector`` (it stops at ``collected >= total``).
+_ENDLESS = 2**62
+
+
+def env_seeds(seed: int, num_envs: int, phase: int = 0) -> list[int]:
+    """Seeds of the ``num_envs`` envs of a collector started after ``phase`` phases.
+
+    Env ``k`` (worker ``k // envs_per_worker``, env ``k % envs_per_worker``) gets
+    ``seed + k + num_envs * phase`` (mod 2**32): distinct envs, and a collector restarted on
+    resume does not replay the initial states of the first episodes.
+
+    Examples:
+        >>> env_seeds(0, 4), env_seeds(7, 2, phase=3)
+        ([0, 1, 2, 3], [13, 14])
+    """
+    return [(seed + k + num_envs * phase) % 2**32 for k in range(num_envs)]
+
+
+def worker_seed(seed: int, worker: int, phase: int = 0) -> int:
+    """Seed of worker ``worker``'s torch/numpy/``random`` RNGs (exploration and CEM noise).
+
+    Derived with :class:`numpy.random.SeedSequence` from ``(seed, worker, phase)``, so workers
+    draw independent noise streams (an unseeded process would start from torch's fixed
+    default seed: every worker would draw the same noise).
+
+    Examples:
+        >>> worker_seed(0, 0) == worker_seed(0, 0) != worker_seed(0, 1)
+        True
+    """
+    return int(np.random.SeedSequence([seed, worker, phase]).generate_state(1)[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvFactory:
+    """Picklable env constructor for collector workers (the ``create_env_fn`` of one worker).
+
+    Calling it builds ``len(seeds)`` envs with :func:`~mspp_torchrl.envs.make_env` (one per
+    seed), appends a clone of ``primer`` (the policy's
+    :meth:`~mspp_torchrl.policy.RealWorldPolicy.make_tensordict_primer`) to each, and returns
+    the env, or a ``SerialEnv`` over them when there are several (batch ``[len(seeds)]``).
+    Called in the worker process, it also prepares that process: ``num_threads`` torch
+    threads, torch/numpy/``random`` seeded with ``process_seed``, deterministic algorithms,
+    and SIGINT ignored (``ignore_sigint``: Ctrl-C reaches the whole process group; the
+    training process handles it and shuts the workers down).
+
+    Args:
+        env: task name, e.g. ``"dmc:cartpole-balance"``.
+        seeds: one seed per env (see :func:`env_seeds`).
+        from_pixels: pixel observations.
+        frame_skip: simulator steps per agent step.
+        image_size: frame size for pixel envs.
+        primer: the ``TensorDictPrimer`` carrying the RSSM belief (``None``: none appended).
+        process_seed: seed of the worker process's RNGs (``None``: left alone).
+        num_threads: torch threads of the worker (``None``: left alone).
+        deterministic: call ``torch.use_deterministic_algorithms(True)`` in the worker.
+        ignore_sigint: ignore SIGINT in the worker.
+
+    Examples:
+        >>> import pickle
+        >>> factory = EnvFactory("dmc:cartpole-balance", seeds=(0, 1), frame_skip=8)
+        >>> env = pickle.loads(pickle.dumps(factory)).make(0)  # builds env 0 only
+        >>> env.reset()["observation"].shape
+        torch.Size([5])
+        >>> env.close()
+    """
+
+    env: str
+    seeds: tuple[int, ...] = (0,)
+    from_pixels: bool = False
+    frame_skip: int = 2
+    image_size: int = 64
+    primer: Any = None
+    process_seed: int | None = None
+    num_threads: int | None = None
+    deterministic: bool = False
+    ignore_sigint: bool = False
+
+    def make(self, index: int):
+        """Builds env ``index`` (seed ``seeds[index]``) with the primer appended."""
+        from mspp_torchrl.envs import make_env
+
+        env = make_env(self.env, from_pixels=self.from_pixels, frame_skip=self.frame_skip,
+                       seed=int(self.seeds[index]), image_size=self.image_size, device="cpu")
+        if self.primer is not None:
+            env.append_transform(self.primer.clone())
+        return env
+
+    def __call__(self):
+        if self.num_threads:
+            torch.set_num_threads(self.num_threads)
+        if self.process_seed is not None:
+            torch.manual_seed(self.process_seed)
+            np.random.seed(self.process_seed % 2**32)
+            random.seed(self.process_seed)
+        if self.deterministic:
+            torch.use_deterministic_algorithms(True)
+        if self.ignore_sigint and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if len(self.seeds) == 1:
+            return self.make(0)
+        from torchrl.envs import SerialEnv
+
+        return SerialEnv(len(self.seeds),
+                         [functools.partial(self.make, i) for i in range(len(self.seeds))])
+
+
+def make_env_factories(
+    env: str,
+    *,
+    num_workers: int,
+    envs_per_worker: int,
+    seed: int,
+    primer: TensorDictPrimer | None,
+    phase: int = 0,
+    from_pixels: bool = False,
+    frame_skip: int = 2,
+    image_size: int = 64,
+    deterministic: bool = False,
+) -> list[EnvFactory]:
+    """One :class:`EnvFactory` per worker, with the seeds of :func:`env_seeds` and
+    :func:`worker_seed` (one torch thread per worker, SIGINT ignored there).
+
+    Args:
+        env: task name.
+        num_workers: workers (processes or Ray actors).
+        envs_per_worker: envs stepped together by each worker.
+        seed: the run's seed.
+        primer: the policy's belief primer.
+        phase: collection phases done before this collector starts (0 for a new run).
+        from_pixels: pixel observations.
+        frame_skip: simulator steps per agent step.
+        image_size: frame size for pixel envs.
+        deterministic: deterministic torch algorithms in the workers.
+
+    Examples:
+        >>> fs = make_env_factories("dmc:cartpole-balance", num_workers=2, envs_per_worker=2,
+        ...                         seed=10, primer=None)
+        >>> [f.seeds for f in fs]
+        [(10, 11), (12, 13)]
+    """
+    seeds = env_seeds(seed, num_workers * envs_per_worker, phase)
+    return [
+        EnvFactory(
+            env, seeds=tuple(seeds[w * envs_per_worker:(w + 1) * envs_per_worker]),
+            from_pixels=from_pixels, frame_skip=frame_skip, image_size=image_size,
+            primer=primer, process_seed=worker_seed(seed, w, phase), num_threads=1,
+            deterministic=deterministic, ignore_sigint=True,
+        )
+        for w in range(num_workers)
+    ]
+
+
+# ---------------------------------------------------------------------------------------------
+# Batches -> replay rows
+def _rows(batch: TensorDictBase) -> TensorDictBase:
+    """``[..., T]`` -> ``[R, T]``: one row per env stream (worker-major order)."""
+    if batch.ndim == 1:
+        return batch.unsqueeze(0)
+    return batch.reshape(-1, batch.shape[-1])
+
+
+def _flag(rows: TensorDictBase, key: NestedKey) -> torch.Tensor:
+    return rows.get(key).reshape(rows.shape).bool()
+
+
+def batch_to_replay(
+    batch: TensorDictBase, first_id: int, keys: Sequence[NestedKey] | None = None
+) -> tuple[TensorDictBase, int]:
+    """Flattens a collected batch into 1-D replay rows with unique episode-piece ids.
+
+    ``batch`` is ``[T]`` (one env) or ``[..., T]`` (e.g. ``[workers, envs, T]`` or
+    ``[workers * envs, T]``); each leading index is one env's time-ordered stream. Every
+    stream is cut where an episode starts (``is_init``, or ``("next", "done")`` at the step
+    before) and at its first step; piece ``j`` (counted over streams in order, then time) gets
+    id ``first_id + j`` under ``("collector", "traj_ids")``. A partial episode at the end of
+    a batch is thus never glued to the next stream or to its own continuation in the next
+    batch (which gets a new id): ``SliceSampler`` slices stay inside one worker, env,
+    episode and batch. Rows are written stream after stream, each in time order.
+
+    Args:
+        batch: the collector's output, with ``is_init`` and ``("next", "done")``.
+        first_id: the first id to use (ids must be unique over the whole replay).
+        keys: entries to keep (``None``: all); the id is added.
+
+    Returns:
+        ``(rows, next_id)``: the ``[R * T]`` rows and the first unused id.
+
+    Examples:
+        >>> T = 6
+        >>> done = torch.zeros(2, T, 1, dtype=torch.bool)
+        >>> done[0, 3] = True  # worker 0's episode ends at t = 3, the next one starts at 4
+        >>> init = torch.zeros(2, T, 1, dtype=torch.bool)
+        >>> init[0, 4] = True
+        >>> batch = TensorDict({"is_init": init, ("next", "done"): done,
+        ...                     "t": torch.arange(T).expand(2, T)}, [2, T])
+        >>> rows, next_id = batch_to_replay(batch, first_id=10, keys=["t"])
+        >>> rows["collector", "traj_ids"].tolist(), next_id
+        ([10, 10, 10, 10, 11, 11, 12, 12, 12, 12, 12, 12], 13)
+    """
+    rows = _rows(batch)
+    n_rows, steps = rows.shape
+    start = _flag(rows, "is_init").clone()
+    start[:, 1:] |= _flag(rows, ("next", "done"))[:, :-1]
+    start[:, 0] = True
+    piece = start.reshape(-1).cumsum(0) - 1
+    out = rows.reshape(-1)
+    if keys is not None:
+        out = out.select(*keys)
+    out.set(TRAJ_KEY, (piece + int(first_id)).to(torch.int64))
+    return out, int(first_id) + int(start.sum())
+
+
+def completed_episodes(batch: TensorDictBase) -> list[tuple[float, int]]:
+    """``(return, length)`` of every episode that ends in ``batch``, streams in order.
+
+    Read at the episode's last step from ``("next", "episode_reward")`` (TorchRL's
+    ``RewardSum``) and ``("next", "step_count")`` (``StepCounter``), so an episode that
+    started in an earlier batch reports its whole return and length.
+
+    Examples:
+        >>> done = torch.tensor([[False, True, False], [False, False, True]]).unsqueeze(-1)
+        >>> batch = TensorDict({("next", "done"): done,
+        ...                     ("next", "episode_reward"): torch.ones(2, 3, 1) * 2,
+        ...                     ("next", "step_count"): torch.full((2, 3, 1), 7)}, [2, 3])
+        >>> completed_episodes(batch)
+        [(2.0, 7), (2.0, 7)]
+    """
+    rows = _rows(batch)
+    done = _flag(rows, ("next", "done"))
+    returns = rows.get(("next", "episode_reward")).reshape(rows.shape)
+    lengths = rows.get(("next", "step_count")).reshape(rows.shape)
+    idx = done.nonzero()
+    return [(float(returns[r, t]), int(lengths[r, t])) for r, t in idx.tolist()]
+
+
+def collect_sync_episode(env: EnvBase, policy: nn.Module | None, limit: int) -> TensorDictBase:
+    """One whole episode on the in-process ``env`` with a fresh TorchRL ``Collector``.
+
+    The ``sync`` engine: ``frames_per_batch=limit, trajs_per_batch=1, traj_format="cat"``,
+    exploration ``RANDOM``; ``policy=None`` acts uniformly at random. A fresh collector per
+    episode makes an interrupted-and-resumed run consume exactly the RNG of an uninterrupted
+    one (construction resets the env).
+
+    Args:
+        env: the env (with the policy's primer appended).
+        policy: the acting policy, or ``None`` for random actions.
+        limit: the episode's step limit.
+
+    Returns:
+        The episode, ``[length]``.
+    """
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+
+    collector = Collector(
+        env, policy, frames_per_batch=limit, total_frames=-1, trajs_per_batch=1,
+        traj_format="cat", exploration_type=ExplorationType.RANDOM,
+    )
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown(close_env=False)
+    return batch.reshape(-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Ray
+def init_ray(address: str | None, num_cpus: int) -> bool:
+    """Makes sure a Ray runtime is up; returns whether this call started (or connected) it.
+
+    Already initialised: nothing is done (``False``). ``address`` (``"host:6379"``,
+    ``"ray://host:10001"`` or ``"auto"``): ``ray.init(address=address)`` connects to that
+    cluster. ``None``: a local cluster with ``num_cpus`` CPUs is started. Workers' output is
+    not forwarded to this process (``log_to_driver=False``; Ray keeps it in its session logs,
+    ``/tmp/ray/session_latest/logs``).
+
+    Args:
+        address: the cluster to join, or ``None`` for a new local one.
+        num_cpus: CPUs of a new local cluster (one per worker).
+    """
+    import ray
+
+    if ray.is_initialized():
+        return False
+    kwargs: dict[str, Any] = dict(log_to_driver=False, logging_level="warning")
+    if address:
+        ray.init(address=address, **kwargs)
+    else:
+        ray.init(num_cpus=int(num_cpus), include_dashboard=False, **kwargs)
+    return True
+
+
+# ---------------------------------------------------------------------------------------------
+# The persistent collector
+class ParallelCollector:
+    """A ``MultiSyncCollector`` or ``RayCollector`` kept alive across collection phases.
+
+    Every worker runs a TorchRL ``Collector`` over its :class:`EnvFactory` env with a copy of
+    ``policy`` (on the CPU, exploration ``RANDOM``); a call to :meth:`next` returns one
+    synchronous batch of ``frames_per_env`` steps from every env of every worker, as
+    ``[num_workers * envs_per_worker, frames_per_env]`` (worker-major). Envs are reset only
+    when an episode ends (``reset_when_done``), so an episode may continue into the next
+    batch. The first ``init_random_frames`` frames (rounded up to whole batches) are collected
+    with uniformly random actions (the collectors' ``init_random_frames``).
+
+    Weights: :meth:`push_weights` sends ``policy``'s current parameters and buffers through
+    the collector's ``update_policy_weights_`` (``SharedMemWeightSyncScheme`` for ``multi``,
+    ``RayWeightSyncScheme`` for ``ray``). The workers act on a copy, not on the training
+    modules, so they never see weights that were not pushed.
+
+    Args:
+        engine: ``"multi"`` or ``"ray"``.
+        env_factories: one env constructor per worker (:func:`make_env_factories`), all
+            with the same number of envs.
+        policy: the acting policy (copied; the copy is what the workers run).
+        frames_per_env: steps per env per batch (the episode limit in ``train``).
+        init_random_frames: random-action frames at the start.
+        ray_address: the Ray cluster (``ray`` only; ``None``: a local one with one CPU per
+            worker, unless Ray is already initialised).
+        num_threads: torch threads of this process while the collector lives
+            (``MultiSyncCollector`` would otherwise lower them; default: unchanged).
+
+    Examples:
+        ``ParallelCollector("multi", make_env_factories(...), policy, frames_per_env=125)``
+        spawns the workers; ``batch = pc.next()``, ``pc.push_weights(policy)``,
+        ``pc.shutdown()`` (or use it as a context manager). Examples that start workers are
+        not doctests; see ``tests/test_collect.py``.
+    """
+
+    def __init__(
+        self,
+        engine: str,
+        env_factories: Sequence[EnvFactory],
+        policy: nn.Module,
+        *,
+        frames_per_env: int,
+        init_random_frames: int = 0,
+        ray_address: str | None = None,
+        num_threads: int | None = None,
+    ):
+        from torchrl.envs.utils import ExplorationType
+
+        if engine not in ("multi", "ray"):
+            raise ValueError(f"engine must be 'multi' or 'ray', got {engine!r}")
+        counts = {len(f.seeds) for f in env_factories}
+        if not env_factories or len(counts) != 1:
+            raise ValueError("env_factories must be non-empty, with the same number of envs")
+        t0 = time.perf_counter()
+        self.engine = engine
+        self.num_workers = len(env_factories)
+        self.envs_per_worker = counts.pop()
+        self.frames_per_env = int(frames_per_env)
+        self.frames_per_batch = self.num_workers * self.envs_per_worker * self.frames_per_env
+        batches = -(-max(int(init_random_frames), 0) // self.frames_per_batch)
+        random_frames = batches * self.frames_per_batch
+        self.owns_ray = False
+        self.collector = None
+        self._iter = None
+        self._acting = copy.deepcopy(policy).to("cpu")
+        common = dict(
+            frames_per_batch=self.frames_per_batch,
+            exploration_type=ExplorationType.RANDOM,
+            init_random_frames=random_frames,
+        )
+        try:
+            if engine == "multi":
+                from torchrl.collectors import MultiSyncCollector
+                from torchrl.weight_update import SharedMemWeightSyncScheme
+
+                self.collector = MultiSyncCollector(
+                    list(env_factories), self._acting, total_frames=-1, cat_results="stack",
+                    device="cpu", storing_device="cpu",
+                    num_threads=num_threads or torch.get_num_threads(), num_sub_threads=1,
+                    weight_sync_schemes={"policy": SharedMemWeightSyncScheme()},
+                    auto_register_policy_transforms=False, **common,
+                )
+            else:
+                from torchrl.collectors import Collector
+                from torchrl.collectors.distributed import RayCollector
+
+                self.owns_ray = init_ray(ray_address, self.num_workers)
+                self.collector = RayCollector(
+                    list(env_factories), self._acting, total_frames=_ENDLESS, sync=True,
+                    collector_class=Collector, num_collectors=self.num_workers,
+                    remote_configs={"num_cpus": 1},
+                    collector_kwargs={"auto_register_policy_transforms": False},
+                    device="cpu", storing_device="cpu", **common,
+                )
+            self.push_weights(policy)  # Ray: also sets up the weight sync before iterating
+            self._iter = iter(self.collector)
+        except BaseException:
+            self.shutdown()
+            raise
+        self.startup_s = time.perf_counter() - t0
+
+    def next(self) -> TensorDictBase:
+        """One batch from every env: ``[num_workers * envs_per_worker, frames_per_env]``."""
+        batch = next(self._iter)
+        return batch.reshape(-1, batch.shape[-1])
+
+    def push_weights(self, policy: nn.Module) -> None:
+        """Sends ``policy``'s parameters and buffers to every worker (blocking)."""
+        weights = TensorDict.from_module(policy).data.to("cpu")
+        self.collector.update_policy_weights_(weights)
+
+    def shutdown(self) -> None:
+        """Stops the workers; shuts Ray down if this collector started (or joined) it."""
+        collector, self.collector, self._iter = self.collector, None, None
+        try:
+            if collector is not None:
+                with contextlib.suppress(Exception):
+                    if self.engine == "multi":
+                        collector.shutdown(raise_on_error=False)
+                    else:
+                        collector.shutdown(shutdown_ray=False)
+        finally:
+            if self.owns_ray:
+                import ray
+
+                self.owns_ray = False
+                ray.shutdown()
+
+    def __enter__(self) -> ParallelCollector:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()

@@ -1,0 +1,376 @@
+"""Scale-out collection: replay conversion, config, weight push, multi/ray training runs."""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from mspp_torchrl.collect import (
+    TRAJ_KEY,
+    ParallelCollector,
+    batch_to_replay,
+    completed_episodes,
+    make_env_factories,
+)
+from mspp_torchrl.config import (
+    RESUMABLE_OVERRIDES,
+    ConfigError,
+    make_config,
+    parse_overrides,
+    validate_config,
+)
+from mspp_torchrl.replay import make_sequence_replay, sample_sequences
+
+HAS_RAY = importlib.util.find_spec("ray") is not None
+
+
+# ---------------------------------------------------------------------------------------------
+# Batches -> replay rows (pure tensors)
+def fake_batch(batch_index: int, ends: dict[tuple[int, int], list[int]], workers=2, envs=2,
+               steps=12, first_episode=None, carried=None):
+    """A ``[workers, envs, steps]`` collector batch with provenance entries.
+
+    ``ends[(w, e)]`` lists the steps at which that env's episodes end (the next step is a
+    reset, ``is_init``); ``first_episode[(w, e)]`` is the stream's first episode counter and
+    ``carried[(w, e)]`` the steps that episode already had in the previous batch (it
+    continues: no ``is_init`` at step 0).
+    """
+    shape = (workers, envs, steps)
+    done = torch.zeros(*shape, 1, dtype=torch.bool)
+    init = torch.zeros(*shape, 1, dtype=torch.bool)
+    episode = torch.zeros(shape, dtype=torch.int64)
+    step_count = torch.zeros(*shape, 1, dtype=torch.int64)
+    for w in range(workers):
+        for e in range(envs):
+            ep = (first_episode or {}).get((w, e), 0)
+            count = (carried or {}).get((w, e), 0)
+            init[w, e, 0] = (w, e) not in (carried or {})
+            for t in range(steps):
+                episode[w, e, t] = ep
+                count += 1
+                step_count[w, e, t] = count
+                if t in ends.get((w, e), []):
+                    done[w, e, t] = True
+                    if t + 1 < steps:
+                        init[w, e, t + 1] = True
+                    ep += 1
+                    count = 0
+    return TensorDict({
+        "is_init": init,
+        ("next", "done"): done,
+        ("next", "episode_reward"): step_count.float() * 0.5,
+        ("next", "step_count"): step_count,
+        "worker": torch.arange(workers).view(workers, 1, 1).expand(shape).clone(),
+        "env": torch.arange(envs).view(1, envs, 1).expand(shape).clone(),
+        "episode": episode,
+        "batch": torch.full(shape, batch_index),
+        "t": torch.arange(steps).expand(shape).clone(),
+    }, list(shape))
+
+
+KEYS = ["worker", "env", "episode", "batch", "t", "is_init", ("next", "done")]
+
+
+def test_batch_to_replay_gives_unique_ids_and_homogeneous_slices():
+    # Batch 0: episodes end at different steps in different envs; (0, 1) and (1, 1) end with
+    # a partial episode that continues in batch 1.
+    b0 = fake_batch(0, {(0, 0): [5, 11], (0, 1): [3], (1, 0): [11], (1, 1): [7]})
+    b1 = fake_batch(1, {(0, 0): [11], (0, 1): [4, 11], (1, 0): [11], (1, 1): [2, 11]},
+                    first_episode={(0, 0): 2, (0, 1): 1, (1, 0): 1, (1, 1): 1},
+                    carried={(0, 1): 8, (1, 1): 4})
+    rows0, next_id = batch_to_replay(b0, first_id=0, keys=KEYS)
+    rows1, end_id = batch_to_replay(b1, first_id=next_id, keys=KEYS)
+    # Pieces per stream (worker 0 env 0, 0/1, 1/0, 1/1): batch 0 has 2 + 2 + 1 + 2, batch 1
+    # (whose streams start with the continued episodes) 1 + 2 + 1 + 2.
+    assert next_id == 7 and end_id == 7 + 6
+    rows = torch.cat([rows0, rows1])
+    ids = rows[TRAJ_KEY]
+    # Rows are stream after stream in time order, ids are non-decreasing and every id is
+    # one (worker, env, episode, batch) and nothing else.
+    assert bool((ids.diff() >= 0).all())
+    prov = torch.stack([rows["worker"], rows["env"], rows["episode"], rows["batch"]], -1)
+    for i in ids.unique():
+        sel = prov[ids == i]
+        assert bool((sel == sel[0]).all()), f"id {int(i)} mixes {sel.unique(dim=0).tolist()}"
+        assert bool((rows["t"][ids == i].diff() == 1).all())
+    assert len(prov.unique(dim=0)) == len(ids.unique())
+    # Finished episodes: whole return and length, also for one that began in batch 0.
+    assert completed_episodes(b0) == [(3.0, 6), (3.0, 6), (2.0, 4), (6.0, 12), (4.0, 8)]
+    assert completed_episodes(b1)[:3] == [(6.0, 12), (6.5, 13), (3.5, 7)]  # 13: 8 + 5
+
+    # The replay's SliceSampler never crosses workers, envs, episodes or batches.
+    rb = make_sequence_replay(10_000, slice_len=3, batch_size=64)
+    rb.extend(rows0)
+    rb.extend(rows1)
+    for _ in range(20):
+        batch = sample_sequences(rb)
+        for key in ("worker", "env", "episode", "batch"):
+            assert bool((batch[key] == batch[key][:, :1]).all()), key
+        assert bool((batch["t"].diff(dim=1) == 1).all())
+
+
+def test_without_unique_ids_slices_would_cross_workers():
+    # Control: the collectors' own ids restart per worker (Ray: every worker starts at 0),
+    # so storing them as they are lets slices run from one worker's stream into the next.
+    b0 = fake_batch(0, {}, workers=2, envs=1, steps=12)
+    rows = b0.reshape(-1).select(*KEYS)
+    rows.set(TRAJ_KEY, torch.zeros(24, dtype=torch.int64))
+    rb = make_sequence_replay(1000, slice_len=6, batch_size=200)
+    rb.extend(rows)
+    batch = sample_sequences(rb)
+    assert not bool((batch["worker"] == batch["worker"][:, :1]).all())
+
+
+# ---------------------------------------------------------------------------------------------
+# Config
+@pytest.mark.parametrize(
+    ("overrides", "field", "text"),
+    [
+        ({"collector": "mpi"}, "collector", "unknown collector"),
+        ({"num_workers": 2}, "num_workers", "collector=multi"),
+        ({"envs_per_worker": 3}, "envs_per_worker", "collector=multi"),
+        ({"collector": "multi", "num_workers": 0}, "num_workers", ">= 1"),
+        ({"collector": "multi", "envs_per_worker": 0}, "envs_per_worker", ">= 1"),
+        ({"collector": "multi", "num_workers": 2, "ray_address": "head:6379"}, "ray_address",
+         "only used with collector='ray'"),
+        ({"collector": "ray", "ray_address": " "}, "ray_address", "expected"),
+    ],
+)
+def test_collector_config_errors_name_the_field(overrides, field, text):
+    if overrides.get("collector") == "ray" and not HAS_RAY:
+        pytest.skip("ray is not installed")
+    with pytest.raises(ConfigError) as info:
+        validate_config(make_config("debug", **overrides), check_env=False)
+    message = str(info.value)
+    assert message.startswith(f"{field}=") and text in message, message
+
+
+def test_ray_collector_without_ray_says_how_to_install(monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "ray" else real(name, *a))
+    with pytest.raises(ConfigError, match=r"^collector='ray': .*pip install mspp_torchrl\[ray\]"):
+        validate_config(make_config("debug", collector="ray", num_workers=2), check_env=False)
+
+
+def test_collector_fields_parse_and_may_change_on_resume():
+    cfg = parse_overrides(["preset=debug", "collector=ray", "num_workers=4",
+                           "envs_per_worker=2", "ray_address=10.0.0.1:6379"])
+    assert (cfg.collector, cfg.num_workers, cfg.envs_per_worker, cfg.ray_address) == (
+        "ray", 4, 2, "10.0.0.1:6379")
+    defaults = make_config("paper")
+    assert (defaults.collector, defaults.num_workers, defaults.envs_per_worker) == ("sync", 1, 1)
+    assert {"collector", "num_workers", "envs_per_worker", "ray_address"} <= set(
+        RESUMABLE_OVERRIDES)
+    validate_config(make_config("debug", collector="multi", num_workers=3, envs_per_worker=2),
+                    check_env=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Weight push
+def small_policy(exploration_noise=0.0):
+    from mspp_torchrl.objectives import PruningActorsLoss
+    from mspp_torchrl.planners import MSPPPlanner
+    from mspp_torchrl.policy import make_real_world_policy
+    from mspp_torchrl.world_model import RSSMWorldModel
+
+    wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=8, belief_dim=32,
+                        hidden_dim=32, embedding_dim=32)
+    agents = PruningActorsLoss(wm, repeats=(1, 2), horizon=5, actor_hidden=32,
+                               value_hidden=32)
+    planner = MSPPPlanner(world_model=wm, agents=agents, mode="mspp", planning_horizon=4,
+                          optim_steps=2, num_candidates=32, top_k=4,
+                          exploration_noise=exploration_noise)
+    return wm, agents, make_real_world_policy(wm, planner)
+
+
+def belief_error(batch, world_model) -> float:
+    """How far the workers' belief updates are from ``world_model``'s (0: same weights)."""
+    with torch.no_grad():
+        _, _, _, belief = world_model.prior_step(batch["state"], batch["belief"],
+                                                 batch["action"],
+                                                 torch.zeros_like(batch["state"]))
+    return float((belief - batch["next", "belief"]).abs().max())
+
+
+ENGINES = ["multi", pytest.param("ray", marks=pytest.mark.skipif(not HAS_RAY,
+                                                                 reason="ray not installed"))]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("engine", ENGINES)
+def test_workers_act_with_pushed_weights_only(engine):
+    torch.manual_seed(0)
+    wm, agents, policy = small_policy()
+    # 2 workers x 2 envs (a SerialEnv in each worker, one batched planner call).
+    factories = make_env_factories("dmc:cartpole-balance", num_workers=2, envs_per_worker=2,
+                                   seed=0, primer=policy.make_tensordict_primer(), frame_skip=8)
+    with ParallelCollector(engine, factories, policy, frames_per_env=20) as pc:
+        first = pc.next()
+        assert first.batch_size == (4, 20)
+        assert belief_error(first, wm) < 1e-5
+        # Every env carries its own RSSM belief from step to step (zero at its start).
+        assert torch.equal(first["belief"][:, 1:], first["next", "belief"][:, :-1])
+        assert bool((first["belief"][:, 0] == 0).all())
+        assert len({tuple(b.tolist()) for b in first["belief"][:, 5]}) == 4
+        assert len({float(o) for o in first["observation"][:, 0, 0]}) == 4  # own env seeds
+        actions_before = first["action"]
+        assert float(actions_before.min()) < 0.9  # untrained agents: spread-out actions
+        old_wm = copy.deepcopy(wm)
+        # New weights: a perturbed world model, and agents whose every candidate is
+        # tanh(5) = 0.9999 (loc = 5, scale = min_std), so the planned action is ~1.
+        with torch.no_grad():
+            for p in wm.parameters():
+                p.add_(0.2 * torch.randn_like(p))
+            last_w, last_b = agents.actors.net.weights[-1], agents.actors.net.biases[-1]
+            last_w.zero_()
+            last_b[..., :1] = 1000.0
+            last_b[..., 1:] = -1000.0
+        stale = pc.next()  # not pushed yet: the workers still act with the old weights
+        assert belief_error(stale, old_wm) < 1e-5 < 1e-2 < belief_error(stale, wm)
+        assert float(stale["action"].min()) < 0.9
+        pc.push_weights(policy)
+        fresh = pc.next()
+        assert belief_error(fresh, wm) < 1e-5 < 1e-2 < belief_error(fresh, old_wm)
+        assert float(fresh["action"].min()) > 0.999, fresh["action"].flatten()[:8]
+
+
+# ---------------------------------------------------------------------------------------------
+# train(...) with multi and ray
+def run(tmp_path, name, **overrides):
+    from mspp_torchrl.checkpoint import load_checkpoint
+    from mspp_torchrl.pipeline import train
+
+    threads, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    try:
+        summary = train(make_config("debug", name=str(tmp_path / name), progress=False,
+                                    video=False, **overrides))
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(det)
+    run_dir = tmp_path / name
+    scalars = run_dir / "metrics" / "scalars" / "train"
+    returns = [(int(step), float(value)) for step, value in
+               (line.split(",") for line in (scalars / "episode_return.csv").read_text().split())]
+    lengths = [int(float(line.split(",")[1]))
+               for line in (scalars / "episode_length.csv").read_text().split()]
+    summary["episode_lengths"] = lengths
+    ckpt = load_checkpoint(run_dir / "checkpoint.pt")
+    from mspp_torchrl.replay import make_sequence_replay as make_rb
+
+    rb = make_rb(10_000, slice_len=10, batch_size=8)
+    rb.load_state_dict(ckpt["replay"]["state_dict"])
+    return summary, returns, rb[:len(rb)], ckpt
+
+
+def check_multi_worker_run(summary, returns, rows, ckpt, n_envs=2):
+    # Debug preset: S = 2 seed episodes (one random phase of 2), then C = 5 update steps per
+    # episode to collect: 2 phases x 10 updates; 6 episodes of 125 steps from 2 workers.
+    assert summary["status"] == "finished"
+    assert summary["env_steps"] == 750 == len(rows) == sum(summary["episode_lengths"])
+    assert summary["episodes"] == 6 and summary["updates"] == 20
+    assert [step for step, _ in returns] == [125, 250, 375, 500, 625, 750]
+    state = ckpt["state"]
+    assert state["phases"] == 3 and state["random_episodes"] == 2
+    ids = rows[TRAJ_KEY]
+    unique, counts = ids.unique_consecutive(return_counts=True)
+    assert len(unique) == len(ids.unique()) == 6, "ids unique and each one contiguous"
+    assert counts.tolist() == [125] * 6
+    starts = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)[:-1]])
+    assert bool(rows["is_init"][starts].all()) and int(rows["is_init"].sum()) == 6
+    assert bool(rows["next", "done"][starts + 124].all()) and int(rows["next", "done"].sum()) == 6
+    # The two episodes of each phase come from different workers (their own env seeds).
+    first_obs = rows["observation"][starts]
+    for phase in range(3):
+        assert not torch.equal(first_obs[2 * phase], first_obs[2 * phase + 1])
+    assert summary["collection"]["collector"] in ("multi", "ray")
+
+
+@pytest.fixture(scope="module")
+def multi_runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("multi")
+    return [run(tmp, f"multi{i}", collector="multi", num_workers=2) for i in range(2)]
+
+
+@pytest.mark.slow
+def test_multi_two_workers_trains_and_fills_one_replay(multi_runs):
+    summary, returns, rows, ckpt = multi_runs[0]
+    check_multi_worker_run(summary, returns, rows, ckpt)
+    assert json.loads(json.dumps(summary["collection"]))["num_workers"] == 2
+
+
+@pytest.mark.slow
+def test_multi_is_reproducible_for_a_fixed_seed(multi_runs):
+    (s0, r0, rows0, c0), (s1, r1, rows1, c1) = multi_runs
+    assert r0 == r1
+    assert (rows0 == rows1).all(), "two runs with the same seed collected different data"
+    assert s0["final_eval"] == s1["final_eval"]
+    assert all(torch.equal(c0["world_model"][k], c1["world_model"][k]) for k in
+               c0["world_model"])
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAS_RAY, reason="ray not installed")
+def test_ray_two_workers_trains_and_matches_multi(tmp_path, multi_runs):
+    import ray
+
+    assert not ray.is_initialized()
+    summary, returns, rows, ckpt = run(tmp_path, "ray", collector="ray", num_workers=2)
+    assert not ray.is_initialized(), "the local cluster it started is shut down"
+    check_multi_worker_run(summary, returns, rows, ckpt)
+    # Same seeds, same synchronous engine semantics: on one machine Ray collects exactly
+    # what the multiprocessing collector does.
+    _, multi_returns, multi_rows, _ = multi_runs[0]
+    assert returns == multi_returns
+    assert (rows == multi_rows).all()
+
+
+@pytest.mark.slow
+def test_ctrl_c_checkpoints_and_stops_every_worker(tmp_path):
+    """SIGINT to the whole process group (what Ctrl-C does): the workers ignore it, the
+    training process checkpoints, shuts them down and exits 0; no process is left."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from mspp_torchrl.checkpoint import load_checkpoint
+
+    run_dir = tmp_path / "ctrlc"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mspp_torchrl.pipeline", "preset=debug", "progress=false",
+         "video=false", "collector=multi", "num_workers=2", f"name={run_dir}",
+         "total_env_steps=100000"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    returns = run_dir / "metrics" / "scalars" / "train" / "episode_return.csv"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if returns.exists() and len(returns.read_text().split()) >= 4:  # 2 phases
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()[1][-3000:]
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err[-3000:]
+    assert "SIGINT" in out and f"resume={run_dir}" in out
+    state = load_checkpoint(run_dir / "checkpoint.pt")["state"]
+    assert state["episodes"] >= 4 and state["episodes"] % 2 == 0
+    assert state["env_steps"] == 125 * state["episodes"]
+    # Nothing is left in the process group (the workers, and multiprocessing's resource
+    # tracker, which exits once the training process is gone).
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.5)
+    else:
+        pytest.fail(f"processes are left in the process group {proc.pid} a minute after exit")

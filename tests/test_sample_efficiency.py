@@ -1,0 +1,132 @@
+"""benchmarks/sample_efficiency.py: overrides, resume decisions, the report's numbers, and a
+tiny end-to-end study that is resumed (not re-run) the second time."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from torchrl.record.loggers import CSVLogger
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "sample_efficiency.py"
+
+
+@pytest.fixture(scope="module")
+def study():
+    spec = importlib.util.spec_from_file_location("sample_efficiency", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["sample_efficiency"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(study, root: Path, algo: str = "mspp", seed: int = 0):
+    return study.Run(algo, seed, root / "runs" / f"{algo}_seed{seed}",
+                     root / "logs" / f"{algo}_seed{seed}.log",
+                     [f"algo={algo}", f"seed={seed}", "total_env_steps=100", "num_threads=1",
+                      "progress=false", "video=false"])
+
+
+def test_merge_later_override_wins_and_keeps_order(study):
+    merged = study._merge(["a=1", "b=2", "a=3", "c=4"])
+    assert merged == ["b=2", "a=3", "c=4"]
+    with pytest.raises(SystemExit, match="'oops'"):
+        study._merge(["oops"])
+
+
+def test_prepare_fresh_resume_finished_and_stale(study, tmp_path):
+    run = _run(study, tmp_path)
+    status, cmd = study.prepare(run)
+    assert status == "fresh" and "algo=mspp" in cmd and not any("resume=" in c for c in cmd)
+
+    run.run_dir.mkdir(parents=True)
+    (run.run_dir / "checkpoint.pt").write_bytes(b"x")
+    status, cmd = study.prepare(run)
+    # A resume passes only the resumable fields; identity comes from the saved config.
+    assert status == "resume"
+    assert f"resume={run.run_dir}" in cmd and "algo=mspp" not in cmd
+    assert {"total_env_steps=100", "num_threads=1", "progress=false"} <= set(cmd)
+
+    (run.run_dir / "summary.json").write_text(json.dumps({"status": "stopped"}))
+    assert study._status(run) == "resume"
+    (run.run_dir / "summary.json").write_text(json.dumps({"status": "finished"}))
+    assert study._status(run) == "finished"
+
+    # A directory without checkpoint is renamed aside with its files, then started afresh.
+    stale = _run(study, tmp_path, seed=1)
+    stale.run_dir.mkdir(parents=True)
+    (stale.run_dir / "config.json").write_text("{}")
+    status, _ = study.prepare(stale)
+    assert status == "fresh" and not stale.run_dir.exists()
+    (aside,) = (tmp_path / "runs").glob("mspp_seed1.incomplete-*")
+    assert (aside / "config.json").read_text() == "{}"
+
+
+def _fake_run(root: Path, algo: str, seed: int, evals: dict[int, float], final: float | None):
+    run_dir = root / "runs" / f"{algo}_seed{seed}"
+    logger = CSVLogger(exp_name="metrics", log_dir=str(run_dir))
+    for step, value in evals.items():
+        logger.log_scalar("eval/return_mean", value, step=step)
+        logger.log_scalar("eval/return_std", 1.0, step=step)
+    if algo == "mspp":
+        for step in evals:
+            logger.log_scalar("plan/topk_share_1", 0.75, step=step)
+            logger.log_scalar("plan/topk_share_2", 0.25, step=step)
+    config = {"algo": algo, "env": "dmc:cartpole-balance", "seed": seed,
+              "total_env_steps": 50_000, "frame_skip": 2, "eval_episodes": 2}
+    (run_dir / "config.json").write_text(json.dumps(config))
+    if final is not None:
+        (run_dir / "summary.json").write_text(json.dumps({
+            "status": "finished", "config": config, "wall_time_s": 600.0,
+            "final_eval": {"return_mean": final}, "versions": {"torch": "x"},
+            "git_commit": "abc",
+        }))
+    return run_dir
+
+
+def test_report_numbers_are_hand_computable(study, tmp_path):
+    # Seeds 0 and 1 finished at 800 and 900; evaluations every 5000 steps from 7500, so the
+    # return at 10k is the interpolation 100 + (300 - 100) * 2500/5000 = 200 (seed 0) and
+    # 300 (seed 1): 250 +- 50 (population std).
+    _fake_run(tmp_path, "mspp", 0, {7500: 100.0, 12500: 300.0, 25000: 500.0, 50000: 800.0},
+              800.0)
+    _fake_run(tmp_path, "mspp", 1, {7500: 200.0, 12500: 400.0, 25000: 600.0, 50000: 900.0},
+              900.0)
+    # A dreamer run still going: not counted as finished, curve only up to 25k.
+    _fake_run(tmp_path, "dreamer", 0, {7500: 50.0, 25000: 150.0}, None)
+    runs = [_run(study, tmp_path, "mspp", 0), _run(study, tmp_path, "mspp", 1),
+            _run(study, tmp_path, "dreamer", 0)]
+    spec = study.STUDIES["cartpole-balance"]
+    table = study.write_report("unit", spec, runs, tmp_path / "out", "python x.py").read_text()
+    rows = {line.split(" | ")[0].strip("| "): line for line in table.splitlines()
+            if line.startswith("| mspp | 2/2") or line.startswith("| dreamer | 0/1")}
+    assert rows["mspp"] == ("| mspp | 2/2 | 850.0 ± 50.0 | 250.0 ± 50.0 | 550.0 ± 50.0 | "
+                            "850.0 ± 50.0 | 10.0 |")
+    # Dreamer: 10k interpolated 50 + 100 * 2500/17500; 50k not reached yet.
+    assert rows["dreamer"].startswith("| dreamer | 0/1 | – | 64.3 ± 0.0 | 150.0 ± 0.0 | – |")
+    assert "0.75 / 0.25" in table  # top-K shares of the MSPP runs
+    assert "Command: `python x.py`" in table
+    out = tmp_path / "out"
+    assert (out / "sample_efficiency.png").stat().st_size > 0
+    assert (out / "topk_shares.png").stat().st_size > 0
+    curves = (out / "curves.csv").read_text().splitlines()
+    assert curves[0] == "algo,seed,step,eval_return_mean,eval_return_std"
+    assert "mspp,1,12500,400.000,1.000" in curves and len(curves) == 1 + 4 + 4 + 2
+
+
+@pytest.mark.slow
+def test_tiny_study_runs_then_is_not_rerun(study, tmp_path, capsys):
+    argv = ["--results-dir", str(tmp_path), "--algos", "dreamer", "--seeds", "0",
+            "--workers", "1", "--", "preset=debug", "total_env_steps=500"]
+    assert study.main(argv) == 0
+    summary = json.loads(
+        (tmp_path / "cartpole-balance" / "runs" / "dreamer_seed0" / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["env_steps"] >= 500
+    assert summary["config"]["video"] is False and summary["num_threads"] == 1
+    table = (tmp_path / "cartpole-balance" / "table.md").read_text()
+    final = summary["final_eval"]["return_mean"]
+    assert f"| dreamer | 1/1 | {final:.1f} ± 0.0 |" in table
+    capsys.readouterr()
+    assert study.main(argv) == 0  # the second call finds it finished and only reports
+    assert "finished already: dreamer_seed0" in capsys.readouterr().out
