@@ -319,6 +319,15 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                 f" | {_fmt(_tail_mean(scalars, 'plan/predicted_return'), None, 1)}"
                 f" | {_fmt(_tail_mean(scalars, 'train/episode_return'), None, 1)}"
                 f" | {shares or '–'} |")
+    # Reference: the random-action seed episodes of every run (the same env and seeds).
+    seed_episodes = int(config.get("seed_episodes", 0))
+    random_returns = [float(v) for r in present
+                      for v in reporting.read_scalars(r.run_dir).get(
+                          "train/episode_return", {"value": []})["value"][:seed_episodes]]
+    if random_returns:
+        lines += ["", f"Random actions (the first {seed_episodes} episodes of every run, "
+                      f"{len(random_returns)} episodes): return "
+                      f"{_fmt(float(np.mean(random_returns)), float(np.std(random_returns)))}."]
     lines += ["", "## Per seed", "",
               "| algo | seed | status | last eval step | last eval return | best eval return |",
               "| --- | --- | --- | --- | --- | --- |", *per_seed_lines]
@@ -403,6 +412,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{run.label} [{_status(run)}]: {shlex.join(_command(run, _status(run)))}")
         return 0
     failed: list[Run] = []
+    # The table names the command that ran the study; --report-only keeps the recorded one.
+    recorded = out_dir / "command.txt"
+    if args.report_only and recorded.is_file():
+        command = recorded.read_text().strip()
+    elif not args.report_only:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        recorded.write_text(command + "\n")
     if not args.report_only:
         t0 = time.time()
         failed = run_pool(runs, args.workers)

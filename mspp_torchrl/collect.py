@@ -19,11 +19,14 @@ builds its envs with a picklable :class:`EnvFactory` (own env seeds, the RSSM-be
 appended, so every env carries its own RSSM state), and acts on a *copy* of the policy: the
 workers see new weights only when they are pushed, never half-way through a phase.
 
-:func:`batch_to_replay` turns a collected ``[..., T]`` batch into replay rows whose
-``("collector", "traj_ids")`` are unique across workers, envs and batches: every env's row
-is split at episode starts, and every piece (a whole episode, or the part of an episode that
-falls into this batch) gets a fresh id, so the replay's ``SliceSampler`` never draws a slice
-across workers, envs, episodes or batches.
+:class:`ReplayWriter` turns the collected ``[..., T]`` batches of one run into replay rows
+whose ``("collector", "traj_ids")`` are unique across workers, envs and batches, one id per
+*whole* episode: every env's stream is split at episode starts, the unfinished episode at the
+end of a stream is held back and written, with its continuation in the next batch, once it
+ends; so the replay's ``SliceSampler`` never draws a slice across workers, envs or episodes,
+and an episode that runs past the end of a batch is one contiguous trajectory.
+:func:`batch_to_replay` is its stateless counterpart for a single batch (it also cuts at the
+batch's ends).
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ __all__ = [
     "TRAJ_KEY",
     "EnvFactory",
     "ParallelCollector",
+    "ReplayWriter",
     "batch_to_replay",
     "collect_sync_episode",
     "completed_episodes",
@@ -71,15 +75,27 @@ _ENDLESS = 2**62
 def env_seeds(seed: int, num_envs: int, phase: int = 0) -> list[int]:
     """Seeds of the ``num_envs`` envs of a collector started after ``phase`` phases.
 
-    Env ``k`` (worker ``k // envs_per_worker``, env ``k % envs_per_worker``) gets
-    ``seed + k + num_envs * phase`` (mod 2**32): distinct envs, and a collector restarted on
-    resume does not replay the initial states of the first episodes.
+    Env ``k`` (worker ``k // envs_per_worker``, env ``k % envs_per_worker``) gets a seed in
+    ``[0, 2**32)`` derived with :class:`numpy.random.SeedSequence` from ``(seed, k, phase)``
+    (with a spawn key of its own, so it is not the entropy of :func:`worker_seed` either):
+    distinct envs, distinct runs of a multi-seed study (``seed + k`` would give the seed-0
+    run's env 1 the seed-1 run's env 0), and a collector restarted on resume does not replay
+    the initial states of the first episodes. Distinct ``(seed, k, phase)`` give distinct
+    seeds up to the (about ``n**2 / 2**33``) chance of a 32-bit hash collision.
 
     Examples:
-        >>> env_seeds(0, 4), env_seeds(7, 2, phase=3)
-        ([0, 1, 2, 3], [13, 14])
+        >>> env_seeds(0, 4) == env_seeds(0, 4)
+        True
+        >>> len(set(env_seeds(0, 2) + env_seeds(1, 2) + env_seeds(0, 2, phase=1)))
+        6
+        >>> all(0 <= s < 2**32 for s in env_seeds(7, 3, phase=5))
+        True
     """
-    return [(seed + k + num_envs * phase) % 2**32 for k in range(num_envs)]
+    return [
+        int(np.random.SeedSequence([seed, k, phase], spawn_key=(1,)).generate_state(1)[0])
+        & 0xFFFFFFFF
+        for k in range(num_envs)
+    ]
 
 
 def worker_seed(seed: int, worker: int, phase: int = 0) -> int:
@@ -201,8 +217,8 @@ def make_env_factories(
     Examples:
         >>> fs = make_env_factories("dmc:cartpole-balance", num_workers=2, envs_per_worker=2,
         ...                         seed=10, primer=None)
-        >>> [f.seeds for f in fs]
-        [(10, 11), (12, 13)]
+        >>> [len(f.seeds) for f in fs], fs[0].seeds + fs[1].seeds == tuple(env_seeds(10, 4))
+        ([2, 2], True)
     """
     seeds = env_seeds(seed, num_workers * envs_per_worker, phase)
     return [
@@ -232,7 +248,11 @@ def _flag(rows: TensorDictBase, key: NestedKey) -> torch.Tensor:
 def batch_to_replay(
     batch: TensorDictBase, first_id: int, keys: Sequence[NestedKey] | None = None
 ) -> tuple[TensorDictBase, int]:
-    """Flattens a collected batch into 1-D replay rows with unique episode-piece ids.
+    """Flattens one collected batch into 1-D replay rows with unique episode-piece ids.
+
+    Stateless: an episode that runs past the end of the batch is cut there (its continuation
+    in the next batch gets a new id). ``train`` writes with :class:`ReplayWriter`, which holds
+    such tails back and writes every episode whole.
 
     ``batch`` is ``[T]`` (one env) or ``[..., T]`` (e.g. ``[workers, envs, T]`` or
     ``[workers * envs, T]``); each leading index is one env's time-ordered stream. Every
@@ -274,6 +294,114 @@ def batch_to_replay(
         out = out.select(*keys)
     out.set(TRAJ_KEY, (piece + int(first_id)).to(torch.int64))
     return out, int(first_id) + int(start.sum())
+
+
+class ReplayWriter:
+    """Writes the batches of one collector to the replay, one id per whole episode.
+
+    Stateful counterpart of :func:`batch_to_replay`, kept for the run (``train`` builds one
+    per ``train`` call, next to the persistent collector). ``batch`` is ``[T]`` or
+    ``[..., T]``; each leading index is one env's time-ordered stream, the same env in every
+    batch. Every stream is cut where an episode starts (``is_init``, or ``("next", "done")``
+    at the step before). The steps after the stream's last episode start are held back
+    unless its last step is ``done`` (the episode goes on in the next batch) and are put in
+    front of the same stream in the next call, so an episode that crosses a batch end is
+    written once, whole, when it ends: one id, contiguous in the rows. Pieces get ids
+    ``first_id, first_id + 1, ...`` when they are written (streams in order, then time), so
+    ids are unique over workers, envs and batches, never shared by two episodes, and the
+    replay's ``SliceSampler`` draws no slice across workers, envs or episodes.
+
+    Not written: held-back tails (:attr:`pending_frames`) until their episode ends; they are
+    not checkpointed (a resumed run restarts the workers, whose envs begin new episodes, and
+    gets a new writer). A stream whose first step is not an episode start and that has no
+    held-back tail (a writer attached to a running collector) starts with a piece of its
+    own; a held-back tail whose stream continues with a new episode (``is_init``) without
+    the old one ending is written as a piece of its own.
+
+    Args:
+        keys: entries to keep (``None``: all); the id is added under ``TRAJ_KEY``.
+
+    Examples:
+        >>> def batch(done_at, init_at, t0):  # one env, 4 steps
+        ...     done = torch.zeros(1, 4, 1, dtype=torch.bool)
+        ...     init = torch.zeros(1, 4, 1, dtype=torch.bool)
+        ...     done[0, done_at], init[0, init_at] = True, True
+        ...     return TensorDict({"is_init": init, ("next", "done"): done,
+        ...                        "t": torch.arange(t0, t0 + 4).unsqueeze(0)}, [1, 4])
+        >>> writer = ReplayWriter(keys=["t"])
+        >>> rows, next_id = writer.write(batch([1], [0, 2], 0), first_id=0)  # ends at t = 1
+        >>> rows["t"].tolist(), rows["collector", "traj_ids"].tolist(), writer.pending_frames
+        ([0, 1], [0, 0], 2)
+        >>> rows, next_id = writer.write(batch([2], [3], 4), first_id=next_id)  # t = 2..6
+        >>> rows["t"].tolist(), rows["collector", "traj_ids"].tolist(), next_id
+        ([2, 3, 4, 5, 6], [1, 1, 1, 1, 1], 2)
+    """
+
+    def __init__(self, keys: Sequence[NestedKey] | None = None):
+        self.keys = None if keys is None else list(keys)
+        self._tails: list[TensorDictBase | None] | None = None
+
+    @property
+    def pending_frames(self) -> int:
+        """Frames collected but held back (unfinished episodes at the ends of the streams)."""
+        return sum(int(t.numel()) for t in self._tails or () if t is not None)
+
+    def reset(self) -> None:
+        """Drops the held-back tails (e.g. when the collector is restarted)."""
+        self._tails = None
+
+    def write(self, batch: TensorDictBase, first_id: int) -> tuple[TensorDictBase, int]:
+        """The rows to add to the replay for ``batch``, and the first unused id.
+
+        Args:
+            batch: the collector's output, with ``is_init`` and ``("next", "done")``.
+            first_id: the first id to use (ids must be unique over the whole replay).
+
+        Returns:
+            ``(rows, next_id)``: the 1-D rows of every episode piece that is complete now
+            (possibly none: a ``[0]`` tensordict), streams in order, each in time order.
+        """
+        rows = _rows(batch)
+        n_rows = rows.shape[0]
+        if self._tails is None:
+            self._tails = [None] * n_rows
+        elif len(self._tails) != n_rows:
+            raise ValueError(f"batch has {n_rows} env streams, the writer's earlier batches "
+                             f"had {len(self._tails)}")
+        init = _flag(rows, "is_init")
+        done = _flag(rows, ("next", "done"))
+        data = rows if self.keys is None else rows.select(*self.keys)
+        next_id = int(first_id)
+        out = []
+        for r in range(n_rows):
+            tail = self._tails[r]
+            start = init[r].clone()
+            start[1:] |= done[r, :-1]
+            if tail is None:
+                start[0] = True
+                stream = data[r]
+            else:  # the tail is one piece: its first step starts it, its last is not done
+                head = torch.zeros(tail.shape[0], dtype=torch.bool, device=start.device)
+                head[0] = True
+                start = torch.cat([head, start])
+                stream = torch.cat([tail, data[r]])
+            if bool(done[r, -1]):
+                cut = stream.shape[0]
+            else:
+                cut = int(start.nonzero()[-1, 0])
+            self._tails[r] = stream[cut:].clone() if cut < stream.shape[0] else None
+            if cut == 0:
+                continue
+            piece = start[:cut].cumsum(0) - 1 + next_id
+            written = stream[:cut]
+            written.set(TRAJ_KEY, piece.to(torch.int64).to(written.device))
+            out.append(written)
+            next_id += int(start[:cut].sum())
+        if not out:
+            empty = data.reshape(-1)[:0].clone()
+            empty.set(TRAJ_KEY, torch.zeros(0, dtype=torch.int64, device=empty.device))
+            return empty, next_id
+        return torch.cat(out), next_id
 
 
 def completed_episodes(batch: TensorDictBase) -> list[tuple[float, int]]:

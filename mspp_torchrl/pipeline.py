@@ -308,7 +308,7 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     eval_env.append_transform(policy.make_tensordict_primer())
     repeats = list(agents.repeats) if agents is not None else []
     # Envs per collection phase (1 for sync) and update steps between two phases: C update
-    # steps per collected episode, as in Algorithm 2.
+    # steps per `limit` frames collected (per episode for fixed-length tasks, Algorithm 2).
     n_envs = cfg.num_workers * cfg.envs_per_worker
     updates_per_phase = cfg.collect_interval * n_envs
     # multi/ray: whole random phases until S episodes' worth (S rounded up to n_envs).
@@ -385,6 +385,7 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     # ========================================================================================
     keep = [obs_key, *_REPLAY_KEYS, *[("next", k) for k in (obs_key, *_NEXT_KEYS)]]
     collection = None  # the persistent multi/ray collector, built in the loop's try block
+    replay_writer = engines.ReplayWriter(keep)  # its held-back tails are not checkpointed
 
     def planner_metrics(batch) -> dict[str, float]:
         metrics = {}
@@ -411,9 +412,11 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
 
     def collect_phase(random_actions: bool):
         batch = collection.next()
-        data, state["next_traj_id"] = engines.batch_to_replay(batch, state["next_traj_id"],
-                                                              keep)
-        replay.extend(data)
+        # Whole episodes only: an unfinished one is held back by the writer until it ends
+        # (the env-step counter below counts every collected frame, held back or not).
+        data, state["next_traj_id"] = replay_writer.write(batch, state["next_traj_id"])
+        if data.numel():
+            replay.extend(data)
         metrics = {} if random_actions else planner_metrics(batch)
         return engines.completed_episodes(batch), int(batch.numel()), metrics, random_actions
 

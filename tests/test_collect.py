@@ -13,9 +13,12 @@ from tensordict import TensorDict
 from mspp_torchrl.collect import (
     TRAJ_KEY,
     ParallelCollector,
+    ReplayWriter,
     batch_to_replay,
     completed_episodes,
+    env_seeds,
     make_env_factories,
+    worker_seed,
 )
 from mspp_torchrl.config import (
     RESUMABLE_OVERRIDES,
@@ -112,6 +115,157 @@ def test_batch_to_replay_gives_unique_ids_and_homogeneous_slices():
         for key in ("worker", "env", "episode", "batch"):
             assert bool((batch[key] == batch[key][:, :1]).all()), key
         assert bool((batch["t"].diff(dim=1) == 1).all())
+
+
+def test_replay_writer_writes_episodes_that_cross_batches_whole():
+    # Same batches as above, through the stateful writer: the episodes of (0, 1) and (1, 1)
+    # that run from batch 0 into batch 1 are one trajectory each, not two pieces.
+    b0 = fake_batch(0, {(0, 0): [5, 11], (0, 1): [3], (1, 0): [11], (1, 1): [7]})
+    b1 = fake_batch(1, {(0, 0): [11], (0, 1): [4, 11], (1, 0): [11], (1, 1): [2, 11]},
+                    first_episode={(0, 0): 2, (0, 1): 1, (1, 0): 1, (1, 1): 1},
+                    carried={(0, 1): 8, (1, 1): 4})
+    keys = [*KEYS, ("next", "step_count")]
+    writer = ReplayWriter(keys)
+    rows0, next_id = writer.write(b0, first_id=0)
+    assert next_id == 5 and writer.pending_frames == 8 + 4  # the two unfinished episodes
+    assert len(rows0) == 48 - 12
+    rows1, end_id = writer.write(b1, first_id=next_id)
+    assert end_id == 5 + 6 and writer.pending_frames == 0
+    rows = torch.cat([rows0, rows1])
+    assert len(rows) == 2 * 48  # every collected frame, once
+    ids = rows[TRAJ_KEY]
+    # One id per (worker, env, episode), contiguous, its steps 1, 2, ..., length in order.
+    unique, counts = ids.unique_consecutive(return_counts=True)
+    assert len(unique) == len(ids.unique()) == 11
+    prov = torch.stack([rows["worker"], rows["env"], rows["episode"]], -1)
+    assert len(prov.unique(dim=0)) == 11
+    count = rows["next", "step_count"].squeeze(-1)
+    for i in unique:
+        sel = prov[ids == i]
+        assert bool((sel == sel[0]).all()), f"id {int(i)} mixes {sel.unique(dim=0).tolist()}"
+        assert count[ids == i].tolist() == list(range(1, int((ids == i).sum()) + 1))
+    assert sorted(counts.tolist()) == sorted([6, 6, 4, 12, 8, 12, 13, 7, 12, 7, 9])
+    # The replay's SliceSampler samples windows across the old batch cut, never across
+    # workers, envs or episodes.
+    rb = make_sequence_replay(10_000, slice_len=3, batch_size=64)
+    rb.extend(rows0)
+    rb.extend(rows1)
+    crossed = False
+    for _ in range(20):
+        batch = sample_sequences(rb)
+        for key in ("worker", "env", "episode"):
+            assert bool((batch[key] == batch[key][:, :1]).all()), key
+        assert bool((batch["next", "step_count"].squeeze(-1).diff(dim=1) == 1).all())
+        crossed |= bool((batch["batch"] != batch["batch"][:, :1]).any())
+    assert crossed, "no sampled slice spans the end of batch 0"
+
+
+def episode_stream(lengths, unfinished, steps, env):
+    """One env's continuous stream, episodes of ``lengths`` then ``unfinished`` more steps of
+    an episode that does not end; cut into batches of ``steps`` by the caller."""
+    episode, count, init, done = [], [], [], []
+    for i, n in enumerate(lengths):
+        episode += [i] * n
+        count += list(range(1, n + 1))
+        init += [True] + [False] * (n - 1)
+        done += [False] * (n - 1) + [True]
+    episode += [len(lengths)] * unfinished
+    count += list(range(1, unfinished + 1))
+    init += [True] + [False] * (unfinished - 1) if unfinished else []
+    done += [False] * unfinished
+    assert len(episode) == steps
+    return TensorDict({
+        "is_init": torch.tensor(init).unsqueeze(-1),
+        ("next", "done"): torch.tensor(done).unsqueeze(-1),
+        ("next", "step_count"): torch.tensor(count).unsqueeze(-1),
+        "episode": torch.tensor(episode),
+        "env": torch.full((steps,), env),
+        "t": torch.arange(steps),
+    }, [steps])
+
+
+def test_replay_writer_holds_back_unfinished_episodes_until_they_end():
+    # 2 envs, 3 batches of T = 10; episode lengths do not divide T. Env 0's last episode
+    # ends at the last step; env 1's last episode (5 steps so far) never ends.
+    T, lengths = 10, {0: [7, 4, 13, 6], 1: [13, 5, 7]}
+    unfinished = {0: 0, 1: 5}
+    streams = torch.stack([episode_stream(lengths[e], unfinished[e], 3 * T, e) for e in (0, 1)])
+    ends = {(e, i): sum(lengths[e][:i + 1]) - 1 for e in (0, 1) for i in range(len(lengths[e]))}
+    writer = ReplayWriter(["episode", "env", "t", ("next", "step_count")])
+    written, next_id, all_ids = [], 0, []
+    for b in range(3):
+        batch = streams[:, b * T:(b + 1) * T]  # [2 envs, T], as ParallelCollector.next()
+        rows, next_id = writer.write(batch, next_id)
+        # Exactly the episodes that ended in this batch, each whole, one id, in time order.
+        got = {(int(e), int(i)) for e, i in zip(rows["env"], rows["episode"], strict=True)}
+        assert got == {k for k, end in ends.items() if b * T <= end < (b + 1) * T}, b
+        for e, i in got:
+            sel = (rows["env"] == e) & (rows["episode"] == i)
+            assert len(rows[TRAJ_KEY][sel].unique()) == 1
+            idx = sel.nonzero().squeeze(-1)
+            assert bool((idx.diff() == 1).all()), "contiguous in the rows"
+            assert rows["t"][sel].tolist() == list(range(ends[e, i] - lengths[e][i] + 1,
+                                                         ends[e, i] + 1))
+            assert rows["next", "step_count"][sel].squeeze(-1).tolist() == list(
+                range(1, lengths[e][i] + 1))
+        assert not bool(((rows["env"] == 1) & (rows["episode"] == 3)).any())
+        # Every collected frame is written or held back.
+        total_written = sum(len(r) for r in written) + len(rows)
+        assert total_written + writer.pending_frames == 2 * (b + 1) * T
+        written.append(rows)
+        all_ids += rows[TRAJ_KEY].unique().tolist()
+    assert writer.pending_frames == unfinished[1] == 5
+    assert len(all_ids) == len(set(all_ids)) == 7 == next_id
+    rows = torch.cat(written)
+    # Control: the stateless conversion cuts env 0's 13-step episode (t = 11..23) in two.
+    old = torch.cat([batch_to_replay(streams[:, b * T:(b + 1) * T], 100 * b, ["episode"])[0]
+                     for b in range(3)])
+    assert len(old[TRAJ_KEY][(old["episode"] == 2)].unique()) > 2
+    assert len(rows[TRAJ_KEY][(rows["env"] == 0) & (rows["episode"] == 2)].unique()) == 1
+
+
+def test_replay_writer_batch_starting_with_an_episode():
+    # One env, T = 10: the first episode ends at the batch's last step, so batch 1 starts
+    # with a reset and nothing is glued; a 25-step episode then writes nothing until it ends.
+    stream = episode_stream([10, 10, 25], 5, 50, 0)
+    writer = ReplayWriter(["t", "episode"])
+    rows0, next_id = writer.write(stream[:10], 0)  # a [T] batch (one env)
+    assert rows0["t"].tolist() == list(range(10)) and writer.pending_frames == 0
+    rows1, next_id = writer.write(stream[10:20], next_id)
+    assert rows1["t"].tolist() == list(range(10, 20))
+    assert rows0[TRAJ_KEY].unique().tolist() == [0] and rows1[TRAJ_KEY].unique().tolist() == [1]
+    for b in (2, 3):
+        empty, next_id = writer.write(stream[b * 10:(b + 1) * 10], next_id)
+        assert empty.shape == (0,) and empty[TRAJ_KEY].dtype == torch.int64 and next_id == 2
+    assert writer.pending_frames == 20
+    rows4, next_id = writer.write(stream[40:50], next_id)
+    assert rows4["t"].tolist() == list(range(20, 45)) and rows4[TRAJ_KEY].unique().tolist() == [2]
+    assert writer.pending_frames == 5 and next_id == 3
+    # A held-back tail whose env restarts (is_init, no done) is written as its own piece.
+    restart = episode_stream([4], 6, 10, 0)
+    rows5, next_id = writer.write(restart, next_id)
+    assert rows5[TRAJ_KEY].tolist() == [3] * 5 + [4] * 4 and writer.pending_frames == 6
+    with pytest.raises(ValueError, match="env streams"):
+        writer.write(torch.stack([restart, restart]), next_id)
+    writer.reset()
+    assert writer.pending_frames == 0
+
+
+def test_env_seeds_are_distinct_across_runs_envs_and_phases():
+    seeds = [s for run in range(10) for phase in range(4) for s in env_seeds(run, 4, phase)]
+    assert len(seeds) == len(set(seeds)) == 160
+    assert all(isinstance(s, int) and 0 <= s < 2**32 for s in seeds)
+    assert env_seeds(3, 4, 2) == env_seeds(3, 4, 2)
+    assert env_seeds(0, 2)[1] != env_seeds(1, 2)[0]  # was seed + k: both 1
+    # Not the entropy of the workers' RNG seeds either (SeedSequence pads to 4 words with
+    # zeros: [seed, 1, k, 0] would be worker_seed(seed, 1, k)).
+    workers = {worker_seed(run, w, phase) for run in range(10) for w in range(4)
+               for phase in range(4)}
+    assert not workers & set(seeds)
+    factories = make_env_factories("dmc:cartpole-balance", num_workers=2, envs_per_worker=2,
+                                   seed=5, primer=None, phase=1)
+    assert [f.seeds for f in factories] == [tuple(env_seeds(5, 4, 1)[:2]),
+                                           tuple(env_seeds(5, 4, 1)[2:])]
 
 
 def test_without_unique_ids_slices_would_cross_workers():
