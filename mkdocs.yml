@@ -38,6 +38,7 @@ nav:
       - MSPP in your TorchRL pipeline: guides/compose.md
       - How the paper maps to the code: guides/paper_map.md
       - Examples: guides/examples.md
+  - "Results: MSPP vs Dreamer vs PlaNet": results.md
   - Deviations from the paper: deviations.md
   - API reference:
       - mspp_torchrl.envs: api/envs.md
