@@ -31,10 +31,8 @@ from pathlib import Path
 import torch
 
 
-def evaluate(cfg, world_model, planner, episodes: int, seed: int) -> list[float]:
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from mspp_torchrl.config import episode_limit
+def _acting_env(cfg, world_model, planner, seed: int):
+    """The run's task (seeded) with the belief primer, and the real-world policy."""
     from mspp_torchrl.envs import make_env
     from mspp_torchrl.policy import make_real_world_policy
 
@@ -42,6 +40,15 @@ def evaluate(cfg, world_model, planner, episodes: int, seed: int) -> list[float]
                    image_size=cfg.image_size)
     policy = make_real_world_policy(world_model, planner, observation_key=env.base_env.obs_key)
     env.append_transform(policy.make_tensordict_primer())
+    return env, policy
+
+
+def evaluate(cfg, world_model, planner, episodes: int, seed: int) -> list[float]:
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from mspp_torchrl.config import episode_limit
+
+    env, policy = _acting_env(cfg, world_model, planner, seed)
     limit = episode_limit(env)
     returns = []
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
@@ -57,14 +64,9 @@ def open_loop_check(cfg, world_model, planner, seed: int, steps: int) -> dict[st
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from mspp_torchrl.config import episode_limit
-    from mspp_torchrl.envs import make_env
-    from mspp_torchrl.policy import make_real_world_policy
 
-    env = make_env(cfg.env, from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip, seed=seed,
-                   image_size=cfg.image_size)
+    env, policy = _acting_env(cfg, world_model, planner, seed)
     key = env.base_env.obs_key
-    policy = make_real_world_policy(world_model, planner, observation_key=key)
-    env.append_transform(policy.make_tensordict_primer())
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         traj = env.rollout(episode_limit(env), policy, break_when_any_done=True)
         obs = torch.cat([traj.get(key), traj.get(("next", key))[-1:]])  # o_0..o_T

@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from mspp_torchrl import reporting
+from mspp_torchrl.config import RESUMABLE_OVERRIDES
 
 #: The prepared studies. Each is data: the env, the preset, the budget, the steps at which the
 #: table reports the return, and extra overrides. The default runs on a 2-core CPU in hours;
@@ -144,8 +145,7 @@ def _command(run: Run, status: str) -> list[str]:
     base = [sys.executable, "-m", "mspp_torchrl.pipeline"]
     if status == "resume":
         # Only resumable fields may be repeated; the run's identity comes from its config.
-        keep = [o for o in run.overrides if o.split("=", 1)[0] in ("total_env_steps",
-                                                                   "num_threads", "progress")]
+        keep = [o for o in run.overrides if o.split("=", 1)[0] in RESUMABLE_OVERRIDES]
         return [*base, f"resume={run.run_dir}", *keep]
     return [*base, *run.overrides]
 
@@ -259,10 +259,13 @@ def _machine() -> str:
 def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command: str) -> Path:
     """Writes table.md, the plots and curves.csv from the runs' directories."""
     present = [r for r in runs if (r.run_dir / "metrics").is_dir()]
-    with_eval = [r for r in present if reporting.EVAL_MEAN in reporting.read_scalars(r.run_dir)]
+    # Every run's summary and scalars, read once.
+    summary_of = {r.label: _summary(r.run_dir) for r in present}
+    scalars_of = {r.label: reporting.read_scalars(r.run_dir) for r in present}
+    with_eval = [r for r in present if reporting.EVAL_MEAN in scalars_of[r.label]]
     steps = spec["report_steps"]
-    config = next((_summary(r.run_dir).get("config") for r in present
-                   if _summary(r.run_dir).get("config")), None) or {}
+    config = next((summary_of[r.label]["config"] for r in present
+                   if summary_of[r.label].get("config")), None) or {}
     budget = config.get("total_env_steps", spec["total_env_steps"])
     lines = [f"# Sample-efficiency study `{study}`", "",
              f"Task `{spec['env']}`, preset `{spec['preset']}`, budget "
@@ -281,7 +284,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
         if with_eval else {}
     for algo in dict.fromkeys(r.algo for r in runs):
         mine = [r for r in with_eval if r.algo == algo]
-        summaries = {r.seed: _summary(r.run_dir) for r in mine}
+        summaries = {r.seed: summary_of[r.label] for r in mine}
         finished = [r for r in mine if summaries[r.seed].get("status") == "finished"]
         finals = [summaries[r.seed]["final_eval"]["return_mean"] for r in finished]
         walls = [summaries[r.seed]["wall_time_s"] / 60 for r in finished]
@@ -301,7 +304,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
         lines.append(f"| {algo} | {len(finished)}/{total} | {final} | " + " | ".join(at)
                      + f" | {wall} |")
         for r in mine:
-            scalars = reporting.read_scalars(r.run_dir)
+            scalars = scalars_of[r.label]
             evals = scalars[reporting.EVAL_MEAN]
             last = evals.iloc[-1]
             state = summaries[r.seed].get("status", "running or interrupted")
@@ -322,7 +325,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     # Reference: the random-action seed episodes of every run (the same env and seeds).
     seed_episodes = int(config.get("seed_episodes", 0))
     random_returns = [float(v) for r in present
-                      for v in reporting.read_scalars(r.run_dir).get(
+                      for v in scalars_of[r.label].get(
                           "train/episode_return", {"value": []})["value"][:seed_episodes]]
     if random_returns:
         lines += ["", f"Random actions (the first {seed_episodes} episodes of every run, "
@@ -341,9 +344,9 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
               "train return | top-K share i=1/2/3/4 |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- |", *diagnostics]
     # Machine, versions, commit: from the runs themselves (what produced the numbers).
-    first = next((_summary(r.run_dir) for r in present if _summary(r.run_dir)), {})
-    commits = sorted({str(_summary(r.run_dir).get("git_commit")) for r in present
-                      if _summary(r.run_dir)})
+    first = next((summary_of[r.label] for r in present if summary_of[r.label]), {})
+    commits = sorted({str(summary_of[r.label].get("git_commit")) for r in present
+                      if summary_of[r.label]})
     lines += ["", "## Provenance", "",
               f"- machine: {_machine()}; one torch thread per run, "
               f"{first.get('device', 'cpu')}",
@@ -358,7 +361,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                             title=f"{spec['env']} ({spec['preset']} preset)")
         rows = ["algo,seed,step,eval_return_mean,eval_return_std"]
         for r in with_eval:
-            scalars = reporting.read_scalars(r.run_dir)
+            scalars = scalars_of[r.label]
             mean, std = scalars[reporting.EVAL_MEAN], scalars.get(reporting.EVAL_STD)
             stds = dict(zip(std["step"], std["value"])) if std is not None else {}
             rows += [f"{r.algo},{r.seed},{int(s)},{v:.3f},{stds.get(s, float('nan')):.3f}"
