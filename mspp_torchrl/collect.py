@@ -442,6 +442,14 @@ def collect_sync_episode(env: EnvBase, policy: nn.Module | None, limit: int) -> 
 
     Returns:
         The episode, ``[length]``.
+
+    Examples:
+        >>> from mspp_torchrl.collect import collect_sync_episode
+        >>> from mspp_torchrl.envs import make_env
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
+        >>> episode = collect_sync_episode(env, None, limit=125)  # random actions
+        >>> episode.shape, bool(episode["next", "done"][-1]), int(episode["is_init"].sum())
+        (torch.Size([125]), True, 1)
     """
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
