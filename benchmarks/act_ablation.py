@@ -102,6 +102,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="steps of the open-loop model check (0: skip)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
+    for name in ("episodes", "open_loop", "long_horizon"):
+        value, low = getattr(args, name), 1 if name == "episodes" else 0
+        if value < low:
+            print(f"--{name.replace('_', '-')}={value}: must be >= {low}", file=sys.stderr)
+            return 2
     os.environ.setdefault("MUJOCO_GL", "egl")
     torch.set_num_threads(1)
 

@@ -54,3 +54,7 @@ def test_planet_run_is_refused_with_the_argument_named(ablation, tmp_path, capsy
     assert "run_dir=" in capsys.readouterr().err
     assert ablation.main([str(tmp_path / "missing")]) == 2
     assert "no checkpoint.pt" in capsys.readouterr().err
+    assert ablation.main([str(run), "--episodes", "0"]) == 2
+    assert "--episodes=0: must be >= 1" in capsys.readouterr().err
+    assert ablation.main([str(run), "--open-loop", "-1"]) == 2
+    assert "--open-loop=-1: must be >= 0" in capsys.readouterr().err
