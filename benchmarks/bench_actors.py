@@ -3,8 +3,8 @@
 One run, the same world-model weights and the same start states for every variant, H = 15,
 paper sizes (state 30, belief 200, hidden 200; actor and value MLPs 3 x 200, ELU):
 
-- ``ours4``: :class:`~mspp_torchrl.objectives.PruningActorsLoss` with repeats (1, 2, 3, 4):
-  forward, one backward of the summed losses, per-agent grad clip (100), Adam steps
+- ``ours4``: [`PruningActorsLoss`][mspp_torchrl.objectives.PruningActorsLoss] with repeats (1, 2, 3,
+  4): forward, one backward of the summed losses, per-agent grad clip (100), Adam steps
   (lr 8e-5, eps 1e-7) for the stacked actors and the stacked values.
 - ``ours1``: the same with ``repeats=(1,)``.
 - ``torchrl1``: TorchRL's ``DreamerActorLoss`` + ``DreamerValueLoss`` for ONE actor, built as
@@ -17,7 +17,7 @@ paper sizes (state 30, belief 200, hidden 200; actor and value MLPs 3 x 200, ELU
 
 Ratios (targets): (a) ``ours4 / torchrl1`` (<= 1.0x), (b) ``ours4 / ours1`` (<= 1.6x). Next to
 each, the ratio of GEMM work (multiply-accumulates of forward + backward, counted from the
-modules' weights, see :func:`work_model`): four agents imagine four times as much, so at equal
+modules' weights, see `work_model`): four agents imagine four times as much, so at equal
 efficiency both ratios sit at that work ratio (4.0x; 3.59x if only deciding actors ran).
 
 The variants are interleaved (ABCABC..., order rotated every round) so a change of load on a
@@ -122,7 +122,7 @@ def _autocast(bf16: bool):
 # ----------------------------------------------------------------------------------------------
 # Our side
 class OursUpdate:
-    """One actor-critic update of all agents of a :class:`PruningActorsLoss`."""
+    """One actor-critic update of all agents of a `PruningActorsLoss`."""
 
     def __init__(self, loss: PruningActorsLoss, *, bf16: bool = False):
         self.loss = loss

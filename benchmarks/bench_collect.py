@@ -3,7 +3,8 @@
 The acting policy of ``train`` (encoder -> posterior -> fused CEM planner -> prior) with the
 ``cpu`` preset's sizes (``algo=mspp``, 4 pruning agents, J = 100, U = 4, horizon 8), untrained
 weights, on ``dmc:cartpole-balance`` states (500 agent steps per episode at frame skip 2),
-collected by each engine of :mod:`mspp_torchrl.collect` exactly as ``train`` does:
+collected by each engine of [`mspp_torchrl.collect`][mspp_torchrl.collect] exactly as ``train``
+does:
 
 * ``sync``: one episode at a time in this process, a fresh TorchRL ``Collector`` per episode;
 * ``multi``: a persistent ``MultiSyncCollector`` with ``--workers`` processes;

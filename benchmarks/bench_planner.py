@@ -1,7 +1,7 @@
 """Per-action latency of MSPPPlanner vs TorchRL's CEMPlanner over the same RSSM world model.
 
 Latents only: both planners get ``{state, belief}`` of one env (batch ``[]``) and roll the
-same :class:`~mspp_torchrl.world_model.RSSMWorldModel` prior (sampled transitions, as
+same [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel] prior (sampled transitions, as
 ``RSSMWorldModelEnv`` does by default) with J candidates, H steps, U iterations, top K.
 CEMPlanner goes through ``RSSMWorldModelEnv.rollout``; MSPPPlanner runs its own batched loop
 (``planet`` mode is the like-for-like comparison: iteration 0 from N(0, I); ``mspp`` mode

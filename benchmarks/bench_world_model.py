@@ -18,7 +18,7 @@ example's key names, joined by ``WorldModelWrapper``, trained by ``DreamerModelL
 defaults (free nats 3, per-step clamp). Its input carries the zero ``state``/``belief`` primer.
 
 Two more columns time prototypes of a faster ``RSSMWorldModel.observe`` (benchmark code, not
-the library's; see :func:`prototype_observe`): ``ours+unbind`` takes the per-step inputs with
+the library's; see `prototype_observe`): ``ours+unbind`` takes the per-step inputs with
 ``unbind`` instead of indexing inside the loop, ``ours+unbind+precompute`` also computes the
 embedding half of the posterior's first Linear (and the action half of the prior's) for all
 steps in one matmul before the loop. Both draw the same random numbers in the same order, so

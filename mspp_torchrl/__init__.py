@@ -2,8 +2,9 @@
 
 The public pieces, in the order data flows through them:
 
-- :func:`~mspp_torchrl.envs.make_env`: DMC / Gymnasium MuJoCo envs from pixels or states.
-- :func:`~mspp_torchrl.replay.make_sequence_replay`: ``[B, L]`` single-episode slices.
+- [`make_env`][mspp_torchrl.envs.make_env]: DMC / Gymnasium MuJoCo envs from pixels or states.
+- [`make_sequence_replay`][mspp_torchrl.replay.make_sequence_replay]: ``[B, L]`` single-episode
+  slices.
 - ``RSSMWorldModel``, ``WorldModelLoss``, ``RSSMWorldModelEnv``: the world model (paper Sec. 3.2).
 - ``ActionRepeat``, ``PruningActorsLoss``: the pruning agents (Sec. 3.3).
 - ``MSPPPlanner``, ``make_real_world_policy``: cross-entropy fusion and the acting policy
@@ -11,7 +12,8 @@ The public pieces, in the order data flows through them:
 - ``train(cfg)``: the whole training loop (Algorithm 2), also the ``mspp-train`` command.
 - ``ParallelCollector``, ``EnvFactory``, ``batch_to_replay``: collection with TorchRL's
   ``MultiSyncCollector`` / ``RayCollector`` (``collector=multi|ray``).
-- :mod:`mspp_torchrl.tabular`: the pruning-policy theory on finite MDPs (Sec. 3.3.1-3.3.3).
+- [`mspp_torchrl.tabular`][mspp_torchrl.tabular]: the pruning-policy theory on finite MDPs (Sec.
+  3.3.1-3.3.3).
 """
 
 from mspp_torchrl.collect import (

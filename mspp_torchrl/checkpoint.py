@@ -1,24 +1,29 @@
 """Crash-safe checkpoints: atomic writes, every RNG state, replay contents, log positions.
 
-A checkpoint is one ``torch.save`` file written atomically by :func:`atomic_save`: the bytes
-go to a temporary file in the same directory, are ``fsync``-ed, and ``os.replace`` swaps it
-for the old file (then the directory is ``fsync``-ed). A process killed at any moment, even
-half-way through a write, leaves either the previous checkpoint or the new one, never a
-torn file; stray ``*.tmp`` files are ignored and removed by the next write.
+A checkpoint is one ``torch.save`` file written atomically by
+[`atomic_save`][mspp_torchrl.checkpoint.atomic_save]: the bytes go to a temporary file in the same
+directory, are ``fsync``-ed, and ``os.replace`` swaps it for the old file (then the directory is
+``fsync``-ed). A process killed at any moment, even half-way through a write, leaves either the
+previous checkpoint or the new one, never a torn file; stray ``*.tmp`` files are ignored and removed
+by the next write.
 
-What a training checkpoint holds (see :mod:`mspp_torchrl.pipeline`): model and optimiser
-state dicts, the replay (:func:`replay_state`), every RNG (:func:`rng_state`: torch CPU and
-CUDA, numpy's global, python ``random``, and each env's own initial-state sampler via
-:func:`env_rng_state`), the loop counters, and the byte length of every CSV log file
-(:func:`log_positions`) so that a resumed run truncates them back (:func:`truncate_logs`)
-before appending, leaving no duplicated rows.
+What a training checkpoint holds (see [`mspp_torchrl.pipeline`][mspp_torchrl.pipeline]): model and
+    optimiser
+state dicts, the replay ([`replay_state`][mspp_torchrl.checkpoint.replay_state]), every RNG
+([`rng_state`][mspp_torchrl.checkpoint.rng_state]: torch CPU and CUDA, numpy's global, python
+``random``, and each env's own initial-state sampler via
+[`env_rng_state`][mspp_torchrl.checkpoint.env_rng_state]), the loop counters, and the byte length of
+every CSV log file ([`log_positions`][mspp_torchrl.checkpoint.log_positions]) so that a resumed run
+truncates them back ([`truncate_logs`][mspp_torchrl.checkpoint.truncate_logs]) before appending,
+leaving no duplicated rows.
 
 Replays: a state (in-memory) replay is saved whole with TorchRL's ``rb.state_dict()``. A
 pixel replay's ``LazyMemmapStorage`` already lives on disk inside the run directory; the
 checkpoint stores only its directory, length and write cursor, after ``fsync``-ing its files
-(:func:`flush_memmap`). Rows written after a checkpoint are simply overwritten by the resumed
-run; exact resumption therefore needs the ring buffer not to have wrapped over older rows
-since the checkpoint (always true while fewer than ``capacity`` transitions are stored).
+([`flush_memmap`][mspp_torchrl.checkpoint.flush_memmap]). Rows written after a checkpoint are simply
+overwritten by the resumed run; exact resumption therefore needs the ring buffer not to have wrapped
+over older rows since the checkpoint (always true while fewer than ``capacity`` transitions are
+stored).
 """
 
 from __future__ import annotations
@@ -99,7 +104,8 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Loads a checkpoint written by :func:`atomic_save` (on the CPU).
+    """Loads a checkpoint written by [`atomic_save`][mspp_torchrl.checkpoint.atomic_save] (on the
+    CPU).
 
     ``weights_only=False``: checkpoints hold numpy RNG states and python objects; load only
     files you wrote yourself.
@@ -140,7 +146,9 @@ def env_rng_state(env) -> dict[str, Any]:
 
 
 def set_env_rng_state(env, state: dict[str, Any]) -> None:
-    """Restores :func:`env_rng_state` output (the next reset draws what it would have)."""
+    """Restores [`env_rng_state`][mspp_torchrl.checkpoint.env_rng_state] output (the next reset
+    draws what it would have).
+    """
     base = getattr(env, "base_env", env)
     inner = base._env
     if state["kind"] == "dmc":
@@ -160,7 +168,8 @@ def rng_state(envs: dict[str, Any] | None = None) -> dict[str, Any]:
     """Every RNG state: torch (CPU, all CUDA devices), numpy global, ``random``, envs.
 
     Args:
-        envs: named envs whose own RNGs are saved too (:func:`env_rng_state`).
+        envs: named envs whose own RNGs are saved too
+            ([`env_rng_state`][mspp_torchrl.checkpoint.env_rng_state]).
 
     Examples:
         >>> state = rng_state()
@@ -180,7 +189,9 @@ def rng_state(envs: dict[str, Any] | None = None) -> dict[str, Any]:
 
 
 def set_rng_state(state: dict[str, Any], envs: dict[str, Any] | None = None) -> None:
-    """Restores :func:`rng_state` output (and the RNGs of the named ``envs``)."""
+    """Restores [`rng_state`][mspp_torchrl.checkpoint.rng_state] output (and the RNGs of the named
+    ``envs``).
+    """
     torch.set_rng_state(state["torch"])
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
@@ -214,7 +225,8 @@ def replay_state(rb, *, root: str | os.PathLike | None = None) -> dict[str, Any]
 
     In-memory storage: ``rb.state_dict()`` (the data included). Memory-mapped storage: its
     directory (relative to ``root`` when given, so a moved run directory still resumes),
-    length and writer cursor only, after :func:`flush_memmap`; the data stay where they are.
+    length and writer cursor only, after [`flush_memmap`][mspp_torchrl.checkpoint.flush_memmap]; the
+    data stay where they are.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -248,7 +260,8 @@ def replay_state(rb, *, root: str | os.PathLike | None = None) -> dict[str, Any]
 
 
 def load_replay_state(rb, state: dict[str, Any], *, root: str | os.PathLike | None = None):
-    """Restores :func:`replay_state` output into a fresh buffer of the same configuration.
+    """Restores [`replay_state`][mspp_torchrl.checkpoint.replay_state] output into a fresh buffer of
+    the same configuration.
 
     For a memmap state the fresh buffer's (still empty) storage is re-pointed at the saved
     directory; rows beyond the saved length are ignored and later overwritten.

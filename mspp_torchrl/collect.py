@@ -4,29 +4,31 @@
 through one of three engines, chosen by ``collector=`` in the config:
 
 * ``sync`` (default): one env in the training process; every collection phase is one whole
-  episode from a fresh TorchRL ``Collector`` (:func:`collect_sync_episode`).
-* ``multi``: TorchRL's :class:`~torchrl.collectors.MultiSyncCollector`, ``num_workers``
+  episode from a fresh TorchRL ``Collector``
+  ([`collect_sync_episode`][mspp_torchrl.collect.collect_sync_episode]).
+* ``multi``: TorchRL's `MultiSyncCollector`, ``num_workers``
   spawned processes, each running a ``Collector`` over ``envs_per_worker`` envs (a
   ``SerialEnv`` when more than one, so the planner plans for all of them in one batched call).
-* ``ray``: TorchRL's :class:`~torchrl.collectors.distributed.RayCollector` with
+* ``ray``: TorchRL's `RayCollector` with
   ``num_workers`` Ray actors laid out the same way, on a local Ray cluster or on the one at
   ``ray_address``.
 
-:class:`ParallelCollector` keeps the ``multi``/``ray`` collector alive across collection
-phases (spawning workers takes seconds), pushes the trained weights to the workers with the
-collector's own ``update_policy_weights_`` and shuts everything down at the end. Each worker
-builds its envs with a picklable :class:`EnvFactory` (own env seeds, the RSSM-belief primer
-appended, so every env carries its own RSSM state), and acts on a *copy* of the policy: the
-workers see new weights only when they are pushed, never half-way through a phase.
+[`ParallelCollector`][mspp_torchrl.collect.ParallelCollector] keeps the ``multi``/``ray`` collector
+alive across collection phases (spawning workers takes seconds), pushes the trained weights to the
+workers with the collector's own ``update_policy_weights_`` and shuts everything down at the end.
+Each worker builds its envs with a picklable [`EnvFactory`][mspp_torchrl.collect.EnvFactory] (own
+env seeds, the RSSM-belief primer appended, so every env carries its own RSSM state), and acts on a
+*copy* of the policy: the workers see new weights only when they are pushed, never half-way through
+a phase.
 
-:class:`ReplayWriter` turns the collected ``[..., T]`` batches of one run into replay rows
-whose ``("collector", "traj_ids")`` are unique across workers, envs and batches, one id per
-*whole* episode: every env's stream is split at episode starts, the unfinished episode at the
-end of a stream is held back and written, with its continuation in the next batch, once it
-ends; so the replay's ``SliceSampler`` never draws a slice across workers, envs or episodes,
+[`ReplayWriter`][mspp_torchrl.collect.ReplayWriter] turns the collected ``[..., T]`` batches of one
+run into replay rows whose ``("collector", "traj_ids")`` are unique across workers, envs and
+batches, one id per *whole* episode: every env's stream is split at episode starts, the unfinished
+episode at the end of a stream is held back and written, with its continuation in the next batch,
+once it ends; so the replay's ``SliceSampler`` never draws a slice across workers, envs or episodes,
 and an episode that runs past the end of a batch is one contiguous trajectory.
-:func:`batch_to_replay` is its stateless counterpart for a single batch (it also cuts at the
-batch's ends).
+[`batch_to_replay`][mspp_torchrl.collect.batch_to_replay] is its stateless counterpart for a single
+batch (it also cuts at the batch's ends).
 """
 
 from __future__ import annotations
@@ -76,12 +78,13 @@ def env_seeds(seed: int, num_envs: int, phase: int = 0) -> list[int]:
     """Seeds of the ``num_envs`` envs of a collector started after ``phase`` phases.
 
     Env ``k`` (worker ``k // envs_per_worker``, env ``k % envs_per_worker``) gets a seed in
-    ``[0, 2**32)`` derived with :class:`numpy.random.SeedSequence` from ``(seed, k, phase)``
-    (with a spawn key of its own, so it is not the entropy of :func:`worker_seed` either):
-    distinct envs, distinct runs of a multi-seed study (``seed + k`` would give the seed-0
-    run's env 1 the seed-1 run's env 0), and a collector restarted on resume does not replay
-    the initial states of the first episodes. Distinct ``(seed, k, phase)`` give distinct
-    seeds up to the (about ``n**2 / 2**33``) chance of a 32-bit hash collision.
+    ``[0, 2**32)`` derived with `numpy.random.SeedSequence` from ``(seed, k, phase)``
+    (with a spawn key of its own, so it is not the entropy of
+    [`worker_seed`][mspp_torchrl.collect.worker_seed] either): distinct envs, distinct runs of a
+    multi-seed study (``seed + k`` would give the seed-0 run's env 1 the seed-1 run's env 0), and a
+    collector restarted on resume does not replay the initial states of the first episodes. Distinct
+    ``(seed, k, phase)`` give distinct seeds up to the (about ``n**2 / 2**33``) chance of a 32-bit
+    hash collision.
 
     Examples:
         >>> env_seeds(0, 4) == env_seeds(0, 4)
@@ -101,7 +104,7 @@ def env_seeds(seed: int, num_envs: int, phase: int = 0) -> list[int]:
 def worker_seed(seed: int, worker: int, phase: int = 0) -> int:
     """Seed of worker ``worker``'s torch/numpy/``random`` RNGs (exploration and CEM noise).
 
-    Derived with :class:`numpy.random.SeedSequence` from ``(seed, worker, phase)``, so workers
+    Derived with `numpy.random.SeedSequence` from ``(seed, worker, phase)``, so workers
     draw independent noise streams (an unseeded process would start from torch's fixed
     default seed: every worker would draw the same noise).
 
@@ -116,18 +119,18 @@ def worker_seed(seed: int, worker: int, phase: int = 0) -> int:
 class EnvFactory:
     """Picklable env constructor for collector workers (the ``create_env_fn`` of one worker).
 
-    Calling it builds ``len(seeds)`` envs with :func:`~mspp_torchrl.envs.make_env` (one per
+    Calling it builds ``len(seeds)`` envs with [`make_env`][mspp_torchrl.envs.make_env] (one per
     seed), appends a clone of ``primer`` (the policy's
-    :meth:`~mspp_torchrl.policy.RealWorldPolicy.make_tensordict_primer`) to each, and returns
-    the env, or a ``SerialEnv`` over them when there are several (batch ``[len(seeds)]``).
-    Called in the worker process, it also prepares that process: ``num_threads`` torch
-    threads, torch/numpy/``random`` seeded with ``process_seed``, deterministic algorithms,
+    [`make_tensordict_primer`][mspp_torchrl.policy.RealWorldPolicy.make_tensordict_primer]) to each,
+    and returns the env, or a ``SerialEnv`` over them when there are several (batch
+    ``[len(seeds)]``). Called in the worker process, it also prepares that process: ``num_threads``
+    torch threads, torch/numpy/``random`` seeded with ``process_seed``, deterministic algorithms,
     and SIGINT ignored (``ignore_sigint``: Ctrl-C reaches the whole process group; the
     training process handles it and shuts the workers down).
 
     Args:
         env: task name, e.g. ``"dmc:cartpole-balance"``.
-        seeds: one seed per env (see :func:`env_seeds`).
+        seeds: one seed per env (see [`env_seeds`][mspp_torchrl.collect.env_seeds]).
         from_pixels: pixel observations.
         frame_skip: simulator steps per agent step.
         image_size: frame size for pixel envs.
@@ -199,8 +202,10 @@ def make_env_factories(
     image_size: int = 64,
     deterministic: bool = False,
 ) -> list[EnvFactory]:
-    """One :class:`EnvFactory` per worker, with the seeds of :func:`env_seeds` and
-    :func:`worker_seed` (one torch thread per worker, SIGINT ignored there).
+    """One [`EnvFactory`][mspp_torchrl.collect.EnvFactory] per worker, with the seeds of
+    [`env_seeds`][mspp_torchrl.collect.env_seeds] and
+    [`worker_seed`][mspp_torchrl.collect.worker_seed] (one torch thread per worker, SIGINT ignored
+    there).
 
     Args:
         env: task name.
@@ -251,8 +256,9 @@ def batch_to_replay(
     """Flattens one collected batch into 1-D replay rows with unique episode-piece ids.
 
     Stateless: an episode that runs past the end of the batch is cut there (its continuation
-    in the next batch gets a new id). ``train`` writes with :class:`ReplayWriter`, which holds
-    such tails back and writes every episode whole.
+    in the next batch gets a new id). ``train`` writes with
+    [`ReplayWriter`][mspp_torchrl.collect.ReplayWriter], which holds such tails back and writes
+    every episode whole.
 
     ``batch`` is ``[T]`` (one env) or ``[..., T]`` (e.g. ``[workers, envs, T]`` or
     ``[workers * envs, T]``); each leading index is one env's time-ordered stream. Every
@@ -299,10 +305,10 @@ def batch_to_replay(
 class ReplayWriter:
     """Writes the batches of one collector to the replay, one id per whole episode.
 
-    Stateful counterpart of :func:`batch_to_replay`, kept for the run (``train`` builds one
-    per ``train`` call, next to the persistent collector). ``batch`` is ``[T]`` or
-    ``[..., T]``; each leading index is one env's time-ordered stream, the same env in every
-    batch. Every stream is cut where an episode starts (``is_init``, or ``("next", "done")``
+    Stateful counterpart of [`batch_to_replay`][mspp_torchrl.collect.batch_to_replay], kept for the
+    run (``train`` builds one per ``train`` call, next to the persistent collector). ``batch`` is
+    ``[T]`` or ``[..., T]``; each leading index is one env's time-ordered stream, the same env in
+    every batch. Every stream is cut where an episode starts (``is_init``, or ``("next", "done")``
     at the step before). The steps after the stream's last episode start are held back
     unless its last step is ``done`` (the episode goes on in the next batch) and are put in
     front of the same stream in the next call, so an episode that crosses a batch end is
@@ -311,7 +317,9 @@ class ReplayWriter:
     ids are unique over workers, envs and batches, never shared by two episodes, and the
     replay's ``SliceSampler`` draws no slice across workers, envs or episodes.
 
-    Not written: held-back tails (:attr:`pending_frames`) until their episode ends; they are
+    Not written: held-back tails
+        ([`pending_frames`][mspp_torchrl.collect.ReplayWriter.pending_frames]) until their episode
+        ends; they are
     not checkpointed (a resumed run restarts the workers, whose envs begin new episodes, and
     gets a new writer). A stream whose first step is not an episode start and that has no
     held-back tail (a writer attached to a running collector) starts with a piece of its
@@ -497,23 +505,26 @@ def init_ray(address: str | None, num_cpus: int) -> bool:
 class ParallelCollector:
     """A ``MultiSyncCollector`` or ``RayCollector`` kept alive across collection phases.
 
-    Every worker runs a TorchRL ``Collector`` over its :class:`EnvFactory` env with a copy of
-    ``policy`` (on the CPU, exploration ``RANDOM``); a call to :meth:`next` returns one
-    synchronous batch of ``frames_per_env`` steps from every env of every worker, as
-    ``[num_workers * envs_per_worker, frames_per_env]`` (worker-major). Envs are reset only
-    when an episode ends (``reset_when_done``), so an episode may continue into the next
-    batch. The first ``init_random_frames`` frames (rounded up to whole batches) are collected
-    with uniformly random actions (the collectors' ``init_random_frames``).
+    Every worker runs a TorchRL ``Collector`` over its
+    [`EnvFactory`][mspp_torchrl.collect.EnvFactory] env with a copy of ``policy`` (on the CPU,
+    exploration ``RANDOM``); a call to [`next`][mspp_torchrl.collect.ParallelCollector.next] returns
+    one synchronous batch of ``frames_per_env`` steps from every env of every worker, as
+    ``[num_workers * envs_per_worker, frames_per_env]`` (worker-major). Envs are reset only when an
+    episode ends (``reset_when_done``), so an episode may continue into the next batch. The first
+    ``init_random_frames`` frames (rounded up to whole batches) are collected with uniformly random
+    actions (the collectors' ``init_random_frames``).
 
-    Weights: :meth:`push_weights` sends ``policy``'s current parameters and buffers through
+    Weights: [`push_weights`][mspp_torchrl.collect.ParallelCollector.push_weights] sends
+        ``policy``'s current parameters and buffers through
     the collector's ``update_policy_weights_`` (``SharedMemWeightSyncScheme`` for ``multi``,
     ``RayWeightSyncScheme`` for ``ray``). The workers act on a copy, not on the training
     modules, so they never see weights that were not pushed.
 
     Args:
         engine: ``"multi"`` or ``"ray"``.
-        env_factories: one env constructor per worker (:func:`make_env_factories`), all
-            with the same number of envs.
+        env_factories: one env constructor per worker
+            ([`make_env_factories`][mspp_torchrl.collect.make_env_factories]), all with the same
+            number of envs.
         policy: the acting policy (copied; the copy is what the workers run).
         frames_per_env: steps per env per batch (the episode limit in ``train``).
         init_random_frames: random-action frames at the start.

@@ -1,18 +1,20 @@
 """Training configuration: a Hydra structured config, three presets, validation.
 
-:class:`TrainConfig` is a dataclass registered in Hydra's ``ConfigStore`` (as TorchRL's own
-example scripts register theirs). Command lines are Hydra overrides::
+[`TrainConfig`][mspp_torchrl.config.TrainConfig] is a dataclass registered in Hydra's
+``ConfigStore`` (as TorchRL's own example scripts register theirs). Command lines are Hydra
+overrides::
 
     mspp-train env=dmc:cartpole-balance algo=dreamer seed=3 preset=cpu total_env_steps=20000
 
 ``env=dmc:cartpole-balance`` needs no quoting: ``:`` and ``-`` are legal in an unquoted
-Hydra value. A preset (``paper``, ``cpu``, ``debug``; :data:`PRESETS`) sets the defaults of
+Hydra value. A preset (``paper``, ``cpu``, ``debug``; `PRESETS`) sets the defaults of
 the fields it lists; every field given explicitly on the command line (or as a keyword of
-:func:`make_config`) wins over the preset, wherever it appears on the line.
+[`make_config`][mspp_torchrl.config.make_config]) wins over the preset, wherever it appears on the
+line.
 
-:func:`validate_config` checks every field before any work starts and raises
-:class:`ConfigError` whose one-line message starts with ``<field>=<value>``; the console
-script prints it and exits with status 2.
+[`validate_config`][mspp_torchrl.config.validate_config] checks every field before any work starts
+and raises [`ConfigError`][mspp_torchrl.config.ConfigError] whose one-line message starts with
+``<field>=<value>``; the console script prints it and exits with status 2.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ __all__ = [
 ALGOS = ("mspp", "dreamer", "planet")
 #: The supported TorchRL loggers.
 LOGGERS = ("csv", "tensorboard", "wandb")
-#: The collection engines (see :mod:`mspp_torchrl.collect`).
+#: The collection engines (see [`mspp_torchrl.collect`][mspp_torchrl.collect]).
 COLLECTORS = ("sync", "multi", "ray")
 
 _CONFIG_NAME = "mspp_train"
@@ -70,9 +72,10 @@ def _help(text: str, default: Any) -> Any:
 class TrainConfig:
     """Every setting of a training run (see ``docs/guides/presets.md`` for the table).
 
-    The dataclass defaults are the ``paper`` preset; :func:`make_config` (and the command
-    line) apply a preset on top of them, then the explicit overrides. Each field's help text
-    is in ``dataclasses.fields(TrainConfig)[i].metadata["help"]``.
+    The dataclass defaults are the ``paper`` preset;
+    [`make_config`][mspp_torchrl.config.make_config] (and the command line) apply a preset on top of
+    them, then the explicit overrides. Each field's help text is in
+    ``dataclasses.fields(TrainConfig)[i].metadata["help"]``.
 
     Examples:
         >>> cfg = TrainConfig()
@@ -267,8 +270,8 @@ def parse_overrides(argv: list[str]) -> TrainConfig:
 
     The preset named by ``preset=...`` (default ``cpu``) fills every field it lists that is
     not given explicitly; then the overrides are applied by Hydra's ``compose`` on the
-    structured :class:`TrainConfig` (types are checked by OmegaConf). ``resume=RUN_DIR``
-    reads the run's saved config instead; only :data:`RESUMABLE_OVERRIDES` may change
+    structured [`TrainConfig`][mspp_torchrl.config.TrainConfig] (types are checked by OmegaConf).
+    ``resume=RUN_DIR`` reads the run's saved config instead; only `RESUMABLE_OVERRIDES` may change
     with it (other fields may be repeated with their saved values).
 
     Args:
@@ -404,7 +407,8 @@ def config_from_dict(values: dict[str, Any] | DictConfig) -> TrainConfig:
     """A config from a (possibly partial) dict, type-checked by OmegaConf.
 
     The dict's ``preset`` (default: the dataclass default) supplies every field the dict does
-    not give, exactly as :func:`make_config` does; :func:`config_to_dict` output round-trips.
+    not give, exactly as [`make_config`][mspp_torchrl.config.make_config] does;
+    [`config_to_dict`][mspp_torchrl.config.config_to_dict] output round-trips.
 
     Examples:
         >>> cfg = make_config("debug", seed=7)
@@ -449,7 +453,7 @@ def _positive_float(cfg: TrainConfig, name: str, *, allow_zero: bool = False) ->
 
 
 def episode_limit(env) -> int:
-    """Agent steps of a full episode of a :func:`~mspp_torchrl.envs.make_env` env.
+    """Agent steps of a full episode of a [`make_env`][mspp_torchrl.envs.make_env] env.
 
     DMC tasks end after their step limit (1000 simulator steps for the suite's tasks);
     Gymnasium tasks after their ``TimeLimit`` (they may terminate earlier).
@@ -471,11 +475,12 @@ def episode_limit(env) -> int:
 
 
 def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
-    """Checks every field; raises :class:`ConfigError` naming the first bad one.
+    """Checks every field; raises [`ConfigError`][mspp_torchrl.config.ConfigError] naming the first
+    bad one.
 
     Checked: ``env`` (builds it once when ``check_env``; ``from_pixels=True`` also renders a
     frame), ``algo``, ``preset``, ``repeats`` (via
-    :func:`~mspp_torchrl.objectives.validate_repeats`), positive sizes and budgets,
+    [`validate_repeats`][mspp_torchrl.objectives.validate_repeats]), positive sizes and budgets,
     ``2 <= top_k <= num_candidates``, ``num_candidates >= len(repeats)`` for ``mspp``,
     ``seq_len`` at most the episode length and the replay capacity, learning rates and
     clips, ``gamma``/``lmbda`` in [0, 1], ``device`` (CUDA present when asked for),

@@ -1,7 +1,7 @@
 """``make demo``: a short MSPP run on state cartpole-balance, then where its outputs are.
 
 Runs the ``cpu`` preset of ``algo=mspp`` on ``dmc:cartpole-balance`` for
-:data:`DEMO_ENV_STEPS` environment steps (5 random seed episodes + 5 trained episodes of 500
+`DEMO_ENV_STEPS` environment steps (5 random seed episodes + 5 trained episodes of 500
 steps), evaluates at the end, and prints the final evaluation return and the paths of the
 learning-curve PNG, the evaluation video and the checkpoint. Measured on 2 CPU cores: 4 min
 35 s wall (4.4 min of training) while another single-threaded job ran beside it. A first,

@@ -1,10 +1,12 @@
 """The MSPP training loop (paper Algorithm 2) and the ``mspp-train`` console script.
 
-:func:`train` reads top to bottom in labelled blocks: *build*, *collect* (TorchRL
+[`train`][mspp_torchrl.pipeline.train] reads top to bottom in labelled blocks: *build*, *collect*
+(TorchRL
 collectors: one episode per phase in this process with ``collector=sync``, or
 ``num_workers * envs_per_worker`` episodes' worth per phase from TorchRL's
 ``MultiSyncCollector`` / ``RayCollector`` with ``collector=multi|ray``; see
-:mod:`mspp_torchrl.collect`), *world model*, *imagine* + *actor-critic*, *plan* (the acting
+[`mspp_torchrl.collect`][mspp_torchrl.collect]), *world model*, *imagine* + *actor-critic*, *plan*
+(the acting
 policy: encoder -> posterior -> planner -> prior), *evaluate*, *log* and *checkpoint*. The
 three algorithms share it:
 
@@ -223,7 +225,7 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     the function returns with ``status="interrupted"``; ``cfg.resume = run_dir`` continues.
 
     Args:
-        cfg: a :class:`~mspp_torchrl.config.TrainConfig` (or its dict form); validated first.
+        cfg: a [`TrainConfig`][mspp_torchrl.config.TrainConfig] (or its dict form); validated first.
 
     Returns:
         The summary (also written to ``summary.json`` when the budget is reached), with

@@ -1,9 +1,9 @@
 """The acting policy for a real environment: filter the RSSM, plan, carry the belief.
 
-:func:`make_real_world_policy` wraps a world model and a planner (usually an
-:class:`~mspp_torchrl.planners.MSPPPlanner`) into a TensorDict module for TorchRL's
-``env.rollout``, :class:`~torchrl.collectors.Collector` and
-:class:`~torchrl.collectors.MultiSyncCollector` (Algorithm 2, lines 19-21). At step t:
+[`make_real_world_policy`][mspp_torchrl.policy.make_real_world_policy] wraps a world model and a
+planner (usually an [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner]) into a TensorDict module for
+TorchRL's ``env.rollout``, `Collector` and
+`MultiSyncCollector` (Algorithm 2, lines 19-21). At step t:
 
 ========================  =============================================================
 reads                     ``observation`` o_t, ``is_init``, ``belief`` h_t (carried)
@@ -16,8 +16,9 @@ reads                     ``observation`` o_t, ``is_init``, ``belief`` h_t (carr
 ========================  =============================================================
 
 The env must carry ``belief`` from step to step: append
-:meth:`RealWorldPolicy.make_tensordict_primer` to it (as for TorchRL's ``LSTMModule``), and
-an :class:`~torchrl.envs.transforms.InitTracker` so that the policy sees episode starts.
+[`make_tensordict_primer`][mspp_torchrl.policy.RealWorldPolicy.make_tensordict_primer]'s
+primer to it (as for TorchRL's ``LSTMModule``), and an ``InitTracker`` so that the policy sees
+episode starts.
 """
 
 from __future__ import annotations
@@ -44,10 +45,10 @@ class RealWorldPolicy(TensorDictModuleBase):
     without dequantisation noise (the centre of each bin, the noise's mean).
 
     Args:
-        world_model: the :class:`~mspp_torchrl.world_model.RSSMWorldModel` (``encode``,
+        world_model: the [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel] (``encode``,
             ``posterior_step``, ``prior_step``, ``belief_dim``).
         planner: a module with ``plan(state, belief) -> (action, metrics)`` (an
-            :class:`~mspp_torchrl.planners.MSPPPlanner`); its ``metric_keys`` are
+            [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner]); its ``metric_keys`` are
             written too.
         observation_key: key of o_t (``"pixels"`` for pixel envs).
         is_init_key: key of the episode-start flag (TorchRL's ``InitTracker``).
@@ -108,7 +109,7 @@ class RealWorldPolicy(TensorDictModuleBase):
         ]
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
-        """A :class:`~torchrl.envs.transforms.TensorDictPrimer` that zero-fills ``belief``.
+        """A `TensorDictPrimer` that zero-fills ``belief``.
 
         Append it to the env (or pass it to a collector's env) so that resets allocate and
         zero the belief and ``step_mdp`` carries ``("next", "belief")`` to the next step.
@@ -180,11 +181,12 @@ def make_real_world_policy(
     belief_key: NestedKey = "belief",
     action_key: NestedKey = "action",
 ) -> RealWorldPolicy:
-    """Builds the acting policy for a real env (see :class:`RealWorldPolicy`).
+    """Builds the acting policy for a real env (see
+    [`RealWorldPolicy`][mspp_torchrl.policy.RealWorldPolicy]).
 
     Args:
-        world_model: the :class:`~mspp_torchrl.world_model.RSSMWorldModel`.
-        planner: the planner (an :class:`~mspp_torchrl.planners.MSPPPlanner`).
+        world_model: the [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel].
+        planner: the planner (an [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner]).
         observation_key: key of o_t (``"pixels"`` for pixel envs).
         is_init_key: key of the episode-start flag.
         state_key: output key of s_t.

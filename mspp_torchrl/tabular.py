@@ -314,7 +314,8 @@ def pruning_policy_improvement(Q: Any, *, atol: float = 0.0) -> Any:
 
 @dataclass(frozen=True)
 class PolicyIterationStep:
-    """One evaluated policy in :func:`pruning_policy_iteration`'s history.
+    """One evaluated policy in
+    [`pruning_policy_iteration`][mspp_torchrl.tabular.pruning_policy_iteration]'s history.
 
     Attributes:
         policy: The policy ``pi_n^i`` that was evaluated, shape ``[S]``.
@@ -329,13 +330,14 @@ class PolicyIterationStep:
 
 @dataclass(frozen=True)
 class PruningPolicyIterationResult:
-    """Result of :func:`pruning_policy_iteration`.
+    """Result of [`pruning_policy_iteration`][mspp_torchrl.tabular.pruning_policy_iteration].
 
     Attributes:
         policy: Stable (optimal) repeat-i policy, shape ``[S]``.
         q: Its action values ``Q^{pi_*^i}``, shape ``[S, A]``.
         v: Its values ``V(s) = Q(s, pi(s))`` at decision states, shape ``[S]``.
-        history: One :class:`PolicyIterationStep` per evaluated policy, last one is ``policy``.
+        history: One [`PolicyIterationStep`][mspp_torchrl.tabular.PolicyIterationStep] per evaluated
+            policy, last one is ``policy``.
         iterations: Number of evaluate/improve rounds (``len(history)``).
     """
 
@@ -348,7 +350,7 @@ class PruningPolicyIterationResult:
 
 @dataclass(frozen=True)
 class ValueIterationResult:
-    """Result of :func:`value_iteration`.
+    """Result of [`value_iteration`][mspp_torchrl.tabular.value_iteration].
 
     Attributes:
         policy: Greedy policy of the final ``q``, shape ``[S]``.
@@ -395,7 +397,7 @@ def pruning_policy_iteration(
         eval_max_iter: Maximum number of sweeps per evaluation.
 
     Returns:
-        A :class:`PruningPolicyIterationResult`.
+        A [`PruningPolicyIterationResult`][mspp_torchrl.tabular.PruningPolicyIterationResult].
 
     Raises:
         ValueError: If an argument has the wrong shape or value.
@@ -459,7 +461,8 @@ def value_iteration(
         max_iter: Maximum number of sweeps.
 
     Returns:
-        A :class:`ValueIterationResult` with the optimal ``q``, ``v`` and greedy ``policy``.
+        A [`ValueIterationResult`][mspp_torchrl.tabular.ValueIterationResult] with the optimal
+        ``q``, ``v`` and greedy ``policy``.
 
     Raises:
         ValueError: If an argument has the wrong shape or value.

@@ -22,7 +22,7 @@ class ActionRepeat(TensorDictModuleBase):
     the outputs of the last decision step are written again (the pruning plan
     ``a_tau^i = (a, a, ..., a)`` of Eq. 2). The schedule lives in the tensordict, so the
     wrapper works inside ``env.rollout``, inside
-    :class:`~mspp_torchrl.world_model.RSSMWorldModelEnv` and with TorchRL collectors:
+    [`RSSMWorldModelEnv`][mspp_torchrl.world_model.RSSMWorldModelEnv] and with TorchRL collectors:
 
     - ``(cache_key, "phase")``: int64 ``[*batch, 1]``, steps since the last decision
       (0 at decision steps), written at every step;
@@ -30,7 +30,7 @@ class ActionRepeat(TensorDictModuleBase):
 
     TorchRL's ``step_mdp`` carries these root entries to the next step. The schedule restarts
     where the entries are absent (a fresh rollout) and where ``init_key`` is ``True`` (an
-    episode start marked by TorchRL's :class:`~torchrl.envs.transforms.InitTracker`; attach
+    episode start marked by TorchRL's `InitTracker`; attach
     one to real envs, since collectors keep root entries across resets). The policy is called
     only when some batch entry decides; entries that do not decide get the cached outputs.
     ``repeat=1`` calls the policy at every step and returns its outputs unchanged.

@@ -78,7 +78,7 @@ def _zero_noise():
     """Posterior/prior sampling noise and pixel dequantisation noise set to zero.
 
     TorchRL's ``RSSMPrior``/``RSSMPosterior`` draw with ``torch.randn_like`` and
-    :func:`preprocess_pixels` with ``torch.rand_like``; both are looked up on ``torch`` at call
+    `preprocess_pixels` with ``torch.rand_like``; both are looked up on ``torch`` at call
     time, so patching them makes the whole loss deterministic (states = means).
     """
     with pytest.MonkeyPatch.context() as mp:

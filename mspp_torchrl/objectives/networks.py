@@ -185,6 +185,8 @@ class PruningValues(nn.Module):
     def forward(
         self, state: torch.Tensor, belief: torch.Tensor, *, agent_dim: bool = False
     ) -> torch.Tensor:
-        """``[n, *batch, 1]`` values (inputs laid out as in :meth:`PruningActors.forward`)."""
+        """``[n, *batch, 1]`` values (inputs laid out as in
+        [`PruningActors.forward`][mspp_torchrl.objectives.PruningActors.forward]).
+        """
         x = torch.cat([state, belief], dim=-1)
         return self.net(_per_agent(x, self.n, agent_dim))

@@ -79,15 +79,15 @@ class PruningActorsLoss(LossModule):
     """Actor and value losses of every pruning agent (Eq. 17-21), in one batched computation.
 
     Holds one tanh-Gaussian actor and one value network per repeat (stacked weights, see
-    :class:`~mspp_torchrl.objectives.PruningActors`). The input is a batch of posterior
+    [`PruningActors`][mspp_torchrl.objectives.PruningActors]). The input is a batch of posterior
     latents (any batch shape, e.g. ``batch["next"]`` of shape ``[B, L]`` after
-    :class:`~mspp_torchrl.world_model.WorldModelLoss`); they are detached and used as start
-    states. All agents imagine together: the loop runs over the H imagined steps, never over
+    [`WorldModelLoss`][mspp_torchrl.world_model.WorldModelLoss]); they are detached and used as
+    start states. All agents imagine together: the loop runs over the H imagined steps, never over
     agents.
 
     - Targets: ``V_lambda`` (Eq. 17-18), from the mean predicted rewards and the agent's own
       value of the next states, bootstrapped with its value at the horizon
-      (:func:`~mspp_torchrl.functional.lambda_return`).
+      ([`lambda_return`][mspp_torchrl.functional.lambda_return]).
     - ``loss_actor_<i>`` (Eq. 20): ``-mean(V_lambda)`` over start states and imagined steps,
       gradients through the frozen dynamics (world-model and value parameters get none).
       A repeated action *is* the decision-step action, so its gradient flows back to that
@@ -99,11 +99,12 @@ class PruningActorsLoss(LossModule):
       estimate).
 
     Agent i's losses depend on agent i's parameters only, so summing all entries and calling
-    ``backward`` once trains every agent independently; use :meth:`clip_grad_norm_` to clip
-    each agent's gradient on its own.
+    ``backward`` once trains every agent independently; use
+    [`clip_grad_norm_`][mspp_torchrl.objectives.PruningActorsLoss.clip_grad_norm_] to clip each
+    agent's gradient on its own.
 
     Args:
-        world_model: the (shared) :class:`~mspp_torchrl.world_model.RSSMWorldModel`; it is
+        world_model: the (shared) [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel]; it is
             not registered as a submodule, so ``loss.parameters()`` are the agents' only.
         repeats: the repeat i of each agent (paper: ``(1, 2, 3, 4)``).
         horizon: imagination horizon H (15).
@@ -137,7 +138,7 @@ class PruningActorsLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable tensordict keys (set with :meth:`set_keys`).
+        """Configurable tensordict keys (set with `set_keys`).
 
         Attributes:
             state: the posterior state read as start state. Defaults to ``"state"``.
@@ -219,7 +220,7 @@ class PruningActorsLoss(LossModule):
             prior_noise: standard-normal prior noise ``[n_agents, N, H, state_dim]``.
 
         Returns:
-            An :class:`Imagination`.
+            An [`Imagination`][mspp_torchrl.objectives.Imagination].
         """
         wm = self.world_model
         n, horizon = self.n_agents, self.horizon
@@ -275,7 +276,7 @@ class PruningActorsLoss(LossModule):
         )
 
     def losses(self, imagination: Imagination) -> TensorDict:
-        """The output tensordict of :meth:`forward` from a given :class:`Imagination`."""
+        """``forward``'s output for an [`Imagination`][mspp_torchrl.objectives.Imagination]."""
         # Targets from the mean rewards and v(s_1..s_H): gradients reach the states (Dreamer's
         # actor gradient through the dynamics) but not the value parameters.
         target = lambda_return(

@@ -1,6 +1,6 @@
 """Cross-entropy fusion of the pruning agents (paper Sec. 3.4, Algorithm 1) as a TorchRL planner.
 
-:class:`MSPPPlanner` is a :class:`~torchrl.modules.planners.MPCPlannerBase`: given the latent
+[`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] is a `MPCPlannerBase`: given the latent
 ``state`` s_t and ``belief`` h_t of the current step it runs the cross-entropy method over
 action sequences in the learned world model and writes the first action of the refined plan.
 Iteration 0 draws its candidates from the pruning agents (``mode="mspp"``) or from N(0, I)
@@ -133,7 +133,7 @@ class FusedRSSM:
     """``RSSMWorldModel.prior_step`` + ``reward`` over a horizon with fewer tensor ops.
 
     The same weights (read from the model at every call, never copied) and the same maths as
-    TorchRL's :class:`~torchrl.modules.RSSMPrior` (Linear-ELU projector, ``GRUCell``,
+    TorchRL's `RSSMPrior` (Linear-ELU projector, ``GRUCell``,
     Linear-ELU-Linear head, ``softplus`` scale clamped below) followed by the reward MLP, but:
     the GRU gates are updated in place (one ``sigmoid`` over both r and z, ``lerp`` for the
     new belief), the prior std is computed only when the prior is sampled (and on a contiguous
@@ -141,10 +141,11 @@ class FusedRSSM:
     ``expm1``, and the state noise is drawn in the same order as ``RSSMPrior`` draws it, so a
     sampled rollout matches ``prior_step`` under the same seed. Built only for a world model
     whose ``prior_step``/``reward`` are ``RSSMWorldModel``'s own and whose layers have the
-    expected layout (:meth:`from_world_model` returns ``None`` otherwise).
+    expected layout ([`from_world_model`][mspp_torchrl.planners.mspp.FusedRSSM.from_world_model]
+    returns ``None`` otherwise).
 
     Args:
-        world_model: the :class:`~mspp_torchrl.world_model.RSSMWorldModel`.
+        world_model: the [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel].
 
     Examples:
         >>> from mspp_torchrl.world_model import RSSMWorldModel
@@ -301,7 +302,7 @@ class MSPPPlanner(MPCPlannerBase):
     in the paper's reference code).
 
     Diagnostics (``mspp`` and ``planet``), written under ``metrics_key`` and kept in
-    :attr:`last_metrics`:
+    `last_metrics`:
 
     * ``return`` ``[*batch, 1]``: predicted return of the chosen plan mu_{0:H}, rolled
       through the prior *mean* (one extra deterministic rollout per call);
@@ -318,12 +319,12 @@ class MSPPPlanner(MPCPlannerBase):
 
     Args:
         env: the latent environment (a batch-unlocked
-            :class:`~mspp_torchrl.world_model.RSSMWorldModelEnv`): gives the action spec and,
-            unless ``world_model`` is given, the world model. Built from ``world_model``
+            [`RSSMWorldModelEnv`][mspp_torchrl.world_model.RSSMWorldModelEnv]): gives the action
+            spec and, unless ``world_model`` is given, the world model. Built from ``world_model``
             when omitted.
         world_model: the model whose ``prior_step(state, belief, action, noise)`` and
             ``reward(state, belief)`` are rolled out (default ``env.world_model``).
-        agents: a :class:`~mspp_torchrl.objectives.PruningActors`, an object whose
+        agents: a [`PruningActors`][mspp_torchrl.objectives.PruningActors], an object whose
             ``.actors`` is one (e.g. ``PruningActorsLoss``), or ``None`` (``planet``).
         mode: ``"mspp"``, ``"planet"`` or ``"dreamer"``.
         planning_horizon: H, steps per candidate (8).
@@ -343,10 +344,10 @@ class MSPPPlanner(MPCPlannerBase):
         belief_key: input key of h_t.
         action_key: output key of the action.
         metrics_key: key under which the diagnostics are written (``None``: not written).
-        fused: roll the prior with :class:`~mspp_torchrl.planners.mspp.FusedRSSM`, a
+        fused: roll the prior with [`FusedRSSM`][mspp_torchrl.planners.mspp.FusedRSSM], a
             fused equivalent of ``RSSMWorldModel.prior_step``/``reward`` (same weights,
             same maths, fewer tensor ops). ``None`` (default) uses it when the world model
-            is a plain :class:`~mspp_torchrl.world_model.RSSMWorldModel`; ``False`` always
+            is a plain [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel]; ``False`` always
             calls ``prior_step``/``reward``.
 
     Raises:

@@ -27,7 +27,7 @@ class RSSMWorldModelEnv(ModelBasedEnvBase):
     real ``done`` flags would be overwritten.
 
     Args:
-        world_model: the :class:`~mspp_torchrl.world_model.RSSMWorldModel`.
+        world_model: the [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel].
         sample_prior: sample ``s_{t+1}`` from the prior (``True``, as in Dreamer's imagination)
             or take the prior mean.
         noise_key: if set and present in the input of a step, that entry is used as the

@@ -33,10 +33,10 @@ class WorldModelLoss(LossModule):
     """Negative ELBO of the RSSM (paper Eq. 1): reconstruction + reward NLL + clipped KL.
 
     Input: a ``[*batch, L]`` tensordict of consecutive transitions of one episode (as a
-    :class:`~torchrl.data.SliceSampler` gives): the observation ``o_t``, ``action`` ``a_t``,
+    `SliceSampler` gives): the observation ``o_t``, ``action`` ``a_t``,
     ``("next", observation)`` ``o_{t+1}`` and ``("next", "reward")`` ``r_{t+1}``. The model
     filters from ``o_0`` (zero belief, like the acting policy at an episode start) through the
-    L actions (see :meth:`RSSMWorldModel.observe`).
+    L actions (see [`RSSMWorldModel.observe`][mspp_torchrl.world_model.RSSMWorldModel.observe]).
 
     Each term is averaged over batch and time and summed over its own dims only, so its value
     does not depend on the batch size (TorchRL's ``DreamerModelLoss`` also sums a state
@@ -51,10 +51,10 @@ class WorldModelLoss(LossModule):
     The output also holds the unclipped ``kl`` as a detached metric. The detached posterior
     latents are written into the input tensordict at ``("next", state)`` and
     ``("next", belief)`` (shape ``[*batch, L, dim]``): the start states of imagination, read
-    by :class:`~mspp_torchrl.objectives.PruningActorsLoss` from ``batch["next"]``.
+    by [`PruningActorsLoss`][mspp_torchrl.objectives.PruningActorsLoss] from ``batch["next"]``.
 
     Args:
-        world_model: the :class:`RSSMWorldModel`.
+        world_model: the [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel].
         free_nats: lower clip of the per-step KL (3 in the paper's code).
         kl_scale: weight of the KL term.
         reward_scale: weight of the reward term.
@@ -82,7 +82,7 @@ class WorldModelLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable tensordict keys (set with :meth:`set_keys`).
+        """Configurable tensordict keys (set with `set_keys`).
 
         Attributes:
             observation: observation entry, read at the root (o_0) and under ``"next"``.

@@ -1,7 +1,7 @@
 """Small networks of the world model: MLP encoder/decoder for state observations, reward head.
 
-Pixel observations use TorchRL's own :class:`~torchrl.modules.ObsEncoder` /
-:class:`~torchrl.modules.ObsDecoder` (the PlaNet/Dreamer-v1 convolutional pair); state
+Pixel observations use TorchRL's own `ObsEncoder` /
+`ObsDecoder` (the PlaNet/Dreamer-v1 convolutional pair); state
 observations use the MLPs below, which follow the same call signatures so the world model
 treats both kinds alike.
 """
@@ -22,7 +22,7 @@ def mlp(in_features: int, out_features: int, *, hidden: int, layers: int) -> nn.
         layers: number of hidden layers (0 gives a single linear map).
 
     Returns:
-        The network as an :class:`torch.nn.Sequential`.
+        The network as an `torch.nn.Sequential`.
 
     Examples:
         >>> net = mlp(4, 2, hidden=8, layers=2)

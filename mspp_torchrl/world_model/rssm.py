@@ -3,8 +3,8 @@
 Deterministic belief ``h_{t+1} = GRU(h_t, s_t, a_t)``, stochastic state from the prior
 ``p(s_{t+1} | h_{t+1})`` or the posterior ``q(s_{t+1} | h_{t+1}, e(o_{t+1}))``, an observation
 decoder ``p(o_t | s_t, h_t)`` and a reward head ``p(r_t | s_t, h_t)``, both unit-variance Gaussians
-read by their means. The transition cells are TorchRL's :class:`~torchrl.modules.RSSMPrior` and
-:class:`~torchrl.modules.RSSMPosterior`; this module adds the plain-tensor loops around them
+read by their means. The transition cells are TorchRL's `RSSMPrior` and
+`RSSMPosterior`; this module adds the plain-tensor loops around them
 (any batch shape, explicit noise for reproducible comparisons).
 """
 
@@ -62,7 +62,9 @@ def preprocess_pixels(
 
 
 class Posterior(NamedTuple):
-    """Latents of :meth:`RSSMWorldModel.observe`, each ``[*batch, L, dim]`` for steps 1..L."""
+    """Latents of [`RSSMWorldModel.observe`][mspp_torchrl.world_model.RSSMWorldModel.observe], each
+    ``[*batch, L, dim]`` for steps 1..L.
+    """
 
     state: torch.Tensor
     belief: torch.Tensor
@@ -206,7 +208,9 @@ class RSSMWorldModel(nn.Module):
         return self.embed(self.preprocess(observation, dequantize=dequantize))
 
     def embed(self, x: torch.Tensor) -> torch.Tensor:
-        """Embedding of already preprocessed observations (see :meth:`preprocess`)."""
+        """Embedding of already preprocessed observations (see
+        [`preprocess`][mspp_torchrl.world_model.RSSMWorldModel.preprocess]).
+        """
         batch = x.shape[: x.ndim - len(self.obs_shape)]
         emb = self.encoder(x.reshape(-1, *self.obs_shape))
         return emb.reshape(*batch, self.embedding_dim)
@@ -289,7 +293,7 @@ class RSSMWorldModel(nn.Module):
             belief: optional start belief ``[*batch, belief_dim]``.
 
         Returns:
-            A :class:`Posterior` of ``[*batch, L, dim]`` tensors.
+            A [`Posterior`][mspp_torchrl.world_model.Posterior] of ``[*batch, L, dim]`` tensors.
         """
         seq_len = action.shape[-2]
         if state is None or belief is None:
