@@ -34,6 +34,7 @@ __all__ = [
     "ALGOS",
     "COLLECTORS",
     "LOGGERS",
+    "PLANNER_VALUES",
     "PRESETS",
     "ConfigError",
     "TrainConfig",
@@ -54,6 +55,8 @@ ALGOS = ("mspp", "dreamer", "planet")
 LOGGERS = ("csv", "tensorboard", "wandb")
 #: The collection engines (see [`mspp_torchrl.collect`][mspp_torchrl.collect]).
 COLLECTORS = ("sync", "multi", "ray")
+#: Terminal values of the planner's score (``planner_value``).
+PLANNER_VALUES = ("none", "mean", "max", "min")
 
 _CONFIG_NAME = "mspp_train"
 
@@ -127,12 +130,39 @@ class TrainConfig:
     value_lr: float = _help("Adam learning rate of the value networks.", 8e-5)
     adam_eps: float = _help("Adam epsilon of every optimiser.", 1e-7)
     grad_clip: float = _help("Gradient-norm clip (world model; each agent separately).", 100.0)
+    actor_init_std: float = _help("Initial pre-tanh std of the actors (Dreamer-v1: 5).", 5.0)
+    actor_min_std: float = _help("Lower bound of the actors' pre-tanh std.", 1e-4)
+    actor_mean_scale: float = _help("Bound of the actors' pre-tanh mean (Dreamer-v1: 5).", 5.0)
+    actor_entropy: float = _help(
+        "Weight of the squashed-action entropy bonus in the actor loss (0: Eq. 20 as in the "
+        "paper).",
+        0.0,
+    )
+    pretrain_updates: int = _help(
+        "Extra update steps right after the seed episodes, before the first trained episode "
+        "(0: none, Algorithm 2).",
+        0,
+    )
     # -- planner (Algorithm 1) -----------------------------------------------------------
     planning_horizon: int = _help("Planning horizon of the CEM planner.", 8)
     optim_steps: int = _help("U: CEM iterations per action.", 10)
     num_candidates: int = _help("J: CEM candidates per iteration.", 1200)
     top_k: int = _help("K: candidates kept to refit the CEM Gaussian (2 <= K <= J).", 100)
     exploration_noise: float = _help("Std of the Gaussian action noise while training.", 0.3)
+    planner_value: str = _help(
+        "Terminal value of the planner's score: 'none' (Algorithm 1) or 'mean' / 'max' / "
+        "'min' of the agents' value networks at the plan's last latent (algo=mspp).",
+        "none",
+    )
+    planning_discount: float = _help(
+        "Per-step discount of the planner's score (1: Algorithm 1's plain reward sum).", 1.0
+    )
+    cem_smoothing: float = _help(
+        "Eq. 29's alpha in (0, 1]: weight of the elite refit against the previous CEM "
+        "distribution (1: plain refit, Algorithm 1).",
+        1.0,
+    )
+    cem_min_std: float = _help("Lower bound of the CEM std (0: none, Algorithm 1).", 0.0)
     # -- evaluation, outputs, checkpoints ------------------------------------------------
     eval_every: int = _help("Evaluate every N training episodes (and at the end).", 10)
     eval_episodes: int = _help("Deterministic evaluation episodes per evaluation.", 5)
@@ -529,6 +559,7 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
         "frame_skip",
     ):
         _positive_int(cfg, name)
+    _positive_int(cfg, "pretrain_updates", 0)
     _positive_int(cfg, "top_k", 2)
     _positive_int(cfg, "image_size", 16)
     _positive_int(cfg, "num_threads", 0)
@@ -545,8 +576,24 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
         raise _fail("seq_len", cfg.seq_len, f"must be <= replay_capacity ({cfg.replay_capacity})")
     for name in ("model_lr", "actor_lr", "value_lr", "adam_eps", "grad_clip"):
         _positive_float(cfg, name)
-    for name in ("free_nats", "exploration_noise"):
+    for name in ("actor_init_std", "actor_mean_scale"):
+        _positive_float(cfg, name)
+    for name in ("free_nats", "exploration_noise", "actor_min_std", "actor_entropy",
+                 "cem_min_std"):
         _positive_float(cfg, name, allow_zero=True)
+    if cfg.actor_min_std >= cfg.actor_init_std:
+        raise _fail("actor_min_std", cfg.actor_min_std,
+                    f"must be < actor_init_std ({cfg.actor_init_std})")
+    for name in ("planning_discount", "cem_smoothing"):
+        value = getattr(cfg, name)
+        if not (isinstance(value, numbers.Real) and 0.0 < value <= 1.0):
+            raise _fail(name, value, "must lie in (0, 1]")
+    if cfg.planner_value not in PLANNER_VALUES:
+        raise _fail("planner_value", cfg.planner_value,
+                    f"choose one of {', '.join(PLANNER_VALUES)}")
+    if cfg.planner_value != "none" and cfg.algo != "mspp":
+        raise _fail("planner_value", cfg.planner_value,
+                    f"needs the agents' value networks of algo='mspp' (algo={cfg.algo!r})")
     for name in ("gamma", "lmbda"):
         value = getattr(cfg, name)
         if not (isinstance(value, numbers.Real) and 0.0 <= value <= 1.0):

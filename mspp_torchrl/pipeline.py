@@ -244,7 +244,7 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     from mspp_torchrl import reporting
     from mspp_torchrl.envs import make_env
     from mspp_torchrl.objectives import PruningActorsLoss
-    from mspp_torchrl.planners import MSPPPlanner
+    from mspp_torchrl.planners import MSPPPlanner, agents_value_fn
     from mspp_torchrl.policy import make_real_world_policy
     from mspp_torchrl.replay import make_sequence_replay, sample_sequences
     from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss
@@ -298,12 +298,18 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
             world_model, repeats=tuple(cfg.repeats) if cfg.algo == "mspp" else (1,),
             horizon=cfg.imagination_horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
             actor_hidden=cfg.actor_hidden, value_hidden=cfg.actor_hidden,
+            init_std=cfg.actor_init_std, min_std=cfg.actor_min_std,
+            mean_scale=cfg.actor_mean_scale, entropy_coef=cfg.actor_entropy,
         ).to(device)
+    value_fn = None
+    if cfg.planner_value != "none":
+        value_fn = agents_value_fn(agents.values, reduce=cfg.planner_value)
     planner = MSPPPlanner(
         world_model=world_model, agents=agents, mode=cfg.algo,
         planning_horizon=cfg.planning_horizon, optim_steps=cfg.optim_steps,
         num_candidates=cfg.num_candidates, top_k=cfg.top_k,
-        exploration_noise=cfg.exploration_noise,
+        exploration_noise=cfg.exploration_noise, min_std=cfg.cem_min_std,
+        smoothing=cfg.cem_smoothing, discount=cfg.planning_discount, value_fn=value_fn,
     ).to(device)
     policy = make_real_world_policy(world_model, planner, observation_key=obs_key)
     env.append_transform(policy.make_tensordict_primer())
@@ -606,8 +612,12 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
                 while state["env_steps"] < seed_frames and not stop_requested():
                     after_phase(*collect_phase(random_actions=True))
             while state["env_steps"] < cfg.total_env_steps and not stop_requested():
-                # World model + imagine + actor-critic: C update steps per episode to collect.
-                while state["phase_updates"] < updates_per_phase and not stop_requested():
+                # World model + imagine + actor-critic: C update steps per episode to collect
+                # (plus pretrain_updates before the first trained episode).
+                target = updates_per_phase
+                if state["episodes"] == state["random_episodes"]:
+                    target += cfg.pretrain_updates
+                while state["phase_updates"] < target and not stop_requested():
                     values = update_step()
                     state["updates"] += 1
                     state["phase_updates"] += 1

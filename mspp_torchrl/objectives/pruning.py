@@ -17,6 +17,7 @@ from typing import NamedTuple
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
+from torch.nn import functional as F
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import hold_out_net
 
@@ -24,9 +25,49 @@ from mspp_torchrl.functional import lambda_return
 from mspp_torchrl.objectives.networks import PruningActors, PruningValues
 from mspp_torchrl.world_model.rssm import RSSMWorldModel
 
-__all__ = ["PruningActorsLoss", "Imagination", "validate_repeats"]
+__all__ = [
+    "HEALTH_METRICS",
+    "PruningActorsLoss",
+    "Imagination",
+    "squashed_entropy",
+    "validate_repeats",
+]
 
 _HALF_LOG_2PI_E = 0.5 * math.log(2 * math.pi * math.e)
+_LOG_2 = math.log(2.0)
+#: |a| above which an action counts as saturated in the actor-health metrics.
+SATURATION = 0.99
+#: Names of the actor-health metrics (``<name>_<i>`` in the loss output), in
+#: ``Imagination.health`` order.
+HEALTH_METRICS = ("actor_loc", "actor_std", "action_abs", "action_saturated")
+
+
+def squashed_entropy(loc: torch.Tensor, scale: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """One-sample estimate of the entropy of ``a = tanh(u)``, ``u ~ N(loc, scale^2)``.
+
+    ``H(a) = H(u) + E[log(1 - tanh(u)^2)]`` (change of variables), summed over the action
+    dims; ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` is exact and stays finite
+    for saturated ``u``, where ``1 - tanh(u)^2`` underflows. Differentiable in ``loc`` and
+    ``scale`` through the reparameterised sample ``u = loc + scale * eps``.
+
+    Args:
+        loc: pre-tanh mean ``[..., A]``.
+        scale: pre-tanh std ``[..., A]``.
+        u: the pre-tanh sample ``[..., A]``.
+
+    Returns:
+        ``[...]`` entropy estimates (nats).
+
+    Examples:
+        >>> loc, scale = torch.zeros(1), torch.full((1,), 1e-3)
+        >>> h = squashed_entropy(loc, scale, loc)  # tiny std at 0: tanh is the identity
+        >>> torch.allclose(h, torch.log(scale) + _HALF_LOG_2PI_E)
+        True
+        >>> bool(squashed_entropy(loc + 20, scale, loc + 20) < -30)  # saturated: finite, very low
+        True
+    """
+    log_det = 2.0 * (_LOG_2 - u - F.softplus(-2.0 * u))
+    return (torch.log(scale) + _HALF_LOG_2PI_E + log_det).sum(-1)
 
 
 def validate_repeats(repeats: Sequence[int]) -> tuple[int, ...]:
@@ -61,8 +102,11 @@ class Imagination(NamedTuple):
     ``a_0 .. a_{H-1}`` and ``r_0 .. r_{H-1}`` (``r_tau`` is the mean predicted reward of
     ``s_{tau+1}``), ``next_value`` holds ``v(s_1) .. v(s_H)`` with the value parameters held
     out (gradients reach the states only), ``value`` holds ``v(s_0) .. v(s_{H-1})`` on detached
-    states (the regression of Eq. 21), ``decision`` is the ``[n_agents, H]`` schedule and
-    ``entropy`` the mean action entropy of each agent over its decision steps.
+    states (the regression of Eq. 21), ``decision`` is the ``[n_agents, H]`` schedule,
+    ``entropy`` the mean action entropy of each agent over its decision steps (differentiable
+    when the loss has an entropy bonus) and ``health`` the ``[4, n_agents]`` actor-health
+    means over decision steps: pre-tanh mean, pre-tanh std, ``|a|`` and the share of
+    saturated actions (``|a| > 0.99``).
     """
 
     state: torch.Tensor
@@ -73,6 +117,7 @@ class Imagination(NamedTuple):
     value: torch.Tensor
     decision: torch.Tensor
     entropy: torch.Tensor
+    health: torch.Tensor | None = None
 
 
 class PruningActorsLoss(LossModule):
@@ -94,9 +139,17 @@ class PruningActorsLoss(LossModule):
       decision (Theorem 2, "leapfrog"); actor outputs at other steps receive zero gradient.
     - ``loss_value_<i>`` (Eq. 21): ``mean(0.5 * (v(s_tau) - sg(V_lambda(s_tau)))^2)`` for
       ``tau = 0 .. H-1`` on detached states.
-    - Detached metrics: ``imagined_return_<i>`` (mean ``V_lambda(s_0)``) and ``entropy_<i>``
+    - Detached metrics: ``imagined_return_<i>`` (mean ``V_lambda(s_0)``), ``entropy_<i>``
       (mean entropy of the squashed action distribution at decision steps, one-sample
-      estimate).
+      estimate, [`squashed_entropy`][mspp_torchrl.objectives.squashed_entropy]) and the
+      actor health at decision steps: ``actor_loc_<i>`` / ``actor_std_<i>`` (mean pre-tanh
+      mean and std), ``action_abs_<i>`` (mean ``|a|``) and ``action_saturated_<i>`` (share of
+      ``|a| > 0.99``). The entropy alone cannot tell a fresh actor (std 5, nearly bang-bang)
+      from a collapsed one; the std and the saturated share can.
+    - Optional entropy bonus (``entropy_coef > 0``, not in the paper):
+      ``loss_actor_<i> = -mean(V_lambda) - entropy_coef * entropy_<i>``. A tanh-Gaussian's
+      squashed entropy is highest near a uniform action, so the bonus resists both a
+      collapsing std and saturation.
 
     Agent i's losses depend on agent i's parameters only, so summing all entries and calling
     ``backward`` once trains every agent independently; use
@@ -116,6 +169,9 @@ class PruningActorsLoss(LossModule):
         value_layers: value hidden layers.
         init_std: initial pre-tanh action std (Dreamer: 5).
         min_std: minimum action std.
+        mean_scale: bound of the pre-tanh mean (Dreamer: 5).
+        entropy_coef: weight of the action-entropy bonus in the actor loss
+            (``-mean(V_lambda) - entropy_coef * entropy``; 0, the paper's Eq. 20, disables it).
 
     Raises:
         ValueError: for invalid repeats, a horizon < 1, or gamma / lmbda outside [0, 1].
@@ -165,6 +221,8 @@ class PruningActorsLoss(LossModule):
         value_layers: int = 3,
         init_std: float = 5.0,
         min_std: float = 1e-4,
+        mean_scale: float = 5.0,
+        entropy_coef: float = 0.0,
     ):
         super().__init__()
         self.repeats = validate_repeats(repeats)
@@ -174,6 +232,14 @@ class PruningActorsLoss(LossModule):
             raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
         if not 0.0 <= lmbda <= 1.0:
             raise ValueError(f"lmbda must lie in [0, 1], got {lmbda!r}")
+        for name, value in (("init_std", init_std), ("mean_scale", mean_scale)):
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value!r}")
+        if not 0 <= min_std < init_std:
+            raise ValueError(f"min_std must lie in [0, init_std={init_std}), got {min_std!r}")
+        if not entropy_coef >= 0:
+            raise ValueError(f"entropy_coef must be >= 0, got {entropy_coef!r}")
+        self.entropy_coef = float(entropy_coef)
         # The world model is shared with its own loss and the planner: keep it out of this
         # module's parameters (and state_dict) so optimisers over loss.parameters() never
         # touch it.
@@ -184,7 +250,8 @@ class PruningActorsLoss(LossModule):
         dims = dict(state_dim=world_model.state_dim, belief_dim=world_model.belief_dim)
         self.actors = PruningActors(
             self.repeats, action_dim=world_model.action_dim, hidden=actor_hidden,
-            layers=actor_layers, init_std=init_std, min_std=min_std, **dims,
+            layers=actor_layers, init_std=init_std, min_std=min_std, mean_scale=mean_scale,
+            **dims,
         )
         self.values = PruningValues(
             len(self.repeats), hidden=value_hidden, layers=value_layers, **dims
@@ -235,6 +302,8 @@ class PruningActorsLoss(LossModule):
 
         states, beliefs, actions, rewards, next_values, values = [s], [h], [], [], [], []
         entropy = torch.zeros(n, device=s.device)
+        # Actor health at decision steps (detached sums; divided by the decision count below).
+        health = torch.zeros(4, n, device=s.device)
         action = s.new_zeros(n, num, wm.action_dim)
         with hold_out_net(wm):
             for tau in range(horizon):
@@ -242,15 +311,21 @@ class PruningActorsLoss(LossModule):
                 # the others keep theirs. All actors run in one stacked call (cheaper here than
                 # gathering the deciding agents); outputs that are not taken get no gradient.
                 loc, scale = self.actors(s, h, agent_dim=True)
-                new = torch.tanh(loc + scale * action_noise[:, :, tau])
+                u = loc + scale * action_noise[:, :, tau]
+                new = torch.tanh(u)
                 decide = decision[:, tau]
                 action = torch.where(decide.view(n, 1, 1), new, action)
-                # Entropy of tanh(u): H(u) + E[sum log(1 - tanh(u)^2)] (one-sample estimate).
+                # Entropy of tanh(u) at decision steps (one-sample estimate); differentiable
+                # only when it enters the actor loss (entropy_coef > 0).
+                with torch.set_grad_enabled(torch.is_grad_enabled() and self.entropy_coef > 0):
+                    ent = squashed_entropy(loc, scale, u).mean(-1)
+                entropy = entropy + torch.where(decide, ent, torch.zeros_like(ent))
                 with torch.no_grad():
-                    ent = (torch.log(scale) + _HALF_LOG_2PI_E).sum(-1) + torch.log1p(
-                        -new.pow(2) + 1e-6
-                    ).sum(-1)
-                    entropy += torch.where(decide, ent.mean(-1), torch.zeros_like(entropy))
+                    step = torch.stack([
+                        loc.mean((1, 2)), scale.mean((1, 2)), new.abs().mean((1, 2)),
+                        (new.abs() > SATURATION).float().mean((1, 2)),
+                    ])
+                    health += torch.where(decide, step, torch.zeros_like(step))
                 # Regression input of Eq. 21: v(s_tau) on the detached state.
                 values.append(self.values(s.detach(), h.detach(), agent_dim=True))
                 # Step the frozen prior: every imagined step has its own state and reward.
@@ -263,7 +338,8 @@ class PruningActorsLoss(LossModule):
                 states.append(s)
                 beliefs.append(h)
                 actions.append(action)
-        entropy = entropy / self.decision.sum(-1).to(entropy.dtype)
+        count = self.decision.sum(-1).to(entropy.dtype)
+        entropy = entropy / count
         return Imagination(
             torch.stack(states, dim=-2),  # [n, N, H + 1, S]
             torch.stack(beliefs, dim=-2),
@@ -273,6 +349,7 @@ class PruningActorsLoss(LossModule):
             torch.stack(values, dim=-2),
             self.decision,
             entropy,
+            health / count,
         )
 
     def losses(self, imagination: Imagination) -> TensorDict:
@@ -283,6 +360,8 @@ class PruningActorsLoss(LossModule):
             imagination.reward, imagination.next_value, gamma=self.gamma, lmbda=self.lmbda
         )
         actor_loss = -target.mean(dim=(1, 2, 3))  # Eq. 20, one entry per agent
+        if self.entropy_coef > 0:  # deviation: entropy bonus (docs/deviations.md)
+            actor_loss = actor_loss - self.entropy_coef * imagination.entropy
         value = imagination.value
         value_loss = (0.5 * (value - target.detach()).pow(2)).mean(dim=(1, 2, 3))  # Eq. 21
         imagined_return = target[:, :, 0].detach().mean(dim=(1, 2))
@@ -291,7 +370,10 @@ class PruningActorsLoss(LossModule):
             out[f"loss_actor_{r}"] = actor_loss[k]
             out[f"loss_value_{r}"] = value_loss[k]
             out[f"imagined_return_{r}"] = imagined_return[k]
-            out[f"entropy_{r}"] = imagination.entropy[k]
+            out[f"entropy_{r}"] = imagination.entropy[k].detach()
+            if imagination.health is not None:
+                for name, row in zip(HEALTH_METRICS, imagination.health):
+                    out[f"{name}_{r}"] = row[k]
         return TensorDict(out, batch_size=[])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

@@ -27,7 +27,14 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.planners.common import MPCPlannerBase
 
-__all__ = ["MODES", "FusedRSSM", "MSPPPlanner", "eval_mode", "split_candidates"]
+__all__ = [
+    "MODES",
+    "FusedRSSM",
+    "MSPPPlanner",
+    "agents_value_fn",
+    "eval_mode",
+    "split_candidates",
+]
 
 #: The planner's modes: MSPP and the two baselines of the paper's Fig. 4.
 MODES = ("mspp", "planet", "dreamer")
@@ -56,6 +63,47 @@ def split_candidates(total: int, parts: int) -> list[int]:
     """
     base, extra = divmod(total, parts)
     return [base + (k < extra) for k in range(parts)]
+
+
+def agents_value_fn(values: nn.Module, reduce: str = "mean") -> ValueFn:
+    """A planner ``value_fn`` from the agents' stacked value networks (a terminal value).
+
+    ``value_fn(state, belief)`` evaluates every agent's ``v_psi_i(s, h)`` and reduces them over
+    the agents: ``"mean"`` (the ensemble), ``"max"`` (the most optimistic agent) or ``"min"``.
+    With it, ``MSPPPlanner`` scores a candidate by ``sum_t d^t r_t + d^H v(s_H, h_H)`` (a
+    bootstrapped H-step return, as TD-MPC does); Algorithm 1 has no terminal value.
+
+    Args:
+        values: a [`PruningValues`][mspp_torchrl.objectives.PruningValues] (or a
+            ``PruningActorsLoss``, whose ``.values`` is used).
+        reduce: ``"mean"``, ``"max"`` or ``"min"`` over the agents.
+
+    Returns:
+        The ``value_fn``, mapping ``[*batch, dim]`` latents to ``[*batch, 1]`` values.
+
+    Examples:
+        >>> from mspp_torchrl.objectives import PruningValues
+        >>> values = PruningValues(3, state_dim=2, belief_dim=4, hidden=8)
+        >>> fn = agents_value_fn(values)
+        >>> s, h = torch.randn(5, 2), torch.randn(5, 4)
+        >>> torch.allclose(fn(s, h), values(s, h).mean(0))
+        True
+    """
+    values = getattr(values, "values", values)
+    if not isinstance(values, nn.Module) or not hasattr(values, "n"):
+        raise ValueError(
+            "values must be a PruningValues (or an object whose .values is one), got "
+            f"{type(values).__name__}"
+        )
+    ops = {"mean": lambda v: v.mean(0), "max": lambda v: v.amax(0), "min": lambda v: v.amin(0)}
+    if reduce not in ops:
+        raise ValueError(f"reduce must be one of {tuple(ops)}, got {reduce!r}")
+    op = ops[reduce]
+
+    def value_fn(state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        return op(values(state, belief))
+
+    return value_fn
 
 
 @contextmanager
@@ -286,7 +334,10 @@ class MSPPPlanner(MPCPlannerBase):
       ``discount^H value_fn(s_H, h_H)`` when a ``value_fn`` is given;
     * the top K (line 16) refit the diagonal Gaussian: mu their mean (line 17), sigma their
       standard deviation with the 1/(K-1) normalisation (lines 18-19), clamped to
-      ``[min_std, max_std]``.
+      ``[min_std, max_std]``; with ``smoothing`` alpha < 1 (Eq. 29) the refit is blended with
+      the previous sampling distribution, ``mu <- alpha mu_elite + (1 - alpha) mu_prev`` and
+      likewise sigma, where the "previous" distribution of iteration 0 is summarised by the
+      mean and std of its J candidates (the agents' mixture in ``mspp`` mode).
 
     The output is the first mean mu_0 (line 21). While exploring
     (``exploration_type() is ExplorationType.RANDOM``, the collectors' default) it is
@@ -337,6 +388,8 @@ class MSPPPlanner(MPCPlannerBase):
         sample_prior: sample the prior transitions (``True``) or follow their means.
         keep_elites: keep the previous top K in the candidate pool (a CEM variant; off in
             Algorithm 1).
+        smoothing: alpha of Eq. 29 in (0, 1]: weight of the elite refit against the previous
+            sampling distribution (1: a plain refit, Algorithm 1).
         value_fn: optional ``value_fn(state, belief) -> [..., 1]`` added at the horizon,
             e.g. ``lambda s, h: values(s, h).mean(0)`` for stacked ``PruningValues``.
         discount: per-step discount of the score (1: Algorithm 1's plain sum).
@@ -390,6 +443,7 @@ class MSPPPlanner(MPCPlannerBase):
         exploration_noise: float = 0.3,
         sample_prior: bool = True,
         keep_elites: bool = False,
+        smoothing: float = 1.0,
         value_fn: ValueFn | None = None,
         discount: float = 1.0,
         state_key: NestedKey = "state",
@@ -416,6 +470,8 @@ class MSPPPlanner(MPCPlannerBase):
             planning_horizon, optim_steps, num_candidates, top_k, min_std, max_std,
             exploration_noise, discount, value_fn,
         )
+        if not 0 < smoothing <= 1:
+            raise ValueError(f"smoothing must lie in (0, 1], got {smoothing!r}")
         actors = _resolve_actors(agents)
         if mode in ("mspp", "dreamer") and actors is None:
             raise ValueError(f"agents must be given in mode {mode!r}, got None")
@@ -447,6 +503,7 @@ class MSPPPlanner(MPCPlannerBase):
         self.exploration_noise = float(exploration_noise)
         self.sample_prior = bool(sample_prior)
         self.keep_elites = bool(keep_elites)
+        self.smoothing = float(smoothing)
         self.value_fn = value_fn
         self.discount = float(discount)
         self.state_key = unravel_key(state_key)
@@ -662,8 +719,16 @@ class MSPPPlanner(MPCPlannerBase):
                     labels = torch.cat([elite_labels, labels], dim=1)
             elite_returns, idx = returns.topk(k, dim=1)  # line 16
             elite = actions.gather(2, idx.view(1, n, k, 1).expand(horizon, n, k, adim))
+            if self.smoothing < 1:
+                if mean is None:  # iteration 0: the moments of its J candidates
+                    mean = actions.mean(dim=2, keepdim=True)
+                    std = actions.std(dim=2, keepdim=True)
+                prev_mean, prev_std = mean, std
             mean = elite.mean(dim=2, keepdim=True)  # line 17
             std = elite.std(dim=2, keepdim=True)  # line 18 (1 / (K - 1) normalisation)
+            if self.smoothing < 1:  # Eq. 29: blend the refit with the previous distribution
+                mean = torch.lerp(prev_mean, mean, self.smoothing)
+                std = torch.lerp(prev_std, std, self.smoothing)
             if self.min_std > 0 or self.max_std is not None:
                 std = std.clamp(min=self.min_std, max=self.max_std)
             if labels is not None:
