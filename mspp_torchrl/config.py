@@ -41,7 +41,6 @@ __all__ = [
     "RESUMABLE_OVERRIDES",
     "config_from_dict",
     "default_run_name",
-    "episode_limit",
     "help_text",
     "config_to_dict",
     "make_config",
@@ -482,28 +481,6 @@ def _positive_float(cfg: TrainConfig, name: str, *, allow_zero: bool = False) ->
         raise _fail(name, value, "must be a finite number " + (">= 0" if allow_zero else "> 0"))
 
 
-def episode_limit(env) -> int:
-    """Agent steps of a full episode of a [`make_env`][mspp_torchrl.envs.make_env] env.
-
-    DMC tasks end after their step limit (1000 simulator steps for the suite's tasks);
-    Gymnasium tasks after their ``TimeLimit`` (they may terminate earlier).
-
-    Examples:
-        >>> from mspp_torchrl.envs import make_env
-        >>> env = make_env("dmc:cartpole-balance", frame_skip=2, seed=0)
-        >>> episode_limit(env)
-        500
-        >>> env.close()
-    """
-    base = env.base_env
-    inner = base._env
-    limit = getattr(inner, "_step_limit", None)  # dm_control's control.Environment
-    if limit is None:
-        spec = getattr(inner, "spec", None)
-        limit = getattr(spec, "max_episode_steps", None) or 1000
-    return int(math.ceil(float(limit) / base.frame_skip))
-
-
 def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
     """Checks every field; raises [`ConfigError`][mspp_torchrl.config.ConfigError] naming the first
     bad one.
@@ -677,7 +654,7 @@ def _check_env(cfg: TrainConfig) -> None:
 
 
 def _build_envs(cfg: TrainConfig) -> None:
-    from mspp_torchrl.envs import make_env
+    from mspp_torchrl.envs import episode_limit, make_env
 
     try:
         env = make_env(cfg.env, from_pixels=False, frame_skip=cfg.frame_skip, seed=0,

@@ -36,9 +36,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import contextlib  # noqa: E402
 import logging  # noqa: E402
+import math  # noqa: E402
 import numbers  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
-from typing import Any  # noqa: E402
+from typing import Any, NamedTuple  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -53,7 +54,14 @@ from torchrl.envs import (  # noqa: E402
     TransformedEnv,
 )
 
-__all__ = ["MIN_IMAGE_SIZE", "make_env"]
+__all__ = [
+    "MIN_IMAGE_SIZE",
+    "EnvSpecs",
+    "env_specs",
+    "episode_limit",
+    "make_env",
+    "video_fps",
+]
 
 #: Smallest accepted ``image_size``: smaller frames carry almost no information, and a strided
 #: convolutional encoder shrinks them to nothing. (The world-model encoder expects 64 x 64.)
@@ -663,3 +671,98 @@ def make_env(
         device=device,
     )
     return TransformedEnv(base, Compose(InitTracker(), StepCounter(), RewardSum()))
+
+
+# ---------------------------------------------------------------------------------------------
+# What the rest of the package reads of an env
+def _base(env: Any) -> _FrameSkipEnv:
+    base = env
+    for _ in range(32):  # unwrap TransformedEnv(TransformedEnv(...)) chains
+        if isinstance(base, _FrameSkipEnv):
+            return base
+        base = getattr(base, "base_env", None)
+    raise TypeError(f"env must be made by mspp_torchrl.envs.make_env, got {type(env).__name__}")
+
+
+def episode_limit(env: Any) -> int:
+    """Agent steps of a full episode of a [`make_env`][mspp_torchrl.envs.make_env] env.
+
+    DMC tasks end after their step limit (1000 simulator steps for the suite's tasks);
+    Gymnasium tasks after their ``TimeLimit`` (they may terminate earlier).
+
+    Examples:
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=2, seed=0)
+        >>> episode_limit(env)
+        500
+        >>> env.close()
+    """
+    base = _base(env)
+    inner = base._env
+    limit = getattr(inner, "_step_limit", None)  # dm_control's control.Environment
+    if limit is None:
+        spec = getattr(inner, "spec", None)
+        limit = getattr(spec, "max_episode_steps", None) or 1000
+    return int(math.ceil(float(limit) / base.frame_skip))
+
+
+def video_fps(env: Any) -> float:
+    """Real-time frame rate of one frame per agent step, clamped to [5, 60] (for videos).
+
+    Examples:
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=2, seed=0)
+        >>> video_fps(env)  # control step 0.01 s, 2 per agent step
+        50.0
+        >>> env.close()
+    """
+    base = _base(env)
+    inner = base._env
+    dt = None
+    with contextlib.suppress(Exception):
+        dt = float(inner.control_timestep())  # dm_control
+    if dt is None:
+        dt = getattr(getattr(inner, "unwrapped", inner), "dt", None)
+    if not dt:
+        return 30.0
+    return float(min(max(1.0 / (dt * base.frame_skip), 5.0), 60.0))
+
+
+class EnvSpecs(NamedTuple):
+    """What a model needs to know of a task (see [`env_specs`][mspp_torchrl.envs.env_specs])."""
+
+    obs_key: str
+    obs_shape: tuple[int, ...]
+    action_dim: int
+    episode_limit: int
+
+
+def env_specs(name: str, *, from_pixels: bool = False, frame_skip: int = 2,
+              image_size: int = 64) -> EnvSpecs:
+    """The observation key and shape, action size and episode length of a task.
+
+    Reads them from a temporary *state* env (nothing is rendered, also for
+    ``from_pixels=True``, whose observation is ``pixels`` uint8 ``[3, image_size,
+    image_size]``).
+
+    Args:
+        name: as for [`make_env`][mspp_torchrl.envs.make_env].
+        from_pixels: the observation the run uses.
+        frame_skip: simulator steps per agent step.
+        image_size: frame size of pixel observations.
+
+    Examples:
+        >>> env_specs("dmc:cartpole-balance")
+        EnvSpecs(obs_key='observation', obs_shape=(5,), action_dim=1, episode_limit=500)
+        >>> env_specs("dmc:cartpole-balance", from_pixels=True, frame_skip=8).obs_shape
+        (3, 64, 64)
+    """
+    env = make_env(name, from_pixels=False, frame_skip=frame_skip, seed=0,
+                   image_size=image_size)
+    try:
+        obs_shape = tuple(int(s) for s in env.observation_spec["observation"].shape)
+        action_dim = int(env.action_spec.shape[-1])
+        limit = episode_limit(env)
+    finally:
+        env.close()
+    if from_pixels:
+        return EnvSpecs("pixels", (3, image_size, image_size), action_dim, limit)
+    return EnvSpecs("observation", obs_shape, action_dim, limit)

@@ -1,0 +1,43 @@
+"""Diagnostics that take learning apart: reference policies, the oracle model, action contrast.
+
+* [`reference_policies`][mspp_torchrl.diagnostics.reference_policies] (zero action, uniform
+  random, a scripted controller where one is easy): the floor a learned agent must beat, on
+  the same evaluation episodes;
+* [`OracleModel`][mspp_torchrl.diagnostics.OracleModel] and
+  [`OraclePolicy`][mspp_torchrl.diagnostics.OraclePolicy]: the planner with the true simulator
+  as its model, so a planner setting is judged with learning taken out;
+* [`action_contrast`][mspp_torchrl.diagnostics.action_contrast]: whether a trained world model
+  ranks alternative action sequences as the simulator does;
+* actor health (pre-tanh mean and std, ``|a|``, saturated share per agent) is logged by
+  [`PruningActorsLoss`][mspp_torchrl.objectives.PruningActorsLoss] during training.
+
+``benchmarks/diagnose.py`` runs them for a task or a trained run.
+"""
+
+from mspp_torchrl.diagnostics.contrast import (
+    action_contrast,
+    action_sequences,
+    contrast_scores,
+    model_returns,
+)
+from mspp_torchrl.diagnostics.oracle import OracleModel, OraclePolicy, rollout_value_fn
+from mspp_torchrl.diagnostics.reference import (
+    CartpoleController,
+    RandomPolicy,
+    ZeroPolicy,
+    reference_policies,
+)
+
+__all__ = [
+    "CartpoleController",
+    "OracleModel",
+    "OraclePolicy",
+    "RandomPolicy",
+    "ZeroPolicy",
+    "action_contrast",
+    "action_sequences",
+    "contrast_scores",
+    "model_returns",
+    "reference_policies",
+    "rollout_value_fn",
+]

@@ -1,0 +1,277 @@
+"""The true simulator as the planner's model: judge a planner setting with learning taken out.
+
+[`OracleModel`][mspp_torchrl.diagnostics.OracleModel] gives a DMC task's MuJoCo physics the
+interface [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] rolls candidates through
+(``prior_step(state, belief, action, noise)`` and ``reward(state, belief)``): the "state" is
+MuJoCo's full physics state (``mjSTATE_FULLPHYSICS``: time, qpos, qvel, actuator state), every
+candidate of a planning call is stepped in one ``mujoco.rollout`` call (in C), and the reward
+is the task's own dense reward after every control step, summed over the frame skip exactly
+as [`make_env`][mspp_torchrl.envs.make_env] sums it. The "belief" carries the last step's
+reward (size 1), which ``reward`` returns. With it the planner plans with exact dynamics and
+the exact reward, so what it scores is the planner setting alone (horizon, candidates, CEM
+iterations, terminal value), not a learned model.
+
+[`OraclePolicy`][mspp_torchrl.diagnostics.OraclePolicy] acts in the real env with such a
+planner, reading the env's physics state at every step;
+[`rollout_value_fn`][mspp_torchrl.diagnostics.rollout_value_fn] is a crude terminal value for
+it (the discounted return of a fixed action held for a number of steps).
+
+Only DMC tasks (whose reward is a function of the physics state and the control) are
+supported. The single-pole cartpole tasks use a vectorised copy of the task's reward (checked
+against the task's own ``get_reward`` in the tests); other DMC tasks fall back to setting the
+physics state row by row and calling ``get_reward`` (exact, but slower).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+__all__ = ["OracleModel", "OraclePolicy", "rollout_value_fn"]
+
+
+def _dmc_parts(env: Any):
+    from mspp_torchrl.envs import _base, _DMCEnv
+
+    base = _base(env)
+    if not isinstance(base, _DMCEnv):
+        raise ValueError(
+            f"env must be a DMC env of make_env ('dmc:<domain>-<task>'), got {type(base).__name__}"
+        )
+    return base, base._env
+
+
+def _cartpole_reward(task: Any) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    """Vectorised dense reward of dm_control's single-pole ``Balance`` task."""
+    from dm_control.utils import rewards
+
+    def reward(qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
+        upright = (np.cos(qpos[:, 1]) + 1.0) / 2.0
+        centered = (1.0 + rewards.tolerance(qpos[:, 0], margin=2)) / 2.0
+        small_control = (4.0 + rewards.tolerance(
+            ctrl[:, 0], margin=1, value_at_margin=0, sigmoid="quadratic")) / 5.0
+        small_velocity = (1.0 + rewards.tolerance(qvel[:, 1], margin=5)) / 2.0
+        return upright * small_control * small_velocity * centered
+
+    return reward
+
+
+class OracleModel(nn.Module):
+    """A DMC task's true dynamics and reward behind the world-model interface of the planner.
+
+    Args:
+        env: an env of [`make_env`][mspp_torchrl.envs.make_env] for a ``dmc:`` task; its
+            frame skip and reward are used (the env itself is not stepped).
+
+    Attributes:
+        state_dim: size of the physics state (``mjSTATE_FULLPHYSICS``).
+        belief_dim: 1 (the carried reward).
+        action_dim: the task's action size.
+        frame_skip: agent-level frame skip of ``env``.
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=2, seed=0)
+        >>> oracle = OracleModel(env)
+        >>> td = env.reset()
+        >>> s = oracle.physics_state(env).unsqueeze(0)       # [1, state_dim]
+        >>> td = env.step(td.set("action", torch.full((1,), 0.3)))
+        >>> _, _, s1, r = oracle.prior_step(s, torch.zeros(1, 1), torch.full((1, 1), 0.3))
+        >>> bool(torch.isclose(r[0, 0], td["next", "reward"][0].double(), atol=1e-5))
+        True
+        >>> bool(torch.allclose(s1[0], oracle.physics_state(env)))  # the same next state
+        True
+        >>> env.close()
+    """
+
+    def __init__(self, env: Any):
+        super().__init__()
+        import mujoco
+
+        base, dm_env = _dmc_parts(env)
+        physics = dm_env.physics
+        self._env = env
+        self._physics = physics
+        self._task = dm_env.task
+        self._model = physics.model.ptr
+        self._data = [mujoco.MjData(self._model)]
+        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self.state_dim = int(mujoco.mj_stateSize(self._model, self._spec))
+        self.belief_dim = 1
+        self.action_dim = int(self._model.nu)
+        self.frame_skip = int(base.frame_skip)
+        self._n_sub = int(getattr(dm_env, "_n_sub_steps", 1))
+        self._scale = torch.as_tensor(base._act_scale, dtype=torch.float64)
+        self._offset = torch.as_tensor(base._act_offset, dtype=torch.float64)
+        self._rescale = bool(base._rescale)
+        nq, nv = self._model.nq, self._model.nv
+        self._qpos = slice(1, 1 + nq)  # FULLPHYSICS layout: time, qpos, qvel, act, ...
+        self._qvel = slice(1 + nq, 1 + nq + nv)
+        is_cartpole = type(self._task).__module__.endswith("suite.cartpole") and nq == 2
+        self._fast_reward = _cartpole_reward(self._task) if is_cartpole else None
+
+    # -- state in and out of the real env --------------------------------------------------------
+    def physics_state(self, env: Any | None = None) -> torch.Tensor:
+        """The current full physics state of ``env`` (default: the env given at construction)."""
+        import mujoco
+
+        physics = self._physics if env is None else _dmc_parts(env)[1].physics
+        state = np.empty(self.state_dim)
+        mujoco.mj_getState(physics.model.ptr, physics.data.ptr, state, self._spec)
+        return torch.from_numpy(state)
+
+    # -- the planner's interface ------------------------------------------------------------------
+    def _rewards(self, states: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
+        """Task reward after each control step, ``[rows, steps, nstate]`` -> ``[rows, steps]``."""
+        rows, steps = states.shape[:2]
+        if self._fast_reward is not None:
+            flat = states.reshape(rows * steps, -1)
+            ctrl_rep = np.repeat(ctrl, steps, axis=0)
+            return self._fast_reward(flat[:, self._qpos], flat[:, self._qvel], ctrl_rep).reshape(
+                rows, steps)
+        import mujoco
+
+        physics, out = self._physics, np.empty((rows, steps))
+        saved = np.empty(self.state_dim)
+        mujoco.mj_getState(self._model, physics.data.ptr, saved, self._spec)
+        saved_ctrl = physics.data.ctrl.copy()
+        try:
+            for i in range(rows):
+                physics.data.ctrl[:] = ctrl[i]
+                for j in range(steps):
+                    mujoco.mj_setState(self._model, physics.data.ptr, states[i, j], self._spec)
+                    mujoco.mj_forward(self._model, physics.data.ptr)
+                    out[i, j] = self._task.get_reward(physics)
+        finally:
+            mujoco.mj_setState(self._model, physics.data.ptr, saved, self._spec)
+            physics.data.ctrl[:] = saved_ctrl
+            mujoco.mj_forward(self._model, physics.data.ptr)
+        return out
+
+    @torch.no_grad()
+    def prior_step(
+        self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor,
+        noise: torch.Tensor | None = None,
+    ) -> tuple[None, None, torch.Tensor, torch.Tensor]:
+        """One agent step of every row: ``(None, None, next_state, reward [rows, 1])``.
+
+        ``action`` is in [-1, 1] (clipped, then mapped to the actuator range as the env does);
+        ``belief`` and ``noise`` are ignored (the dynamics are deterministic).
+        """
+        from mujoco import rollout
+
+        batch = state.shape[:-1]
+        s = state.reshape(-1, self.state_dim).detach().to("cpu", torch.float64).numpy()
+        a = action.reshape(-1, self.action_dim).detach().to("cpu", torch.float64).clamp(-1, 1)
+        if self._rescale:
+            a = a * self._scale + self._offset
+        ctrl = a.numpy()
+        steps = self.frame_skip * self._n_sub
+        controls = np.repeat(ctrl[:, None, :], steps, axis=1)
+        states, _ = rollout.rollout(self._model, self._data, np.ascontiguousarray(s), controls)
+        # The task rewards the state after each control step (n_sub physics steps each).
+        after = states[:, self._n_sub - 1 :: self._n_sub]
+        reward = self._rewards(after, ctrl).sum(axis=1)
+        out_state = torch.from_numpy(np.ascontiguousarray(states[:, -1])).to(state.device)
+        out_reward = torch.from_numpy(reward).to(state.device).unsqueeze(-1)
+        return None, None, out_state.reshape(*batch, -1), out_reward.reshape(*batch, 1)
+
+    def reward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        """The reward of the step that led to ``state`` (carried in ``belief``)."""
+        return belief
+
+
+def rollout_value_fn(
+    oracle: OracleModel, *, steps: int = 100, discount: float = 0.99, action: float = 0.0
+) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """A terminal value for the oracle planner: hold ``action`` for ``steps`` agent steps.
+
+    ``v(s) = sum_{t < steps} discount^t r_t`` of the rollout from ``s`` with the constant
+    action (0 by default, "do nothing"): a crude value that still sees a pole that will fall
+    or a cart that will hit the rail, beyond a short planning horizon.
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=2, seed=0)
+        >>> _ = env.reset()
+        >>> oracle = OracleModel(env)
+        >>> value = rollout_value_fn(oracle, steps=10, discount=1.0)
+        >>> s = oracle.physics_state().unsqueeze(0)
+        >>> v = value(s, torch.zeros(1, 1))
+        >>> v.shape, bool(0 < v.item() <= 20)
+        (torch.Size([1, 1]), True)
+        >>> env.close()
+    """
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
+    if not 0 < discount <= 1:
+        raise ValueError(f"discount must lie in (0, 1], got {discount!r}")
+
+    def value_fn(state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        s = state.reshape(-1, oracle.state_dim)
+        a = torch.full((s.shape[0], oracle.action_dim), float(action), dtype=torch.float64)
+        total = torch.zeros(s.shape[0], 1, dtype=torch.float64)
+        weight = 1.0
+        r = torch.zeros(s.shape[0], 1, dtype=torch.float64)
+        for _ in range(steps):
+            _, _, s, r = oracle.prior_step(s, r, a)
+            total += weight * r
+            weight *= discount
+        return total.reshape(*state.shape[:-1], 1).to(state.device)
+
+    return value_fn
+
+
+class OraclePolicy(TensorDictModuleBase):
+    """Acts in a DMC env with a planner whose model is the env's own physics.
+
+    At every step the env's current physics state is read (exactly, with ``mj_getState``)
+    and handed to ``planner.plan(state, belief)``; the observation is not used.
+
+    Args:
+        env: the env the policy acts in (the one whose ``rollout`` calls it).
+        planner: an [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] over an
+            [`OracleModel`][mspp_torchrl.diagnostics.OracleModel] of the same task
+            (``mode="planet"``: its candidates start from N(0, I)).
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> from mspp_torchrl.evaluate import evaluate_policy
+        >>> from mspp_torchrl.planners import MSPPPlanner
+        >>> from mspp_torchrl.world_model import RSSMWorldModelEnv
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
+        >>> oracle = OracleModel(env)
+        >>> planner = MSPPPlanner(RSSMWorldModelEnv(oracle), mode="planet",
+        ...                       planning_horizon=4, optim_steps=2, num_candidates=32,
+        ...                       top_k=4)
+        >>> result = evaluate_policy(env, OraclePolicy(env, planner), 1, seed=0, limit=10)
+        >>> len(result["returns"])
+        1
+        >>> env.close()
+    """
+
+    def __init__(self, env: Any, planner: nn.Module):
+        super().__init__()
+        model = getattr(planner, "world_model", None)
+        if not isinstance(model, OracleModel):
+            raise ValueError(
+                "planner must plan with an OracleModel (planner.world_model), got "
+                f"{type(model).__name__}"
+            )
+        self.env = env
+        self.planner = planner
+        self.in_keys = ["is_init"]
+        self.out_keys = ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        oracle = self.planner.world_model
+        state = oracle.physics_state(self.env).unsqueeze(0)
+        action, _ = self.planner.plan(state, torch.zeros(1, 1, dtype=state.dtype))
+        spec = self.env.action_spec
+        return tensordict.set("action", action[0].to(spec.dtype).to(spec.device))

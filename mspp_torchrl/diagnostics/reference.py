@@ -1,0 +1,157 @@
+"""Reference policies: what a learned agent must beat on the same evaluation episodes.
+
+A learning result is judged against the best of these, not against random actions alone: on
+``dmc:cartpole-balance`` the pole starts upright, so doing nothing scores about 750 while
+uniform random actions score about 330 and a balancing controller about 1000.
+
+* [`ZeroPolicy`][mspp_torchrl.diagnostics.ZeroPolicy]: the all-zero action;
+* [`RandomPolicy`][mspp_torchrl.diagnostics.RandomPolicy]: uniform random actions in the
+  action bounds (torch's RNG, seeded by
+  [`evaluate_policy`][mspp_torchrl.evaluate.evaluate_policy]);
+* [`CartpoleController`][mspp_torchrl.diagnostics.CartpoleController]: a scripted controller
+  for the DMC cartpole tasks, from the state observation (a PD law on the pole angle and the
+  cart, plus an energy-pumping swing-up below ``cos(theta) = 0.8``).
+
+[`reference_policies`][mspp_torchrl.diagnostics.reference_policies] returns those that apply
+to an env. All three read only the observation and write ``"action"``, so they run in
+``env.rollout`` and TorchRL collectors like any policy.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+__all__ = ["CartpoleController", "RandomPolicy", "ZeroPolicy", "reference_policies"]
+
+
+class _ActionPolicy(TensorDictModuleBase):
+    def __init__(self, action_spec: Any, *, observation_key: str = "observation"):
+        super().__init__()
+        self.action_spec = action_spec
+        self.in_keys = [observation_key]
+        self.out_keys = ["action"]
+
+    def _batch(self, tensordict: TensorDictBase) -> torch.Size:
+        return tensordict.batch_size
+
+
+class ZeroPolicy(_ActionPolicy):
+    """Always the zero action (the "do nothing" reference).
+
+    Args:
+        action_spec: the env's action spec (gives the shape and device).
+        observation_key: the observation entry (unused; declared as the input).
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
+        >>> traj = env.rollout(3, ZeroPolicy(env.action_spec))
+        >>> traj["action"].abs().sum().item()
+        0.0
+        >>> env.close()
+    """
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        spec = self.action_spec
+        action = torch.zeros(*self._batch(tensordict), *spec.shape, dtype=spec.dtype,
+                             device=spec.device)
+        return tensordict.set("action", action)
+
+
+class RandomPolicy(_ActionPolicy):
+    """Uniform random actions in the action bounds (torch's global RNG).
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
+        >>> traj = env.rollout(50, RandomPolicy(env.action_spec))
+        >>> bool(traj["action"].abs().max() <= 1), bool(traj["action"].std() > 0.3)
+        (True, True)
+        >>> env.close()
+    """
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        spec = self.action_spec
+        low, high = spec.space.low, spec.space.high
+        u = torch.rand(*self._batch(tensordict), *spec.shape, device=spec.device)
+        return tensordict.set("action", (low + (high - low) * u).to(spec.dtype))
+
+
+class CartpoleController(_ActionPolicy):
+    """A scripted controller for DMC cartpole (``balance``, ``swingup`` and their sparse twins).
+
+    Reads the state observation ``[x, cos(theta), sin(theta), x_dot, theta_dot]`` (theta = 0
+    upright). Near the top (``cos(theta) > switch``) a PD law
+    ``u = 10 sin(theta) + 3 theta_dot + x + x_dot`` balances the pole and centres the cart;
+    below it an energy pump ``u = 5 E theta_dot cos(theta) - 0.1 (x + x_dot / 2)`` with
+    ``E = 0.05 theta_dot^2 + cos(theta) - 1`` swings it up. Hand-tuned at frame skip 2: about
+    1000 on balance and 850 on swingup (see ``docs/results.md`` for the measured values on
+    the evaluation episodes).
+
+    Args:
+        action_spec: the env's action spec.
+        observation_key: the state observation entry.
+        switch: ``cos(theta)`` above which the PD law acts.
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> from mspp_torchrl.evaluate import evaluate_policy
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=2, seed=0)
+        >>> evaluate_policy(env, CartpoleController(env.action_spec), 1, seed=0)["mean"] > 990
+        True
+        >>> env.close()
+    """
+
+    def __init__(self, action_spec: Any, *, observation_key: str = "observation",
+                 switch: float = 0.8):
+        super().__init__(action_spec, observation_key=observation_key)
+        self.switch = float(switch)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.in_keys[0])
+        x, c, s, xd, w = obs.unbind(-1)
+        pd = 10.0 * s + 3.0 * w + x + xd
+        energy = 0.05 * w * w + c - 1.0
+        pump = 5.0 * energy * w * c - 0.1 * (x + 0.5 * xd)
+        u = torch.where(c > self.switch, pd, pump).clamp(-1.0, 1.0)
+        return tensordict.set("action", u.unsqueeze(-1).to(self.action_spec.dtype))
+
+
+def _is_dmc_cartpole(env: Any) -> bool:
+    from mspp_torchrl.envs import _base
+
+    base = _base(env)
+    inner = getattr(base, "_env", None)
+    task = type(getattr(inner, "task", None)).__module__
+    return task.endswith("suite.cartpole") and base.obs_key == "observation" and (
+        inner.physics.model.nq == 2  # one pole
+    )
+
+
+def reference_policies(env: Any) -> dict[str, TensorDictModuleBase]:
+    """The reference policies that apply to an env of [`make_env`][mspp_torchrl.envs.make_env].
+
+    ``"zero"`` and ``"random"`` always; ``"scripted"`` (a
+    [`CartpoleController`][mspp_torchrl.diagnostics.CartpoleController]) for the single-pole
+    DMC cartpole tasks from states.
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
+        >>> sorted(reference_policies(env))
+        ['random', 'scripted', 'zero']
+        >>> env.close()
+    """
+    spec = env.action_spec
+    key = getattr(env.base_env, "obs_key", "observation")
+    policies: dict[str, TensorDictModuleBase] = {
+        "zero": ZeroPolicy(spec, observation_key=key),
+        "random": RandomPolicy(spec, observation_key=key),
+    }
+    if _is_dmc_cartpole(env):
+        policies["scripted"] = CartpoleController(spec, observation_key=key)
+    return policies

@@ -1,0 +1,314 @@
+"""One place that turns a config into a run, and a run directory back into one.
+
+[`build_run`][mspp_torchrl.runs.build_run] builds everything a training or evaluation run
+needs from a [`TrainConfig`][mspp_torchrl.config.TrainConfig]: the training and evaluation envs
+(with their seeds and the belief primer appended), the world model and its loss, the pruning
+agents and their loss, the planner and the real-world acting policy.
+[`load_run`][mspp_torchrl.runs.load_run] does the same from a run directory (its
+``config.json``) and loads the weights of its last checkpoint. The training loop
+(``mspp-train``), ``mspp-eval``, the benchmarks, the examples and the tests all build through
+these two functions, so the pieces of a run are wired the same way everywhere.
+
+Seeds: the training env is seeded with ``cfg.seed`` and the evaluation env with
+[`eval_seed`][mspp_torchrl.runs.eval_seed]``(cfg.seed)``, a fixed offset that keeps the
+evaluation episodes apart from the training episodes of every seed of a study.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from mspp_torchrl.config import ConfigError, TrainConfig, config_from_dict
+
+__all__ = [
+    "CHECKPOINT_NAME",
+    "EVAL_SEED_OFFSET",
+    "Run",
+    "build_run",
+    "eval_seed",
+    "load_run",
+    "planner_kwargs",
+    "resolve_device",
+]
+
+#: File name of a run's checkpoint inside its directory.
+CHECKPOINT_NAME = "checkpoint.pt"
+#: Offset between a run's seed and its evaluation env's seed (see
+#: [`eval_seed`][mspp_torchrl.runs.eval_seed]).
+EVAL_SEED_OFFSET = 1_000_003
+
+
+def eval_seed(seed: int) -> int:
+    """Seed of the evaluation env of a run with seed ``seed``.
+
+    ``(seed + 1_000_003) % 2**32``: far from the training seeds ``0, 1, 2, ...`` of a study, so
+    no run evaluates on another run's training episodes.
+
+    Examples:
+        >>> eval_seed(0), eval_seed(2**32 - 1)
+        (1000003, 1000002)
+    """
+    return (int(seed) + EVAL_SEED_OFFSET) % 2**32
+
+
+def resolve_device(device: str) -> torch.device:
+    """The torch device of a config's ``device`` field (``"auto"``: CUDA when present).
+
+    Examples:
+        >>> resolve_device("cpu")
+        device(type='cpu')
+    """
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
+    """The keyword arguments of the run's [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner].
+
+    Everything but ``world_model``, ``agents`` and ``value_fn``, read from the config (the
+    planner's mode is the config's ``algo``).
+
+    Examples:
+        >>> from mspp_torchrl.config import make_config
+        >>> kw = planner_kwargs(make_config("debug"))
+        >>> kw["mode"], kw["num_candidates"], kw["top_k"]
+        ('mspp', 32, 4)
+    """
+    return dict(
+        mode=cfg.algo, planning_horizon=cfg.planning_horizon, optim_steps=cfg.optim_steps,
+        num_candidates=cfg.num_candidates, top_k=cfg.top_k,
+        exploration_noise=cfg.exploration_noise, min_std=cfg.cem_min_std,
+        smoothing=cfg.cem_smoothing, discount=cfg.planning_discount,
+    )
+
+
+@dataclass
+class Run:
+    """The pieces of one run, wired together (see [`build_run`][mspp_torchrl.runs.build_run]).
+
+    Attributes:
+        cfg: the run's config.
+        device: the torch device of the models and envs.
+        world_model: the [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel].
+        world_model_loss: its [`WorldModelLoss`][mspp_torchrl.world_model.WorldModelLoss].
+        agents: the [`PruningActorsLoss`][mspp_torchrl.objectives.PruningActorsLoss] holding
+            every agent (``None`` for ``algo=planet``).
+        planner: the acting [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner].
+        policy: the real-world policy (encoder -> posterior -> planner -> prior).
+        env: the training env (seed ``cfg.seed``), ``None`` when built without envs.
+        eval_env: the evaluation env (seed ``eval_seed(cfg.seed)``), or ``None``.
+        obs_key: ``"observation"`` or ``"pixels"``.
+        episode_limit: agent steps of a full episode.
+        run_dir: the run directory (set by [`load_run`][mspp_torchrl.runs.load_run]).
+        checkpoint: the loaded checkpoint (by ``load_run``), else ``None``.
+    """
+
+    cfg: TrainConfig
+    device: torch.device
+    world_model: nn.Module
+    world_model_loss: nn.Module
+    agents: nn.Module | None
+    planner: nn.Module
+    policy: nn.Module
+    env: Any
+    eval_env: Any
+    obs_key: str
+    episode_limit: int
+    run_dir: Path | None = None
+    checkpoint: dict[str, Any] | None = field(default=None, repr=False)
+
+    @property
+    def eval_seed(self) -> int:
+        """The evaluation env's seed."""
+        return eval_seed(self.cfg.seed)
+
+    def make_planner(self, **overrides: Any) -> nn.Module:
+        """A planner over this run's world model and agents, with some settings changed.
+
+        Args:
+            **overrides: [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] keyword arguments
+                that replace the run's (e.g. ``mode="dreamer"`` to act with agent i = 1's
+                actor, ``planning_horizon=30``, ``value_fn=None``).
+        """
+        from mspp_torchrl.planners import MSPPPlanner
+
+        kwargs = dict(planner_kwargs(self.cfg), value_fn=self.planner.value_fn)
+        kwargs.update(overrides)
+        agents = self.agents if kwargs["mode"] != "planet" else None
+        return MSPPPlanner(world_model=self.world_model, agents=agents, **kwargs).to(self.device)
+
+    def make_policy(self, planner: nn.Module) -> nn.Module:
+        """A real-world policy like ``self.policy`` around another planner."""
+        from mspp_torchrl.policy import make_real_world_policy
+
+        return make_real_world_policy(self.world_model, planner, observation_key=self.obs_key)
+
+    def make_env(self, seed: int, *, primer: bool = True) -> Any:
+        """A new env of the run's task (seeded), with the belief primer appended."""
+        from mspp_torchrl.envs import make_env
+
+        cfg = self.cfg
+        env = make_env(cfg.env, from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip,
+                       seed=seed, image_size=cfg.image_size, device=self.device)
+        if primer:
+            env.append_transform(self.policy.make_tensordict_primer())
+        return env
+
+    def close(self) -> None:
+        """Closes the run's envs."""
+        for env in (self.env, self.eval_env):
+            if env is not None and not env.is_closed:
+                env.close()
+
+
+def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
+              device: str | torch.device | None = None) -> Run:
+    """Builds every piece of a run from its config (weights freshly initialised).
+
+    Torch's global RNG is *not* seeded here (the caller seeds it first when the initial
+    weights must be reproducible, as ``train`` does).
+
+    Args:
+        cfg: the config (or its dict form); it is not validated here (see
+            [`validate_config`][mspp_torchrl.config.validate_config]).
+        envs: build the training and evaluation envs (``False``: only read the task's specs
+            from a temporary state env).
+        device: overrides the config's ``device``.
+
+    Returns:
+        The [`Run`][mspp_torchrl.runs.Run].
+
+    Examples:
+        >>> from mspp_torchrl.config import make_config
+        >>> run = build_run(make_config("debug", algo="mspp"))
+        >>> type(run.planner).__name__, run.agents.repeats, run.episode_limit, run.eval_seed
+        ('MSPPPlanner', (1, 2, 3, 4), 125, 1000003)
+        >>> td = run.eval_env.rollout(3, run.policy)
+        >>> td["action"].shape, td["belief"].shape
+        (torch.Size([3, 1]), torch.Size([3, 32]))
+        >>> run.close()
+    """
+    from mspp_torchrl.envs import env_specs, make_env
+    from mspp_torchrl.objectives import PruningActorsLoss
+    from mspp_torchrl.planners import MSPPPlanner, agents_value_fn
+    from mspp_torchrl.policy import make_real_world_policy
+    from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss
+
+    if not isinstance(cfg, TrainConfig):
+        cfg = config_from_dict(cfg)
+    dev = resolve_device(cfg.device) if device is None else torch.device(device)
+    specs = env_specs(cfg.env, from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip,
+                      image_size=cfg.image_size)
+
+    world_model = RSSMWorldModel(
+        obs_shape=specs.obs_shape, action_dim=specs.action_dim, state_dim=cfg.state_dim,
+        belief_dim=cfg.belief_dim, hidden_dim=cfg.hidden_dim, embedding_dim=cfg.embedding_dim,
+    ).to(dev)
+    world_model_loss = WorldModelLoss(world_model, free_nats=cfg.free_nats)
+    agents = None
+    if cfg.algo != "planet":
+        agents = PruningActorsLoss(
+            world_model, repeats=tuple(cfg.repeats) if cfg.algo == "mspp" else (1,),
+            horizon=cfg.imagination_horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
+            actor_hidden=cfg.actor_hidden, value_hidden=cfg.actor_hidden,
+            init_std=cfg.actor_init_std, min_std=cfg.actor_min_std,
+            mean_scale=cfg.actor_mean_scale, entropy_coef=cfg.actor_entropy,
+        ).to(dev)
+    value_fn = None
+    if cfg.planner_value != "none":
+        value_fn = agents_value_fn(agents.values, reduce=cfg.planner_value)
+    planner = MSPPPlanner(world_model=world_model, agents=agents, value_fn=value_fn,
+                          **planner_kwargs(cfg)).to(dev)
+    policy = make_real_world_policy(world_model, planner, observation_key=specs.obs_key)
+
+    env = eval_env = None
+    if envs:
+        def build(seed: int):
+            e = make_env(cfg.env, from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip,
+                         seed=seed, image_size=cfg.image_size, device=dev)
+            e.append_transform(policy.make_tensordict_primer())
+            return e
+
+        env, eval_env = build(cfg.seed), build(eval_seed(cfg.seed))
+    return Run(cfg=cfg, device=dev, world_model=world_model, world_model_loss=world_model_loss,
+               agents=agents, planner=planner, policy=policy, env=env, eval_env=eval_env,
+               obs_key=specs.obs_key, episode_limit=specs.episode_limit)
+
+
+def read_run_config(run_dir: str | Path) -> TrainConfig:
+    """The config saved in ``RUN_DIR/config.json``.
+
+    Raises:
+        ConfigError: no readable ``config.json`` there (the message names ``run_dir``).
+    """
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise ConfigError(f"run_dir={str(run_dir)!r}: no config.json there: not a run directory")
+    try:
+        values = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"run_dir={str(run_dir)!r}: unreadable config.json: {err}") from None
+    return config_from_dict(values)
+
+
+def load_run(run_dir: str | Path, *, envs: bool = True,
+             device: str | torch.device | None = None) -> Run:
+    """Rebuilds a finished or interrupted run from its directory, with its trained weights.
+
+    Reads ``RUN_DIR/config.json``, builds the run with
+    [`build_run`][mspp_torchrl.runs.build_run] and loads the world model and agents from
+    ``RUN_DIR/checkpoint.pt`` (with [`load_checkpoint`][mspp_torchrl.checkpoint.load_checkpoint],
+    which refuses files that hold anything but tensors and plain data). The models are left in
+    eval mode.
+
+    Args:
+        run_dir: the run directory (as written by ``mspp-train``).
+        envs: build the run's envs too.
+        device: overrides the saved config's ``device`` (e.g. ``"cpu"`` for a run trained on a
+            GPU).
+
+    Returns:
+        The [`Run`][mspp_torchrl.runs.Run], with ``run_dir`` and ``checkpoint`` set.
+
+    Raises:
+        ConfigError: not a run directory, or no checkpoint in it (the message names
+            ``run_dir``).
+
+    Examples:
+        >>> import tempfile
+        >>> from mspp_torchrl.config import make_config
+        >>> from mspp_torchrl.pipeline import train
+        >>> root = tempfile.mkdtemp()
+        >>> cfg = make_config("debug", total_env_steps=250, seed_episodes=2, runs_root=root,
+        ...                   name="r", progress=False, video=False)
+        >>> summary = train(cfg)
+        >>> run = load_run(summary["run_dir"], envs=False)
+        >>> run.checkpoint["state"]["env_steps"], run.cfg.total_env_steps
+        (250, 250)
+    """
+    from mspp_torchrl.checkpoint import load_checkpoint
+
+    run_dir = Path(run_dir)
+    cfg = read_run_config(run_dir)
+    path = run_dir / CHECKPOINT_NAME
+    if not path.is_file():
+        raise ConfigError(f"run_dir={str(run_dir)!r}: no {CHECKPOINT_NAME} there (the run was "
+                          "stopped before its first checkpoint)")
+    saved = load_checkpoint(path)
+    run = build_run(cfg, envs=envs, device=device)
+    run.world_model.load_state_dict(saved["world_model"])
+    if run.agents is not None:
+        run.agents.load_state_dict(saved["agents"])
+    run.world_model.eval()
+    if run.agents is not None:
+        run.agents.eval()
+    run.run_dir = run_dir
+    run.checkpoint = saved
+    return run
