@@ -7,11 +7,10 @@ directory, are ``fsync``-ed, and ``os.replace`` swaps it for the old file (then 
 previous checkpoint or the new one, never a torn file; stray ``*.tmp`` files are ignored and removed
 by the next write.
 
-What a training checkpoint holds (see [`mspp_torchrl.pipeline`][mspp_torchrl.pipeline]): model and
-    optimiser
-state dicts, the replay ([`replay_state`][mspp_torchrl.checkpoint.replay_state]), every RNG
-([`rng_state`][mspp_torchrl.checkpoint.rng_state]: torch CPU and CUDA, numpy's global, python
-``random``, and each env's own initial-state sampler via
+What a training checkpoint holds (see [`mspp_torchrl.pipeline`][mspp_torchrl.pipeline]): model
+and optimiser state dicts, the replay ([`replay_state`][mspp_torchrl.checkpoint.replay_state]),
+every RNG ([`rng_state`][mspp_torchrl.checkpoint.rng_state]: torch CPU and CUDA, numpy's global,
+python ``random``, and each env's own initial-state sampler via
 [`env_rng_state`][mspp_torchrl.checkpoint.env_rng_state]), the loop counters, and the byte length of
 every CSV log file ([`log_positions`][mspp_torchrl.checkpoint.log_positions]) so that a resumed run
 truncates them back ([`truncate_logs`][mspp_torchrl.checkpoint.truncate_logs]) before appending,
@@ -24,20 +23,38 @@ checkpoint stores only its directory, length and write cursor, after ``fsync``-i
 overwritten by the resumed run; exact resumption therefore needs the ring buffer not to have wrapped
 over older rows since the checkpoint (always true while fewer than ``capacity`` transitions are
 stored).
+
+Safe to load: a checkpoint holds only tensors and plain python values (numbers, strings,
+``None``, lists, tuples, dicts), so [`load_checkpoint`][mspp_torchrl.checkpoint.load_checkpoint]
+reads it with ``torch.load(..., weights_only=True)``, whose unpickler builds tensors, those
+types and torch's own dtypes/devices/sizes, and calls nothing else named in the file: a
+checkpoint from someone else cannot run code when it is loaded. numpy RNG states (numpy arrays
+inside, which only numpy's unpickling hooks could rebuild) are stored as python numbers and
+converted back exactly by [`set_rng_state`][mspp_torchrl.checkpoint.set_rng_state] /
+[`set_env_rng_state`][mspp_torchrl.checkpoint.set_env_rng_state]. A file holding anything else
+(another program's objects, or a checkpoint of an older ``mspp_torchrl`` with numpy arrays
+inside) is refused with [`CheckpointError`][mspp_torchrl.checkpoint.CheckpointError]; there is
+no unsafe fallback.
 """
 
 from __future__ import annotations
 
 import os
+import pickle
 import random
+import re
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
+if TYPE_CHECKING:
+    from torchrl.envs import EnvBase
+
 __all__ = [
+    "CheckpointError",
     "atomic_save",
     "env_rng_state",
     "flush_memmap",
@@ -103,23 +120,125 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
     return path
 
 
+class CheckpointError(ValueError):
+    """A checkpoint file the safe loader refused; nothing in it was loaded or executed."""
+
+
+# How torch's weights-only unpickler names the global it refused (torch 2.6+ messages).
+_REFUSED_GLOBAL = (
+    re.compile(r"GLOBAL (\S+) was not an allowed global"),
+    re.compile(r"unsupported GLOBAL (\S+) whose module"),
+)
+
+
+def _refusal(path: Path, error: pickle.UnpicklingError) -> CheckpointError:
+    message = str(error)
+    for pattern in _REFUSED_GLOBAL:
+        found = pattern.search(message)
+        if found:
+            what = f"here `{found.group(1)}`"
+            break
+    else:
+        # torch's own wording wraps the unpickler's reason in advice to load unsafely; keep the
+        # reason only.
+        inner = error.__context__
+        reason = str(inner) if isinstance(inner, pickle.UnpicklingError) else message
+        what = f"the weights-only unpickler said: {reason.strip().splitlines()[-1]}"
+    return CheckpointError(
+        f"refused to load checkpoint {path}: it holds objects other than tensors and plain "
+        f"python types (numbers, strings, None, lists, tuples, dicts) ({what}), so it was not "
+        "loaded and nothing in it was executed. Checkpoints of mspp_torchrl versions that "
+        "stored numpy RNG states as numpy arrays are refused the same way."
+    )
+
+
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """Loads a checkpoint written by [`atomic_save`][mspp_torchrl.checkpoint.atomic_save] (on the
-    CPU).
+    CPU) without running any code from the file.
 
-    ``weights_only=False``: checkpoints hold numpy RNG states and python objects; load only
-    files you wrote yourself.
+    The file is read with ``torch.load(path, map_location="cpu", weights_only=True)``: its
+    unpickler builds tensors and plain python values (numbers, strings, ``None``, lists, tuples,
+    dicts) and torch's own dtypes, devices and sizes only, and refuses every other class or
+    function named in the file before calling it. Everything this module and ``mspp-train``
+    write is made of those, so loading a run from someone else is safe. There is no fallback to
+    an unsafe load. (The only other globals torch accepts are those the loading process itself
+    registered with ``torch.serialization.add_safe_globals``; ``mspp_torchrl`` registers none.)
+
+    Args:
+        path: the checkpoint file.
+
+    Returns:
+        The saved object (for training checkpoints a dict; see
+        [`mspp_torchrl.pipeline`][mspp_torchrl.pipeline]).
+
+    Raises:
+        CheckpointError: the file holds anything else, e.g. a pickled python object of another
+            program, or numpy arrays (checkpoints of older versions, with numpy RNG states);
+            the message names the path and the refused global.
+        FileNotFoundError: ``path`` does not exist.
+
+    Examples:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = atomic_save({"step": 3, "rng": rng_state()}, d / "ckpt.pt")
+        >>> saved = load_checkpoint(d / "ckpt.pt")
+        >>> saved["step"], sorted(saved["rng"])
+        (3, ['cuda', 'envs', 'numpy', 'random', 'torch'])
+        >>> _ = atomic_save({"rng": np.random.get_state()}, d / "old.pt")  # a numpy array inside
+        >>> try:
+        ...     load_checkpoint(d / "old.pt")
+        ... except CheckpointError as e:
+        ...     print("old.pt" in str(e), "numpy" in str(e), "not loaded" in str(e))
+        True True True
     """
-    return torch.load(Path(path), map_location="cpu", weights_only=False)
+    path = Path(path)
+    try:
+        # weights_only passed explicitly: TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD cannot override it.
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise _refusal(path, e) from None
 
 
 # ---------------------------------------------------------------------------------------------
 # RNG states
-def env_rng_state(env) -> dict[str, Any]:
+# numpy RNG states hold numpy arrays (the MT19937 key) and numpy scalars, which the weights-only
+# unpickler refuses. They are stored with every array as {"ndarray": nested python ints/floats,
+# "dtype": ..., "shape": ...}: python ints are exact at any width, so the round trip is
+# bit-exact for every numpy bit generator's state (uint32 and uint64 arrays alike).
+_NDARRAY = "ndarray"
+
+
+def _numpy_to_plain(obj: Any) -> Any:
+    """A numpy RNG state with its arrays and numpy scalars as plain python values."""
+    if isinstance(obj, np.ndarray):
+        return {_NDARRAY: obj.tolist(), "dtype": obj.dtype.str, "shape": list(obj.shape)}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {key: _numpy_to_plain(value) for key, value in obj.items()}
+    if isinstance(obj, (tuple, list)):
+        return type(obj)(_numpy_to_plain(value) for value in obj)
+    return obj
+
+
+def _numpy_from_plain(obj: Any) -> Any:
+    """Inverse of ``_numpy_to_plain`` (states of older in-memory callers pass through)."""
+    if isinstance(obj, dict):
+        if set(obj) == {_NDARRAY, "dtype", "shape"}:
+            return np.array(obj[_NDARRAY], dtype=np.dtype(obj["dtype"])).reshape(obj["shape"])
+        return {key: _numpy_from_plain(value) for key, value in obj.items()}
+    if isinstance(obj, (tuple, list)):
+        return type(obj)(_numpy_from_plain(value) for value in obj)
+    return obj
+
+
+def env_rng_state(env: EnvBase) -> dict[str, Any]:
     """The env's own random state (its initial-state sampler), for envs of ``make_env``.
 
     DMC: the task's ``np.random.RandomState`` (``env.base_env._env.task._random``);
     Gymnasium: the unwrapped env's ``np_random`` generator state and the pending reset seed.
+    The numpy states are stored as plain python values (no numpy arrays), so the result loads
+    with ``torch.load(..., weights_only=True)``.
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
@@ -135,24 +254,28 @@ def env_rng_state(env) -> dict[str, Any]:
     inner = base._env
     task = getattr(inner, "task", None)
     if task is not None and isinstance(getattr(task, "_random", None), np.random.RandomState):
-        return {"kind": "dmc", "state": task._random.get_state()}
+        return {"kind": "dmc", "state": _numpy_to_plain(task._random.get_state())}
     unwrapped = getattr(inner, "unwrapped", inner)
     gen = getattr(unwrapped, "_np_random", None)
     return {
         "kind": "gym",
         "pending_seed": getattr(base, "_pending_seed", None),
-        "state": None if gen is None else gen.bit_generator.state,
+        "state": None if gen is None else _numpy_to_plain(gen.bit_generator.state),
     }
 
 
-def set_env_rng_state(env, state: dict[str, Any]) -> None:
+def set_env_rng_state(env: EnvBase, state: dict[str, Any]) -> None:
     """Restores [`env_rng_state`][mspp_torchrl.checkpoint.env_rng_state] output (the next reset
     draws what it would have).
+
+    Args:
+        env: an env of ``make_env`` of the same kind (DMC or Gymnasium) as the saved one.
+        state: the saved state, as returned or as loaded from a checkpoint.
     """
     base = getattr(env, "base_env", env)
     inner = base._env
     if state["kind"] == "dmc":
-        inner.task._random.set_state(state["state"])
+        inner.task._random.set_state(_numpy_from_plain(state["state"]))
         return
     base._pending_seed = state["pending_seed"]
     if state["state"] is not None:
@@ -160,12 +283,16 @@ def set_env_rng_state(env, state: dict[str, Any]) -> None:
 
         unwrapped = inner.unwrapped
         gen, _ = gym.utils.seeding.np_random(0)
-        gen.bit_generator.state = state["state"]
+        gen.bit_generator.state = _numpy_from_plain(state["state"])
         unwrapped._np_random = gen
 
 
-def rng_state(envs: dict[str, Any] | None = None) -> dict[str, Any]:
+def rng_state(envs: dict[str, EnvBase] | None = None) -> dict[str, Any]:
     """Every RNG state: torch (CPU, all CUDA devices), numpy global, ``random``, envs.
+
+    Only tensors and plain python values: numpy's global state is stored as
+    ``np.random.get_state()`` with its key array as python ints, so a checkpoint holding it
+    loads with ``torch.load(..., weights_only=True)``.
 
     Args:
         envs: named envs whose own RNGs are saved too
@@ -182,20 +309,24 @@ def rng_state(envs: dict[str, Any] | None = None) -> dict[str, Any]:
     return {
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-        "numpy": np.random.get_state(),
+        "numpy": _numpy_to_plain(np.random.get_state()),
         "random": random.getstate(),
         "envs": {name: env_rng_state(env) for name, env in (envs or {}).items()},
     }
 
 
-def set_rng_state(state: dict[str, Any], envs: dict[str, Any] | None = None) -> None:
+def set_rng_state(state: dict[str, Any], envs: dict[str, EnvBase] | None = None) -> None:
     """Restores [`rng_state`][mspp_torchrl.checkpoint.rng_state] output (and the RNGs of the named
     ``envs``).
+
+    Args:
+        state: the saved state, as returned or as loaded from a checkpoint.
+        envs: the envs to restore, under the names they were saved with.
     """
     torch.set_rng_state(state["torch"])
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-    np.random.set_state(state["numpy"])
+    np.random.set_state(_numpy_from_plain(state["numpy"]))
     random.setstate(state["random"])
     for name, env in (envs or {}).items():
         set_env_rng_state(env, state["envs"][name])
@@ -226,7 +357,10 @@ def replay_state(rb, *, root: str | os.PathLike | None = None) -> dict[str, Any]
     In-memory storage: ``rb.state_dict()`` (the data included). Memory-mapped storage: its
     directory (relative to ``root`` when given, so a moved run directory still resumes),
     length and writer cursor only, after [`flush_memmap`][mspp_torchrl.checkpoint.flush_memmap]; the
-    data stay where they are.
+    data stay where they are. Both are tensors and plain python values (TorchRL's state dict of
+    a ``make_sequence_replay`` buffer: the storage's tensors, its length and the writer's
+    cursor, the batch size and an empty prefetch queue), so a checkpoint holding them loads
+    with ``torch.load(..., weights_only=True)``.
 
     Examples:
         >>> from tensordict import TensorDict

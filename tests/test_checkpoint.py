@@ -1,4 +1,5 @@
-"""Checkpoints: atomic writes survive SIGKILL, RNG and replay states round-trip."""
+"""Checkpoints: atomic writes survive SIGKILL, RNG and replay states round-trip, and loading
+runs no code from the file (weights-only)."""
 
 from __future__ import annotations
 
@@ -167,3 +168,115 @@ def test_truncate_logs_drops_rows_and_files_written_after_the_checkpoint(tmp_pat
     assert (tmp_path / "train" / "a.csv").read_text() == "10,1.0\n"
     assert not (tmp_path / "eval.csv").exists()
     assert os.path.getsize(tmp_path / "train" / "a.csv") == positions["train/a.csv"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Safe loading: a checkpoint is tensors and plain python values only.
+def _mark(path: str) -> None:
+    Path(path).write_text("ran")
+
+
+class _Payload:
+    """Unpickling it calls ``_mark``: what a malicious checkpoint would do."""
+
+    def __init__(self, marker: Path):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (_mark, (self.marker,))
+
+
+def test_a_checkpoint_with_a_foreign_object_is_refused_and_nothing_runs(tmp_path):
+    # Control: the payload is live, an unsafe load does run it.
+    control = tmp_path / "control.marker"
+    ckpt.atomic_save({"step": 1, "x": _Payload(control)}, tmp_path / "control.pt")
+    torch.load(tmp_path / "control.pt", weights_only=False)
+    assert control.read_text() == "ran"
+
+    marker = tmp_path / "evil.marker"
+    path = ckpt.atomic_save({"step": 1, "x": _Payload(marker)}, tmp_path / "evil.pt")
+    with pytest.raises(ckpt.CheckpointError) as info:
+        ckpt.load_checkpoint(path)
+    assert not marker.exists()
+    message = str(info.value)
+    assert str(path) in message
+    assert f"{_mark.__module__}._mark" in message  # the refused global
+    assert "not loaded" in message and "nothing in it was executed" in message
+    assert isinstance(info.value, ValueError) and "CheckpointError" in ckpt.__all__
+
+
+def test_a_checkpoint_with_numpy_arrays_inside_is_refused(tmp_path):
+    # What the previous format stored: np.random.get_state() with its ndarray key.
+    path = ckpt.atomic_save({"rng": {"numpy": np.random.get_state()}}, tmp_path / "old.pt")
+    with pytest.raises(ckpt.CheckpointError, match=r"old\.pt.*numpy\S*_reconstruct"):
+        ckpt.load_checkpoint(path)
+
+
+def _draws(envs):
+    return (torch.rand(4), np.random.rand(3), np.random.standard_normal(), random.random(),
+            *(env.reset()["observation"] for env in envs.values()))
+
+
+def _assert_same(a, b):
+    assert torch.equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert a[2] == b[2] and a[3] == b[3]
+    for x, y in zip(a[4:], b[4:], strict=True):
+        assert torch.equal(x, y)
+
+
+def test_rng_state_round_trips_exactly_through_a_checkpoint_file(tmp_path):
+    pytest.importorskip("gymnasium")
+    envs = {"dmc": make_env("dmc:cartpole-balance", seed=3),
+            "gym": make_env("gym:Pendulum-v1", seed=4)}
+    for env in envs.values():
+        env.reset()
+    # Leave numpy's global state with a cached gaussian (has_gauss=1): the float is saved too.
+    np.random.standard_normal(3)
+    path = ckpt.atomic_save({"rng": ckpt.rng_state(envs)}, tmp_path / "ckpt.pt")
+    assert torch.load(path, weights_only=True)["rng"]["envs"]["gym"]["kind"] == "gym"
+    expected = _draws(envs)
+
+    torch.manual_seed(99)
+    np.random.seed(99)
+    random.seed(99)
+    for env in envs.values():
+        env.set_seed(99)
+        env.reset()
+    other = _draws(envs)  # the RNGs really moved: without the restore the draws differ
+    assert not torch.equal(other[0], expected[0]) and other[3] != expected[3]
+    assert not torch.equal(other[4], expected[4]) and not torch.equal(other[5], expected[5])
+
+    ckpt.set_rng_state(ckpt.load_checkpoint(path)["rng"], envs)
+    _assert_same(_draws(envs), expected)
+    for env in envs.values():
+        env.close()
+
+
+@pytest.mark.parametrize("pixel_obs", [False, True], ids=["memory", "memmap"])
+def test_replay_state_survives_a_checkpoint_file_and_samples_identically(tmp_path, pixel_obs):
+    def make():
+        return make_sequence_replay(1000, slice_len=4, batch_size=3, pixel_obs=pixel_obs,
+                                    scratch_dir=tmp_path / "replay")
+
+    rb = make()
+    torch.manual_seed(0)
+    for i in range(4):
+        episode = _episode(i, 20 + 5 * i)
+        episode["x"] = torch.randn(episode.shape[0], 2)
+        rb.extend(episode)
+    path = ckpt.atomic_save({"replay": ckpt.replay_state(rb, root=tmp_path)},
+                            tmp_path / "ckpt.pt")
+    assert ckpt.load_checkpoint(path)["replay"]["kind"] == ("memmap" if pixel_obs else "memory")
+
+    fresh = make()
+    ckpt.load_replay_state(fresh, ckpt.load_checkpoint(path)["replay"], root=tmp_path)
+    assert len(fresh) == len(rb) == 110
+    torch.manual_seed(1)
+    a = sample_sequences(rb)
+    torch.manual_seed(1)
+    b = sample_sequences(fresh)
+    for key in ("pixels", "x", ("collector", "traj_ids"), ("next", "done")):
+        assert torch.equal(a[key], b[key]), key
+    # Every slice lies inside one stored episode.
+    ids = b["collector", "traj_ids"]
+    assert bool((ids == ids[:, :1]).all())
