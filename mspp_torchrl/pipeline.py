@@ -1,14 +1,18 @@
 """The MSPP training loop (paper Algorithm 2) and the ``mspp-train`` console script.
 
-[`train`][mspp_torchrl.pipeline.train] reads top to bottom in labelled blocks: *build*, *collect*
-(TorchRL
-collectors: one episode per phase in this process with ``collector=sync``, or
-``num_workers * envs_per_worker`` episodes' worth per phase from TorchRL's
-``MultiSyncCollector`` / ``RayCollector`` with ``collector=multi|ray``; see
-[`mspp_torchrl.collect`][mspp_torchrl.collect]), *world model*, *imagine* + *actor-critic*, *plan*
-(the acting
-policy: encoder -> posterior -> planner -> prior), *evaluate*, *log* and *checkpoint*. The
-three algorithms share it:
+[`train`][mspp_torchrl.pipeline.train] tells Algorithm 2 top to bottom: *build* the run
+([`build_run`][mspp_torchrl.runs.build_run]), *collect* S random seed episodes, then repeat
+*update* (C update steps: world model, then imagination + actor-critic of every agent) and
+*collect* (one episode with the real-world policy: encoder -> posterior -> planner -> prior),
+with *log*, *evaluate* and *checkpoint* after every collection phase. The steps are
+module-level functions that can be called on their own:
+[`update_step`][mspp_torchrl.pipeline.update_step] (one update on one batch),
+[`evaluate`][mspp_torchrl.pipeline.evaluate] (deterministic episodes on the run's fixed
+evaluation episodes), [`collect_episode`][mspp_torchrl.pipeline.collect_episode] (``sync``) and
+[`collect_phase`][mspp_torchrl.pipeline.collect_phase] (``multi``/``ray``: TorchRL's
+``MultiSyncCollector`` / ``RayCollector``, see [`mspp_torchrl.collect`][mspp_torchrl.collect]);
+the loop counters are a [`LoopState`][mspp_torchrl.pipeline.LoopState]. The three algorithms
+share the loop:
 
 * ``algo=mspp``: pruning agents ``repeats`` (I) trained in imagination, the fused CEM planner
   (Algorithm 1) acts;
@@ -27,6 +31,7 @@ checkpoint of the first was written.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import random
@@ -36,6 +41,7 @@ import sys
 import threading
 import time
 from collections import defaultdict
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -49,21 +55,31 @@ from mspp_torchrl.config import (
     config_from_dict,
     config_to_dict,
     default_run_name,
-    episode_limit,
     help_text,
     parse_overrides,
     validate_config,
 )
+from mspp_torchrl.runs import CHECKPOINT_NAME, Run, build_run, resolve_device
 
-__all__ = ["NonFiniteError", "main", "train"]
+__all__ = [
+    "LoopState",
+    "NonFiniteError",
+    "collect_episode",
+    "collect_phase",
+    "evaluate",
+    "main",
+    "make_optimizers",
+    "train",
+    "update_step",
+]
 
 #: Exit status of ``mspp-train`` for a non-finite loss or gradient.
 EXIT_NON_FINITE = 3
 #: Exit status of ``mspp-train`` for an invalid configuration.
 EXIT_CONFIG = 2
 
-CHECKPOINT_NAME = "checkpoint.pt"
-_CHECKPOINT_VERSION = 1
+_CHECKPOINT_VERSION = 2
+#: What the replay keeps of a collected step (besides the observation).
 _REPLAY_KEYS = ("action", "is_init")
 _NEXT_KEYS = ("reward", "done", "terminated", "truncated")
 
@@ -72,6 +88,275 @@ class NonFiniteError(RuntimeError):
     """A loss or gradient norm became NaN or infinite; training stopped before the update."""
 
 
+@dataclass
+class LoopState:
+    """The training loop's counters; all of it goes into every checkpoint.
+
+    Attributes:
+        env_steps: agent steps of training episodes (seed episodes included).
+        episodes: training episodes collected (seed episodes included).
+        random_episodes: of which collected with random actions (the seed episodes).
+        phases: collection phases (``sync``: episodes).
+        next_traj_id: first unused replay trajectory id.
+        updates: update steps done (world model + G actor-critic updates each).
+        phase_updates: update steps done in the current collect interval.
+        phase_sums: running sums of the logged losses of the current interval.
+        last_eval_episode: ``episodes`` at the last evaluation (-1: none yet).
+        last_eval: the last evaluation (``mean``, ``std``, ``returns``, ``step``, ...).
+        wall_time: seconds of training over all sessions.
+        seconds: seconds spent updating, collecting and evaluating, over all sessions.
+        plot: path of the learning-curve PNG.
+        video: path of the last evaluation video.
+
+    Examples:
+        >>> state = LoopState(episodes=7, random_episodes=5)
+        >>> state.trained_episodes
+        2
+        >>> LoopState.from_dict(dataclasses.asdict(state)) == state
+        True
+    """
+
+    env_steps: int = 0
+    episodes: int = 0
+    random_episodes: int = 0
+    phases: int = 0
+    next_traj_id: int = 0
+    updates: int = 0
+    phase_updates: int = 0
+    phase_sums: dict[str, float] = field(default_factory=dict)
+    last_eval_episode: int = -1
+    last_eval: dict[str, Any] | None = None
+    wall_time: float = 0.0
+    seconds: dict[str, float] = field(
+        default_factory=lambda: {"update": 0.0, "collect": 0.0, "evaluate": 0.0})
+    plot: str | None = None
+    video: str | None = None
+
+    @property
+    def trained_episodes(self) -> int:
+        """Episodes collected with the learned policy."""
+        return self.episodes - self.random_episodes
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> LoopState:
+        """The state saved in a checkpoint (unknown keys are refused, missing ones default)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"unknown loop-state entries in the checkpoint: {unknown}")
+        return cls(**values)
+
+
+# ---------------------------------------------------------------------------------------------
+# The steps of the loop
+def make_optimizers(run: Run) -> dict[str, torch.optim.Optimizer]:
+    """Adam for the world model, and for the actors and the values when the run has agents.
+
+    Examples:
+        >>> from mspp_torchrl.config import make_config
+        >>> run = build_run(make_config("debug"), envs=False)
+        >>> sorted(make_optimizers(run))
+        ['actor', 'model', 'value']
+    """
+    cfg = run.cfg
+    adam = dict(eps=cfg.adam_eps)
+    optimizers = {"model": torch.optim.Adam(run.world_model.parameters(), lr=cfg.model_lr,
+                                            **adam)}
+    if run.agents is not None:
+        optimizers["actor"] = torch.optim.Adam(run.agents.actor_parameters(), lr=cfg.actor_lr,
+                                               **adam)
+        optimizers["value"] = torch.optim.Adam(run.agents.value_parameters(), lr=cfg.value_lr,
+                                               **adam)
+    return optimizers
+
+
+def _check_finite(values: dict[str, torch.Tensor], what: str, step: int, episodes: int) -> None:
+    bad = {k: float(v) for k, v in values.items() if not bool(torch.isfinite(v).all())}
+    if bad:
+        name, value = next(iter(bad.items()))
+        raise NonFiniteError(
+            f"non-finite {what} {name}={value} at update step {step} (after {episodes} "
+            "episodes); stopped before applying it, the last checkpoint is unchanged"
+        )
+
+
+def update_step(run: Run, optimizers: dict[str, torch.optim.Optimizer], batch,
+                *, step: int = 1, episodes: int = 0) -> dict[str, float]:
+    """One update step on a ``[B, L]`` batch: the world model, then G actor-critic updates.
+
+    World model: the negative ELBO (Eq. 1), Adam, gradient-norm clip. Agents (if any): G =
+    ``training_repeats`` updates of every agent from the batch's posterior latents (written by
+    the world-model loss, detached), world model frozen; each agent's gradient is clipped on
+    its own. Nothing is applied when a loss or gradient norm is not finite.
+
+    Args:
+        run: the run (its ``cfg`` gives the clip and G).
+        optimizers: from [`make_optimizers`][mspp_torchrl.pipeline.make_optimizers].
+        batch: ``[B, L]`` replay slices (from ``sample_sequences``).
+        step: the update's number, named in a non-finite error.
+        episodes: episodes collected so far, named in a non-finite error.
+
+    Returns:
+        The losses and metrics as floats (agent entries averaged over the G updates), plus
+        ``grad_norm_model``.
+
+    Raises:
+        NonFiniteError: a loss or gradient norm is NaN or infinite.
+    """
+    cfg = run.cfg
+    world_model, agents = run.world_model, run.agents
+    # World model: negative ELBO, Adam, gradient clip.
+    losses = run.world_model_loss(batch)
+    total = losses["loss_model_reco"] + losses["loss_model_reward"] + losses["loss_model_kl"]
+    _check_finite({k: v for k, v in losses.items() if k.startswith("loss_")}, "loss", step,
+                  episodes)
+    opt = optimizers["model"]
+    opt.zero_grad(set_to_none=True)
+    total.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(world_model.parameters(), cfg.grad_clip)
+    _check_finite({"world_model": grad_norm}, "gradient norm", step, episodes)
+    opt.step()
+    out = {k: float(v.detach()) for k, v in losses.items()}
+    out["grad_norm_model"] = float(grad_norm)
+    if agents is None:
+        return out
+    # Imagine + actor-critic: G updates of every agent from the posterior latents.
+    start = batch.get("next").select("state", "belief")
+    repeats = agents.repeats
+    sums: dict[str, float] = defaultdict(float)
+    for _ in range(cfg.training_repeats):
+        ac = agents(start)
+        actor_loss = sum(ac[f"loss_actor_{r}"] for r in repeats)
+        value_loss = sum(ac[f"loss_value_{r}"] for r in repeats)
+        _check_finite({k: v for k, v in ac.items() if k.startswith("loss_")}, "loss", step,
+                      episodes)
+        optimizers["actor"].zero_grad(set_to_none=True)
+        optimizers["value"].zero_grad(set_to_none=True)
+        (actor_loss + value_loss).backward()
+        norms = agents.clip_grad_norm_(cfg.grad_clip)
+        _check_finite({f"agents ({'actor' if j == 0 else 'value'}, i={r})": norms[j, k]
+                       for j in range(2) for k, r in enumerate(repeats)},
+                      "gradient norm", step, episodes)
+        optimizers["actor"].step()
+        optimizers["value"].step()
+        for k, v in ac.items():
+            sums[k] += float(v.detach())
+    out.update({k: v / cfg.training_repeats for k, v in sums.items()})
+    return out
+
+
+def evaluate(run: Run, *, episodes: int | None = None, record: bool = False) -> dict[str, Any]:
+    """Deterministic episodes of the run's acting policy on its fixed evaluation episodes.
+
+    Every evaluation replays the same initial states (the eval env re-seeded with the run's
+    evaluation seed; see [`evaluate_policy`][mspp_torchrl.evaluate.evaluate_policy]), so the
+    learning curve compares like with like and the reference policies of ``mspp-eval`` and
+    ``benchmarks/`` meet the same episodes. Torch's RNG is forked: evaluating does not change
+    what training draws next.
+
+    Args:
+        run: the run (its ``eval_env`` and ``policy``).
+        episodes: number of episodes (default ``cfg.eval_episodes``).
+        record: also return the first episode's frames.
+
+    Returns:
+        ``{"mean", "std", "returns", "frames"}``.
+    """
+    from mspp_torchrl.evaluate import evaluate_policy
+
+    episodes = run.cfg.eval_episodes if episodes is None else episodes
+    return evaluate_policy(run.eval_env, run.policy, episodes, seed=run.eval_seed,
+                           limit=run.episode_limit, record=record)
+
+
+def _planner_metrics(batch, repeats: tuple[int, ...]) -> dict[str, float]:
+    metrics = {}
+    if ("planner", "top_k_share") in batch.keys(True):
+        share = batch.get(("planner", "top_k_share")).float()
+        share = share.reshape(-1, share.shape[-1]).mean(0)
+        for k, r in enumerate(repeats):
+            metrics[f"plan/topk_share_{r}"] = float(share[k])
+    if ("planner", "return") in batch.keys(True):
+        metrics["plan/predicted_return"] = float(batch.get(("planner", "return")).mean())
+    return metrics
+
+
+@dataclass
+class Phase:
+    """What one collection phase brought: finished episodes ``(return, length)``, frames
+    collected, planner metrics, and whether the actions were random."""
+
+    episodes: list[tuple[float, int]]
+    frames: int
+    metrics: dict[str, float]
+    random_actions: bool
+
+
+def _replay_keys(obs_key: str) -> list:
+    return [obs_key, *_REPLAY_KEYS, *[("next", k) for k in (obs_key, *_NEXT_KEYS)]]
+
+
+def collect_episode(run: Run, replay, state: LoopState, *, random_actions: bool) -> Phase:
+    """``sync`` collection: one whole episode in this process, written to the replay.
+
+    Random actions for the seed episodes, else the run's policy with exploration noise (a
+    fresh TorchRL ``Collector`` per episode; see
+    [`collect_sync_episode`][mspp_torchrl.collect.collect_sync_episode]). The episode gets the
+    next trajectory id of ``state``.
+    """
+    from mspp_torchrl.collect import TRAJ_KEY, collect_sync_episode
+
+    batch = collect_sync_episode(run.env, None if random_actions else run.policy,
+                                 run.episode_limit)
+    data = batch.select(*_replay_keys(run.obs_key))
+    # Episode ids unique across collectors (each new collector restarts at 0).
+    data.set(TRAJ_KEY, torch.full((data.shape[0],), state.next_traj_id, dtype=torch.int64,
+                                  device=data.device))
+    state.next_traj_id += 1
+    replay.extend(data)
+    ret, length = float(batch.get(("next", "reward")).sum()), int(batch.shape[0])
+    repeats = run.agents.repeats if run.cfg.algo == "mspp" else ()
+    return Phase([(ret, length)], length, _planner_metrics(batch, repeats), random_actions)
+
+
+def collect_phase(run: Run, collection, writer, replay, state: LoopState, *,
+                  random_actions: bool) -> Phase:
+    """``multi``/``ray`` collection: one synchronous batch of every env, whole episodes kept.
+
+    An unfinished episode is held back by the ``writer`` (a
+    [`ReplayWriter`][mspp_torchrl.collect.ReplayWriter]) until it ends; the frame count covers
+    every collected frame, held back or not.
+    """
+    from mspp_torchrl.collect import completed_episodes
+
+    batch = collection.next()
+    data, state.next_traj_id = writer.write(batch, state.next_traj_id)
+    if data.numel():
+        replay.extend(data)
+    repeats = run.agents.repeats if run.cfg.algo == "mspp" else ()
+    metrics = {} if random_actions else _planner_metrics(batch, repeats)
+    return Phase(completed_episodes(batch), int(batch.numel()), metrics, random_actions)
+
+
+def _start_collection(run: Run, state: LoopState, seed_frames: int):
+    from mspp_torchrl import collect as engines
+
+    cfg = run.cfg
+    factories = engines.make_env_factories(
+        cfg.env, num_workers=cfg.num_workers, envs_per_worker=cfg.envs_per_worker,
+        seed=cfg.seed, primer=run.policy.make_tensordict_primer(), phase=state.phases,
+        from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip, image_size=cfg.image_size,
+        deterministic=cfg.deterministic,
+    )
+    return engines.ParallelCollector(
+        cfg.collector, factories, run.policy, frames_per_env=run.episode_limit,
+        init_random_frames=max(seed_frames - state.env_steps, 0),
+        ray_address=cfg.ray_address, num_threads=torch.get_num_threads(),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Run directory, logging, checkpoints
 class _Signals:
     """SIGINT/SIGTERM: the first sets a flag (checked at safe points), a second one raises."""
 
@@ -133,12 +418,6 @@ class _Loggers:
                     finish()
 
 
-def _device(cfg: TrainConfig) -> torch.device:
-    if cfg.device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(cfg.device)
-
-
 def _git_commit() -> str | None:
     try:
         out = subprocess.run(
@@ -165,44 +444,32 @@ def _versions() -> dict[str, str]:
     }
 
 
-def _video_fps(env) -> float:
-    inner = env.base_env._env
-    dt = None
-    with contextlib.suppress(Exception):
-        dt = float(inner.control_timestep())  # dm_control
-    if dt is None:
-        dt = getattr(getattr(inner, "unwrapped", inner), "dt", None)
-    if not dt:
-        return 30.0
-    return float(min(max(1.0 / (dt * env.base_env.frame_skip), 5.0), 60.0))
+def _open_run_dir(cfg: TrainConfig) -> tuple[Path, bool]:
+    """The run directory and whether a checkpoint is resumed.
 
-
-def _run_dir(cfg: TrainConfig) -> Path:
-    """The new run directory (created here); an existing one is refused (exit 2)."""
+    A new run gets a fresh directory (an existing one is refused, exit 2). ``resume=RUN_DIR``
+    continues its checkpoint; a run directory whose process died before its first checkpoint
+    (``config.json`` but no ``checkpoint.pt``) starts over in place, its partial logs cut
+    back to empty as any resume cuts the rows written after its checkpoint.
+    """
+    if cfg.resume is not None:
+        run_dir = Path(cfg.resume)
+        return run_dir, (run_dir / CHECKPOINT_NAME).is_file()
     name = cfg.name or default_run_name(cfg, datetime.now().strftime("%Y%m%d-%H%M%S"))
     run_dir = Path(cfg.runs_root) / name  # an absolute name replaces runs_root
     try:
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         run_dir.mkdir()
     except FileExistsError:
-        field = "name" if cfg.name else "runs_root"
+        where = "name" if cfg.name else "runs_root"
         raise ConfigError(
-            f"{field}={(cfg.name or cfg.runs_root)!r}: run directory {str(run_dir)!r} already "
+            f"{where}={(cfg.name or cfg.runs_root)!r}: run directory {str(run_dir)!r} already "
             f"exists; choose another name or continue it with resume={run_dir}"
         ) from None
     except OSError as err:
         raise ConfigError(f"name={name!r}: cannot create {str(run_dir)!r}: {err}") from None
-    return run_dir
-
-
-def _check_finite(values: dict[str, torch.Tensor], what: str, step: int, episodes: int) -> None:
-    bad = {k: float(v) for k, v in values.items() if not bool(torch.isfinite(v).all())}
-    if bad:
-        name, value = next(iter(bad.items()))
-        raise NonFiniteError(
-            f"non-finite {what} {name}={value} at update step {step} (after {episodes} "
-            "episodes); stopped before applying it, the last checkpoint is unchanged"
-        )
+    _atomic_json(config_to_dict(cfg), run_dir / "config.json")
+    return run_dir, False
 
 
 def _atomic_json(obj: Any, path: Path) -> None:
@@ -211,13 +478,178 @@ def _atomic_json(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def _seed_everything(cfg: TrainConfig, device: torch.device) -> None:
+    torch.set_num_threads(cfg.num_threads or os.cpu_count() or 1)
+    if cfg.deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=device.type != "cpu")
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+
+
+class _Session:
+    """One training session's outputs: logs, evaluations, checkpoints of a run directory."""
+
+    def __init__(self, cfg, run, run_dir, state, optimizers, replay, loggers):
+        self.cfg, self.run, self.run_dir, self.state = cfg, run, run_dir, state
+        self.optimizers, self.replay, self.loggers = optimizers, replay, loggers
+        self.t_start = time.time()
+        self.steps_at_start = state.env_steps
+        self.postfix: dict[str, str] = {}
+
+    def record_update(self, values: dict[str, float]) -> None:
+        state = self.state
+        state.updates += 1
+        state.phase_updates += 1
+        for name, value in values.items():
+            state.phase_sums[name] = state.phase_sums.get(name, 0.0) + value
+        self.postfix["wm"] = f"{values['loss_model_reco'] + values['loss_model_reward']:.3g}"
+
+    def save_checkpoint(self) -> None:
+        """Atomic checkpoint of everything the loop needs to continue exactly."""
+        from mspp_torchrl import checkpoint as ckpt
+
+        run, state = self.run, self.state
+        saved_state = dataclasses.asdict(state)
+        saved_state["wall_time"] = state.wall_time + time.time() - self.t_start
+        ckpt.atomic_save(
+            {
+                "version": _CHECKPOINT_VERSION,
+                "config": config_to_dict(self.cfg),
+                "state": saved_state,
+                "world_model": run.world_model.state_dict(),
+                "agents": None if run.agents is None else run.agents.state_dict(),
+                "optimizers": {name: opt.state_dict() for name, opt in self.optimizers.items()},
+                "replay": ckpt.replay_state(self.replay, root=self.run_dir),
+                "rng": ckpt.rng_state({"train": run.env, "eval": run.eval_env}),
+                "logs": ckpt.log_positions(self.run_dir / "metrics"),
+            },
+            self.run_dir / CHECKPOINT_NAME,
+        )
+
+    def evaluate_and_log(self) -> None:
+        from mspp_torchrl import reporting
+        from mspp_torchrl.envs import video_fps
+
+        state, t0 = self.state, time.perf_counter()
+        result = evaluate(self.run, record=self.cfg.video)
+        frames = result.pop("frames")
+        result.update(step=state.env_steps, episodes=state.episodes, video=None)
+        if frames is not None:
+            path = self.run_dir / "videos" / f"eval_{state.episodes:05d}.mp4"
+            reporting.write_video(frames, path, fps=video_fps(self.run.eval_env), overwrite=True)
+            result["video"] = str(path)
+        self.loggers.log("eval/return_mean", result["mean"], state.env_steps)
+        self.loggers.log("eval/return_std", result["std"], state.env_steps)
+        state.last_eval, state.last_eval_episode = result, state.episodes
+        state.video = result["video"] or state.video
+        state.plot = str(reporting.plot_learning_curve(self.run_dir))
+        seconds = time.perf_counter() - t0
+        state.seconds["evaluate"] += seconds
+        self.loggers.log("time/evaluate_s", seconds, state.env_steps)  # wall-clock
+        self.postfix["eval"] = f"{result['mean']:.1f}"
+
+    def after_phase(self, phase: Phase, seconds: dict[str, float]) -> None:
+        """Log the phase's episodes, the update phase before it and its timing; evaluate and
+        checkpoint when due."""
+        cfg, state = self.cfg, self.state
+        trained_before, start = state.trained_episodes, state.env_steps
+        state.episodes += len(phase.episodes)
+        if phase.random_actions:
+            state.random_episodes += len(phase.episodes)
+        state.phases += 1
+        state.env_steps += phase.frames
+        step = state.env_steps
+        # -- log: every finished episode, at the step it would end at had the phase's episodes
+        # been collected one after another (sync: the phase's only episode, at `step`).
+        at = start
+        for ret, length in phase.episodes:
+            at = min(at + length, step)
+            self.loggers.log("train/episode_return", ret, at)
+            self.loggers.log("train/episode_length", length, at)
+        n = state.phase_updates
+        for name, total in sorted(state.phase_sums.items()):
+            self.loggers.log(f"train/{name}", total / max(n, 1), step)
+        for name, value in sorted(phase.metrics.items()):
+            self.loggers.log(name, value, step)
+        for name, value in sorted(seconds.items()):  # wall-clock: not reproducible
+            state.seconds[name] += value
+            self.loggers.log(f"time/{name}_s", value, step)
+        state.phase_updates, state.phase_sums = 0, {}
+        # -- evaluate / checkpoint every eval_every / checkpoint_every trained episodes (when
+        # the count crosses a multiple) and at the end of the budget.
+        final = state.env_steps >= cfg.total_env_steps
+
+        def due(every: int) -> bool:
+            trained = state.trained_episodes
+            return trained > 0 and (trained // every > trained_before // every or final)
+
+        if due(cfg.eval_every):
+            self.evaluate_and_log()
+        if due(cfg.checkpoint_every):
+            self.save_checkpoint()
+        if phase.episodes:
+            self.postfix["ret"] = f"{sum(r for r, _ in phase.episodes) / len(phase.episodes):.1f}"
+
+    def summary(self, status: str, device: torch.device, collection) -> dict[str, Any]:
+        state = self.state
+        state.wall_time += time.time() - self.t_start
+        last = state.last_eval or {}
+        return {
+            "status": status,
+            "run_dir": str(self.run_dir),
+            "config": config_to_dict(self.cfg),
+            "versions": _versions(),
+            "git_commit": _git_commit(),
+            "device": str(device) if device.type == "cpu" else
+            f"{device} ({torch.cuda.get_device_name(device)})",
+            "num_threads": torch.get_num_threads(),
+            "wall_time_s": state.wall_time,
+            "session_wall_time_s": time.time() - self.t_start,
+            "seconds": dict(state.seconds),
+            "env_steps": state.env_steps,
+            "episodes": state.episodes,
+            "updates": state.updates,
+            "collection": {
+                "collector": self.cfg.collector, "num_workers": self.cfg.num_workers,
+                "envs_per_worker": self.cfg.envs_per_worker,
+                "startup_s": None if collection is None else collection.startup_s,
+            },
+            "final_eval": {"return_mean": last.get("mean"), "return_std": last.get("std"),
+                           "returns": last.get("returns"), "env_steps": last.get("step")},
+            "paths": {
+                "plot": state.plot,
+                "video": state.video,
+                "checkpoint": str(self.run_dir / CHECKPOINT_NAME),
+                "metrics": str(self.run_dir / "metrics" / "scalars"),
+            },
+        }
+
+
+def _restore(run: Run, saved: dict[str, Any], optimizers, replay, run_dir: Path) -> LoopState:
+    from mspp_torchrl import checkpoint as ckpt
+
+    run.world_model.load_state_dict(saved["world_model"])
+    if run.agents is not None:
+        run.agents.load_state_dict(saved["agents"])
+    for name, opt in optimizers.items():
+        opt.load_state_dict(saved["optimizers"][name])
+    ckpt.load_replay_state(replay, saved["replay"], root=run_dir)
+    ckpt.truncate_logs(run_dir / "metrics", saved["logs"])
+    ckpt.set_rng_state(saved["rng"], {"train": run.env, "eval": run.eval_env})
+    return LoopState.from_dict(saved["state"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Algorithm 2
 def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
-    """Trains one agent with Algorithm 2 and writes every output into a fresh run directory.
+    """Trains one agent with Algorithm 2 and writes every output into its run directory.
 
     Outputs (see ``docs/guides/outputs.md``): ``config.json``, CSV scalars under
     ``metrics/scalars/`` (``train/*``, ``plan/*``, ``eval/return_mean``,
-    ``eval/return_std``; step = environment steps), ``learning_curve.png`` (updated at every
-    evaluation), ``videos/eval_<episodes>.mp4`` (one evaluation episode per evaluation),
+    ``eval/return_std``, and the wall-clock seconds of each phase under ``time/``; step =
+    environment steps), ``learning_curve.png`` (updated at every evaluation),
+    ``videos/eval_<episodes>.mp4`` (one evaluation episode per evaluation),
     ``checkpoint.pt`` (every ``checkpoint_every`` episodes and at the end), pixel runs'
     memory-mapped replay under ``replay/``, and ``summary.json`` at the end.
 
@@ -225,7 +657,8 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     the function returns with ``status="interrupted"``; ``cfg.resume = run_dir`` continues.
 
     Args:
-        cfg: a [`TrainConfig`][mspp_torchrl.config.TrainConfig] (or its dict form); validated first.
+        cfg: a [`TrainConfig`][mspp_torchrl.config.TrainConfig] (or its dict form); validated
+            first.
 
     Returns:
         The summary (also written to ``summary.json`` when the budget is reached), with
@@ -236,458 +669,113 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
         ConfigError: invalid configuration (before any work).
         NonFiniteError: a non-finite loss or gradient norm.
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-    from tqdm.auto import tqdm
-
     from mspp_torchrl import checkpoint as ckpt
-    from mspp_torchrl import collect as engines
-    from mspp_torchrl import reporting
-    from mspp_torchrl.envs import make_env
-    from mspp_torchrl.objectives import PruningActorsLoss
-    from mspp_torchrl.planners import MSPPPlanner, agents_value_fn
-    from mspp_torchrl.policy import make_real_world_policy
+    from mspp_torchrl.collect import ReplayWriter
     from mspp_torchrl.replay import make_sequence_replay, sample_sequences
-    from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss
 
-    if not isinstance(cfg, TrainConfig):
-        cfg = config_from_dict(cfg)
-    session_start = time.time()
-
-    # ========================================================================================
-    # Build: validate, run directory, seeds, envs, world model, agents, planner, policy,
-    # optimisers, replay, loggers.
-    # ========================================================================================
+    # -- build: config, run directory, seeds, run (envs, models, planner, policy), optimisers,
+    # replay, loggers; or all of it restored from the checkpoint of resume=RUN_DIR.
+    cfg = cfg if isinstance(cfg, TrainConfig) else config_from_dict(cfg)
     validate_config(cfg)
-    resuming = cfg.resume is not None
-    if resuming:
-        run_dir = Path(cfg.resume)
-        if not (run_dir / CHECKPOINT_NAME).is_file():
-            raise ConfigError(f"resume={cfg.resume!r}: no {CHECKPOINT_NAME} in that directory")
-    else:
-        run_dir = _run_dir(cfg)
-        _atomic_json(config_to_dict(cfg), run_dir / "config.json")
-    checkpoint_path = run_dir / CHECKPOINT_NAME
-    metrics_dir = run_dir / "metrics"
-
-    device = _device(cfg)
-    torch.set_num_threads(cfg.num_threads or os.cpu_count() or 1)
-    if cfg.deterministic:
-        torch.use_deterministic_algorithms(True, warn_only=device.type != "cpu")
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    random.seed(cfg.seed)
-
-    env = make_env(cfg.env, from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip,
-                   seed=cfg.seed, image_size=cfg.image_size, device=device)
-    eval_env = make_env(cfg.env, from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip,
-                        seed=(cfg.seed + 1_000_003) % 2**32, image_size=cfg.image_size,
-                        device=device)
-    obs_key = env.base_env.obs_key
-    limit = episode_limit(env)
-    obs_shape = tuple(env.observation_spec[obs_key].shape)
-    action_dim = int(env.action_spec.shape[-1])
-
-    world_model = RSSMWorldModel(
-        obs_shape=obs_shape, action_dim=action_dim, state_dim=cfg.state_dim,
-        belief_dim=cfg.belief_dim, hidden_dim=cfg.hidden_dim, embedding_dim=cfg.embedding_dim,
-    ).to(device)
-    model_loss = WorldModelLoss(world_model, free_nats=cfg.free_nats)
-    agents = None
-    if cfg.algo != "planet":
-        agents = PruningActorsLoss(
-            world_model, repeats=tuple(cfg.repeats) if cfg.algo == "mspp" else (1,),
-            horizon=cfg.imagination_horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
-            actor_hidden=cfg.actor_hidden, value_hidden=cfg.actor_hidden,
-            init_std=cfg.actor_init_std, min_std=cfg.actor_min_std,
-            mean_scale=cfg.actor_mean_scale, entropy_coef=cfg.actor_entropy,
-        ).to(device)
-    value_fn = None
-    if cfg.planner_value != "none":
-        value_fn = agents_value_fn(agents.values, reduce=cfg.planner_value)
-    planner = MSPPPlanner(
-        world_model=world_model, agents=agents, mode=cfg.algo,
-        planning_horizon=cfg.planning_horizon, optim_steps=cfg.optim_steps,
-        num_candidates=cfg.num_candidates, top_k=cfg.top_k,
-        exploration_noise=cfg.exploration_noise, min_std=cfg.cem_min_std,
-        smoothing=cfg.cem_smoothing, discount=cfg.planning_discount, value_fn=value_fn,
-    ).to(device)
-    policy = make_real_world_policy(world_model, planner, observation_key=obs_key)
-    env.append_transform(policy.make_tensordict_primer())
-    eval_env.append_transform(policy.make_tensordict_primer())
-    repeats = list(agents.repeats) if agents is not None else []
-    # Envs per collection phase (1 for sync) and update steps between two phases: C update
-    # steps per `limit` frames collected (per episode for fixed-length tasks, Algorithm 2).
-    n_envs = cfg.num_workers * cfg.envs_per_worker
-    updates_per_phase = cfg.collect_interval * n_envs
-    # multi/ray: whole random phases until S episodes' worth (S rounded up to n_envs).
-    seed_frames = -(-cfg.seed_episodes // n_envs) * n_envs * limit
-
-    adam = dict(eps=cfg.adam_eps)
-    optimizers = {"model": torch.optim.Adam(world_model.parameters(), lr=cfg.model_lr, **adam)}
-    if agents is not None:
-        optimizers["actor"] = torch.optim.Adam(agents.actor_parameters(), lr=cfg.actor_lr, **adam)
-        optimizers["value"] = torch.optim.Adam(agents.value_parameters(), lr=cfg.value_lr, **adam)
-
+    run_dir, resuming = _open_run_dir(cfg)
+    print(f"mspp-train: run directory {run_dir}", file=sys.stderr, flush=True)
+    _seed_everything(cfg, resolve_device(cfg.device))
+    run = build_run(cfg)  # after seeding: the initial weights depend on cfg.seed only
+    optimizers = make_optimizers(run)
     replay = make_sequence_replay(
         cfg.replay_capacity, slice_len=cfg.seq_len, batch_size=cfg.batch_size,
-        pixel_obs=cfg.from_pixels, scratch_dir=run_dir / "replay", device=device,
+        pixel_obs=cfg.from_pixels, scratch_dir=run_dir / "replay", device=run.device,
     )
-
-    # Loop counters; everything here goes into the checkpoint.
-    state: dict[str, Any] = {
-        "env_steps": 0,          # agent steps of training episodes (seed episodes included)
-        "episodes": 0,           # training episodes collected (seed episodes included)
-        "random_episodes": 0,    # of which collected with random actions (seed episodes)
-        "phases": 0,             # collection phases (sync: episodes)
-        "next_traj_id": 0,       # first unused replay trajectory id
-        "updates": 0,            # update steps done (world model + G actor-critic updates)
-        "phase_updates": 0,      # update steps done in the current collect interval
-        "phase_sums": {},        # running sums of the logged losses of the current interval
-        "last_eval_episode": -1,
-        "last_eval": None,       # {"mean", "std", "step", "episodes", "video"}
-        "wall_time": 0.0,        # seconds of training over all sessions
-        "plot": None,
-        "video": None,
-    }
-
-    envs = {"train": env, "eval": eval_env}
     if resuming:
-        saved = ckpt.load_checkpoint(checkpoint_path)
-        world_model.load_state_dict(saved["world_model"])
-        if agents is not None:
-            agents.load_state_dict(saved["agents"])
-        for name, opt in optimizers.items():
-            opt.load_state_dict(saved["optimizers"][name])
-        ckpt.load_replay_state(replay, saved["replay"], root=run_dir)
-        ckpt.truncate_logs(metrics_dir, saved["logs"])
-        episodes = saved["state"]["episodes"]  # defaults for checkpoints without the keys
-        state.update(random_episodes=min(episodes, cfg.seed_episodes), phases=episodes,
-                     next_traj_id=episodes)
-        state.update(saved["state"])
-        ckpt.set_rng_state(saved["rng"], envs)
-    loggers = _Loggers(cfg, run_dir)
+        state = _restore(run, ckpt.load_checkpoint(run_dir / CHECKPOINT_NAME), optimizers,
+                         replay, run_dir)
+    else:
+        state = LoopState()
+        ckpt.truncate_logs(run_dir / "metrics", {})  # a restart in place drops partial logs
+    session = _Session(cfg, run, run_dir, state, optimizers, replay, _Loggers(cfg, run_dir))
+    # Collection phases: sync, one episode each; multi/ray, one batch of limit frames from
+    # each of the n_envs envs, with C * n_envs update steps before it (Algorithm 2's ratio).
+    sync = cfg.collector == "sync"
+    n_envs = cfg.num_workers * cfg.envs_per_worker
+    seed_frames = -(-cfg.seed_episodes // n_envs) * n_envs * run.episode_limit
+    collection, writer = None, ReplayWriter(_replay_keys(run.obs_key))
 
-    def save_checkpoint() -> None:
-        """Atomic checkpoint of everything the loop needs to continue exactly."""
-        ckpt.atomic_save(
-            {
-                "version": _CHECKPOINT_VERSION,
-                "config": config_to_dict(cfg),
-                "state": dict(state, wall_time=state["wall_time"] + time.time() - t_session),
-                "world_model": world_model.state_dict(),
-                "agents": None if agents is None else agents.state_dict(),
-                "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
-                "replay": ckpt.replay_state(replay, root=run_dir),
-                "rng": ckpt.rng_state(envs),
-                "logs": ckpt.log_positions(metrics_dir),
-            },
-            checkpoint_path,
-        )
+    def collect(random_actions: bool) -> Phase:
+        if sync:
+            return collect_episode(run, replay, state, random_actions=random_actions)
+        if not random_actions:
+            collection.push_weights(run.policy)  # the new weights to the workers first
+        return collect_phase(run, collection, writer, replay, state,
+                             random_actions=random_actions)
 
-    # ========================================================================================
-    # Collect. sync: one whole episode with a fresh TorchRL Collector (the random policy for
-    # the seed episodes, the real-world policy with exploration noise afterwards); a fresh
-    # collector per episode makes an interrupted-and-resumed run consume exactly the RNG of
-    # an uninterrupted one (construction resets the env). multi/ray: one synchronous batch of
-    # `limit` steps from each of the n_envs envs of the persistent collector.
-    # ========================================================================================
-    keep = [obs_key, *_REPLAY_KEYS, *[("next", k) for k in (obs_key, *_NEXT_KEYS)]]
-    collection = None  # the persistent multi/ray collector, built in the loop's try block
-    replay_writer = engines.ReplayWriter(keep)  # its held-back tails are not checkpointed
+    def seeding() -> bool:
+        return state.episodes < cfg.seed_episodes if sync else state.env_steps < seed_frames
 
-    def planner_metrics(batch) -> dict[str, float]:
-        metrics = {}
-        if ("planner", "top_k_share") in batch.keys(True):
-            share = batch.get(("planner", "top_k_share")).float()
-            share = share.reshape(-1, share.shape[-1]).mean(0)
-            for k, r in enumerate(repeats):
-                metrics[f"plan/topk_share_{r}"] = float(share[k])
-        if ("planner", "return") in batch.keys(True):
-            metrics["plan/predicted_return"] = float(batch.get(("planner", "return")).mean())
-        return metrics
+    from tqdm.auto import tqdm
 
-    def collect_episode(random_actions: bool):
-        batch = engines.collect_sync_episode(env, None if random_actions else policy, limit)
-        data = batch.select(*keep)
-        # Episode ids unique across collectors (each new collector restarts at 0).
-        data.set(engines.TRAJ_KEY,
-                 torch.full((data.shape[0],), state["next_traj_id"], dtype=torch.int64,
-                            device=data.device))
-        state["next_traj_id"] += 1
-        replay.extend(data)
-        ret, length = float(batch.get(("next", "reward")).sum()), int(batch.shape[0])
-        return [(ret, length)], length, planner_metrics(batch), random_actions
-
-    def collect_phase(random_actions: bool):
-        batch = collection.next()
-        # Whole episodes only: an unfinished one is held back by the writer until it ends
-        # (the env-step counter below counts every collected frame, held back or not).
-        data, state["next_traj_id"] = replay_writer.write(batch, state["next_traj_id"])
-        if data.numel():
-            replay.extend(data)
-        metrics = {} if random_actions else planner_metrics(batch)
-        return engines.completed_episodes(batch), int(batch.numel()), metrics, random_actions
-
-    def start_collection():
-        factories = engines.make_env_factories(
-            cfg.env, num_workers=cfg.num_workers, envs_per_worker=cfg.envs_per_worker,
-            seed=cfg.seed, primer=policy.make_tensordict_primer(), phase=state["phases"],
-            from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip,
-            image_size=cfg.image_size, deterministic=cfg.deterministic,
-        )
-        return engines.ParallelCollector(
-            cfg.collector, factories, policy, frames_per_env=limit,
-            init_random_frames=max(seed_frames - state["env_steps"], 0),
-            ray_address=cfg.ray_address, num_threads=torch.get_num_threads(),
-        )
-
-    # ========================================================================================
-    # Evaluate: deterministic policy, several episodes, undiscounted return mean and std;
-    # the first episode is recorded as an mp4.
-    # ========================================================================================
-    def evaluate() -> dict[str, Any]:
-        returns, frames = [], []
-        pixels = cfg.from_pixels
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            for k in range(cfg.eval_episodes):
-                record = cfg.video and k == 0
-                td = eval_env.reset()
-                if record and not pixels:
-                    frames.append(reporting.render_frame(eval_env))
-
-                def on_step(*_args, _record=record):
-                    if _record and not pixels:
-                        frames.append(reporting.render_frame(eval_env))
-
-                traj = eval_env.rollout(
-                    limit, policy, tensordict=td, auto_reset=False,
-                    break_when_any_done=True, callback=on_step,
-                )
-                returns.append(float(traj.get(("next", "reward")).sum()))
-                if record and pixels:
-                    frames.extend(traj.get("pixels").cpu().unbind(0))
-                    frames.append(traj.get(("next", "pixels"))[-1].cpu())
-        values = torch.tensor(returns, dtype=torch.float64)
-        result = {
-            "mean": float(values.mean()),
-            "std": float(values.std(unbiased=False)),
-            "returns": returns,
-            "step": state["env_steps"],
-            "episodes": state["episodes"],
-            "video": None,
-        }
-        if frames:
-            path = run_dir / "videos" / f"eval_{state['episodes']:05d}.mp4"
-            reporting.write_video(torch.stack(frames), path, fps=_video_fps(eval_env),
-                                  overwrite=True)
-            result["video"] = str(path)
-        return result
-
-    # ========================================================================================
-    # World model + imagine + actor-critic: one update step on one batch of B sequences.
-    # ========================================================================================
-    def update_step() -> dict[str, float]:
-        batch = sample_sequences(replay)
-        # World model: negative ELBO, Adam, gradient clip.
-        losses = model_loss(batch)
-        total = losses["loss_model_reco"] + losses["loss_model_reward"] + losses["loss_model_kl"]
-        _check_finite({k: v for k, v in losses.items() if k.startswith("loss_")}, "loss",
-                      state["updates"] + 1, state["episodes"])
-        opt = optimizers["model"]
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(world_model.parameters(), cfg.grad_clip)
-        _check_finite({"world_model": grad_norm}, "gradient norm", state["updates"] + 1,
-                      state["episodes"])
-        opt.step()
-        out = {k: float(v.detach()) for k, v in losses.items()}
-        out["grad_norm_model"] = float(grad_norm)
-        if agents is None:
-            return out
-        # Imagine + actor-critic: G updates of every agent from the batch's posterior states
-        # (written by the world-model loss, detached), world model frozen.
-        start = batch.get("next").select("state", "belief")
-        sums: dict[str, float] = defaultdict(float)
-        for _ in range(cfg.training_repeats):
-            ac = agents(start)
-            actor_loss = sum(ac[f"loss_actor_{r}"] for r in repeats)
-            value_loss = sum(ac[f"loss_value_{r}"] for r in repeats)
-            _check_finite({k: v for k, v in ac.items() if k.startswith("loss_")}, "loss",
-                          state["updates"] + 1, state["episodes"])
-            optimizers["actor"].zero_grad(set_to_none=True)
-            optimizers["value"].zero_grad(set_to_none=True)
-            (actor_loss + value_loss).backward()
-            norms = agents.clip_grad_norm_(cfg.grad_clip)
-            _check_finite({f"agents ({'actor' if j == 0 else 'value'}, i={r})": norms[j, k]
-                           for j in range(2) for k, r in enumerate(repeats)},
-                          "gradient norm", state["updates"] + 1, state["episodes"])
-            optimizers["actor"].step()
-            optimizers["value"].step()
-            for k, v in ac.items():
-                sums[k] += float(v.detach())
-        out.update({k: v / cfg.training_repeats for k, v in sums.items()})
-        return out
-
-    # ========================================================================================
-    # The loop (Algorithm 2).
-    # ========================================================================================
-    t_session = time.time()
-    steps_at_start = state["env_steps"]
-    status = "finished"
-    bar = tqdm(total=cfg.total_env_steps, initial=min(state["env_steps"], cfg.total_env_steps),
+    bar = tqdm(total=cfg.total_env_steps, initial=min(state.env_steps, cfg.total_env_steps),
                unit="step", disable=not cfg.progress, dynamic_ncols=True, file=sys.stderr,
                desc=f"{cfg.algo} {cfg.env}")
-    postfix: dict[str, str] = {}
-
-    def after_phase(episodes: list[tuple[float, int]], frames: int,
-                    metrics: dict[str, float], random_actions: bool) -> None:
-        """Log the phase's episodes (and the update phase before), evaluate, checkpoint."""
-        trained_before = state["episodes"] - state["random_episodes"]
-        start = state["env_steps"]
-        state["episodes"] += len(episodes)
-        if random_actions:
-            state["random_episodes"] += len(episodes)
-        state["phases"] += 1
-        state["env_steps"] += frames
-        step = state["env_steps"]
-        # -- log ------------------------------------------------------------------------------
-        # Every finished episode, at the step it would end at had the phase's episodes been
-        # collected one after another (sync: the phase's only episode, at `step`).
-        at = start
-        for ret, length in episodes:
-            at = min(at + length, step)
-            loggers.log("train/episode_return", ret, at)
-            loggers.log("train/episode_length", length, at)
-        n = state["phase_updates"]
-        for name, total in sorted(state["phase_sums"].items()):
-            loggers.log(f"train/{name}", total / max(n, 1), step)
-        for name, value in sorted(metrics.items()):
-            loggers.log(name, value, step)
-        state["phase_updates"] = 0
-        state["phase_sums"] = {}
-        # -- evaluate -------------------------------------------------------------------------
-        # Every eval_every / checkpoint_every trained episodes: when the count crosses a
-        # multiple (sync: trained % every == 0).
-        trained = state["episodes"] - state["random_episodes"]
-        final = state["env_steps"] >= cfg.total_env_steps
-
-        def due(every: int) -> bool:
-            return trained > 0 and (trained // every > trained_before // every or final)
-
-        if due(cfg.eval_every):
-            result = evaluate()
-            loggers.log("eval/return_mean", result["mean"], step)
-            loggers.log("eval/return_std", result["std"], step)
-            state["last_eval"] = result
-            state["last_eval_episode"] = state["episodes"]
-            state["video"] = result["video"] or state["video"]
-            state["plot"] = str(reporting.plot_learning_curve(run_dir))
-            postfix["eval"] = f"{result['mean']:.1f}"
-        # -- checkpoint -----------------------------------------------------------------------
-        if due(cfg.checkpoint_every):
-            save_checkpoint()
-        elapsed = time.time() - t_session
-        if episodes:
-            postfix["ret"] = f"{sum(r for r, _ in episodes) / len(episodes):.1f}"
-        postfix["fps"] = f"{(state['env_steps'] - steps_at_start) / max(elapsed, 1e-9):.1f}"
-        bar.set_postfix(postfix, refresh=False)
-        bar.update(min(step, cfg.total_env_steps) - bar.n)
-
-    def stop_requested() -> bool:
-        return signals.received is not None or (
-            cfg.stop_after_episodes is not None
-            and state["episodes"] >= cfg.stop_after_episodes
-        )
-
+    status = "finished"
     with _Signals() as signals:
+
+        def stop() -> bool:
+            return signals.received is not None or (
+                cfg.stop_after_episodes is not None and state.episodes >= cfg.stop_after_episodes
+            )
+
+        def tick() -> None:
+            elapsed = time.time() - session.t_start
+            fps = (state.env_steps - session.steps_at_start) / max(elapsed, 1e-9)
+            bar.set_postfix(dict(session.postfix, fps=f"{fps:.1f}"), refresh=False)
+            bar.update(min(state.env_steps, cfg.total_env_steps) - bar.n)
+
         try:
-            sync = cfg.collector == "sync"
-            if not sync and state["env_steps"] < cfg.total_env_steps:
-                collection = start_collection()
-            # Collect: S random seed episodes (multi/ray: whole phases, S rounded up to n_envs).
-            if sync:
-                while state["episodes"] < cfg.seed_episodes and not stop_requested():
-                    after_phase(*collect_episode(random_actions=True))
-            else:
-                while state["env_steps"] < seed_frames and not stop_requested():
-                    after_phase(*collect_phase(random_actions=True))
-            while state["env_steps"] < cfg.total_env_steps and not stop_requested():
-                # World model + imagine + actor-critic: C update steps per episode to collect
-                # (plus pretrain_updates before the first trained episode).
-                target = updates_per_phase
-                if state["episodes"] == state["random_episodes"]:
+            if not sync and state.env_steps < cfg.total_env_steps:
+                collection = _start_collection(run, state, seed_frames)
+            # -- collect: S random seed episodes.
+            while seeding() and not stop():
+                t0 = time.perf_counter()
+                phase = collect(random_actions=True)
+                session.after_phase(phase, {"collect": time.perf_counter() - t0})
+                tick()
+            while state.env_steps < cfg.total_env_steps and not stop():
+                # -- update: C steps of world model + imagination + actor-critic per episode
+                # to collect (plus pretrain_updates before the first trained episode).
+                target = cfg.collect_interval * n_envs
+                if state.trained_episodes == 0:
                     target += cfg.pretrain_updates
-                while state["phase_updates"] < target and not stop_requested():
-                    values = update_step()
-                    state["updates"] += 1
-                    state["phase_updates"] += 1
-                    sums = state["phase_sums"]
-                    for name, value in values.items():
-                        sums[name] = sums.get(name, 0.0) + value
-                    postfix["wm"] = f"{values['loss_model_reco'] + values['loss_model_reward']:.3g}"
-                    if repeats:
-                        postfix["actor"] = f"{values[f'loss_actor_{repeats[0]}']:.3g}"
-                if stop_requested():
+                t0 = time.perf_counter()
+                while state.phase_updates < target and not stop():
+                    batch = sample_sequences(replay)
+                    session.record_update(update_step(
+                        run, optimizers, batch, step=state.updates + 1,
+                        episodes=state.episodes))
+                if stop():
                     break
-                # Plan + collect: the real-world policy with exploration noise (multi/ray: the
-                # new weights pushed to the workers first).
-                if sync:
-                    after_phase(*collect_episode(random_actions=False))
-                else:
-                    collection.push_weights(policy)
-                    after_phase(*collect_phase(random_actions=False))
-            if state["env_steps"] >= cfg.total_env_steps and not stop_requested():
-                if state["last_eval_episode"] != state["episodes"]:
-                    result = evaluate()  # a budget reached inside the seed episodes
-                    loggers.log("eval/return_mean", result["mean"], state["env_steps"])
-                    loggers.log("eval/return_std", result["std"], state["env_steps"])
-                    state.update(last_eval=result, last_eval_episode=state["episodes"])
-                    state["video"] = result["video"] or state["video"]
-                    state["plot"] = str(reporting.plot_learning_curve(run_dir))
-                    save_checkpoint()
-                elif not checkpoint_path.exists():
-                    save_checkpoint()
+                t1 = time.perf_counter()
+                # -- plan + collect: the real-world policy with exploration noise.
+                phase = collect(random_actions=False)
+                t2 = time.perf_counter()
+                session.after_phase(phase, {"update": t1 - t0, "collect": t2 - t1})
+                tick()
+            if state.env_steps >= cfg.total_env_steps and not stop():
+                if state.last_eval_episode != state.episodes:
+                    session.evaluate_and_log()  # the budget was reached in the seed episodes
+                    session.save_checkpoint()
+                elif not (run_dir / CHECKPOINT_NAME).exists():
+                    session.save_checkpoint()
             else:
                 status = "interrupted" if signals.received else "stopped"
-                save_checkpoint()
+                session.save_checkpoint()
         finally:
             if collection is not None:
                 collection.shutdown()
             bar.close()
-            loggers.close()
-            env.close()
-            eval_env.close()
+            session.loggers.close()
+            run.close()
 
-    state["wall_time"] += time.time() - t_session
-    last = state["last_eval"] or {}
-    summary = {
-        "status": status,
-        "run_dir": str(run_dir),
-        "config": config_to_dict(cfg),
-        "versions": _versions(),
-        "git_commit": _git_commit(),
-        "device": str(device) if device.type == "cpu" else
-        f"{device} ({torch.cuda.get_device_name(device)})",
-        "num_threads": torch.get_num_threads(),
-        "wall_time_s": state["wall_time"],
-        "session_wall_time_s": time.time() - session_start,
-        "env_steps": state["env_steps"],
-        "episodes": state["episodes"],
-        "updates": state["updates"],
-        "collection": {
-            "collector": cfg.collector, "num_workers": cfg.num_workers,
-            "envs_per_worker": cfg.envs_per_worker,
-            "startup_s": None if collection is None else collection.startup_s,
-        },
-        "final_eval": {"return_mean": last.get("mean"), "return_std": last.get("std"),
-                       "returns": last.get("returns"), "env_steps": last.get("step")},
-        "paths": {
-            "plot": state["plot"],
-            "video": state["video"],
-            "checkpoint": str(checkpoint_path),
-            "metrics": str(metrics_dir / "scalars"),
-        },
-    }
+    summary = session.summary(status, run.device, collection)
     if status == "finished":
         _atomic_json(summary, run_dir / "summary.json")
     else:
@@ -736,4 +824,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-

@@ -126,8 +126,15 @@ def test_stopped_and_resumed_run_logs_exactly_what_an_uninterrupted_one_does(run
     assert proc.returncode == 0, proc.stderr[-3000:]
     expected, got = read_scalars(mspp_run), read_scalars(run_dir)
     assert sorted(expected) == sorted(got)
-    different = [name for name in expected if expected[name] != got[name]]
+    # Every scalar but the wall-clock seconds of each phase (time/*) is reproduced exactly.
+    timing = {name for name in expected if name.startswith("time/")}
+    assert timing == {"time/update_s.csv", "time/collect_s.csv", "time/evaluate_s.csv"}
+    different = [name for name in expected if expected[name] != got[name]
+                 and name not in timing]
     assert not different, different
+    steps = [[line.split(",")[0] for line in table[name].split()]
+             for table in (expected, got) for name in sorted(timing)]
+    assert steps[:3] == steps[3:]  # the same rows, at the same steps
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["final_eval"] == json.loads((mspp_run / "summary.json").read_text())[
         "final_eval"]
