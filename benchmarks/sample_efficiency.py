@@ -50,6 +50,10 @@ import numpy as np
 from mspp_torchrl import reporting
 from mspp_torchrl.config import RESUMABLE_OVERRIDES
 
+#: The repository root: paths under it are written relative to it (the report, the command and
+#: the console output are committed, and must not name one machine's folders).
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
 #: The prepared studies. Each is data: the env, the preset, the budget, the steps at which the
 #: table reports the return, and extra overrides. The default runs on a 2-core CPU in hours;
 #: ``paper-pixels`` is the paper's setting (Sec. 4.1-4.2) and needs a GPU.
@@ -96,6 +100,47 @@ class Run:
     @property
     def label(self) -> str:
         return f"{self.algo}_seed{self.seed}"
+
+
+def display_path(path: Path | str) -> str:
+    """``path`` relative to the repository root when it lies under it, else as given.
+
+    Examples:
+        >>> display_path(REPO_ROOT / "results" / "cartpole-balance")
+        'results/cartpole-balance'
+        >>> display_path("results/x.log"), display_path("/elsewhere/x.log")
+        ('results/x.log', '/elsewhere/x.log')
+    """
+    path = Path(path)
+    if not path.is_absolute():
+        return str(path)
+    try:
+        return str(path.resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
+
+
+def display_command(argv: list[str]) -> str:
+    """The study's command line, with absolute paths under the repository made relative.
+
+    A value is rewritten whether it stands alone (``--results-dir /repo/results``) or after
+    ``=`` (``--results-dir=/repo/results``, ``KEY=/repo/...``).
+
+    Examples:
+        >>> display_command(["--results-dir", str(REPO_ROOT / "results"), "--workers", "2"])
+        'python benchmarks/sample_efficiency.py --results-dir results --workers 2'
+        >>> display_command([f"--results-dir={REPO_ROOT}/results", "--", "seed=1"])
+        'python benchmarks/sample_efficiency.py --results-dir=results -- seed=1'
+    """
+
+    def relative(token: str) -> str:
+        key, sep, value = token.partition("=")
+        if sep and value.startswith("/"):
+            return f"{key}={display_path(value)}"
+        return display_path(token) if token.startswith("/") else token
+
+    return shlex.join(["python", "benchmarks/sample_efficiency.py",
+                       *(relative(t) for t in argv)])
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -212,7 +257,7 @@ def run_pool(runs: list[Run], workers: int) -> list[Run]:
                 run.returncode = code
                 minutes = (time.time() - run.started) / 60
                 print(f"[{datetime.now():%H:%M:%S}] {run.label} exited {code} after "
-                      f"{minutes:.1f} min (log: {run.log})", flush=True)
+                      f"{minutes:.1f} min (log: {display_path(run.log)})", flush=True)
                 if code != 0 or (_status(run) != "finished" and not stopping):
                     failed.append(run)
             if stopping:
@@ -409,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"runs_root={(out_dir / 'runs').resolve()}", f"name={algo}_seed{seed}"]))
         for algo in args.algos for seed in args.seeds
     ]
-    command = shlex.join(["python", "benchmarks/sample_efficiency.py", *(argv or sys.argv[1:])])
+    command = display_command(list(argv if argv is not None else sys.argv[1:]))
     if args.dry_run:
         for run in _order(runs):
             print(f"{run.label} [{_status(run)}]: {shlex.join(_command(run, _status(run)))}")
@@ -429,8 +474,8 @@ def main(argv: list[str] | None = None) -> int:
     table = write_report(name, spec, runs, out_dir, command)
     print(table.read_text())
     for run in failed:
-        print(f"FAILED or unfinished: {run.label} (exit {run.returncode}); see {run.log}",
-              file=sys.stderr)
+        print(f"FAILED or unfinished: {run.label} (exit {run.returncode}); "
+              f"see {display_path(run.log)}", file=sys.stderr)
     return 1 if failed else 0
 
 

@@ -2,7 +2,7 @@
 
 A thin wrapper around the training pipeline ([`mspp_torchrl.pipeline`][mspp_torchrl.pipeline], the
 ``mspp-train`` command): ``preset=paper`` (pixels, B = L = 50, 1200 CEM candidates, 500k env steps,
-the /work/shared/notes/algorithm.md hyperparameters) plus the task, algorithm and seed.
+the paper's hyperparameters) plus the task, algorithm and seed.
 
 **This is for a GPU.** One world-model update on a 50 x 50 pixel batch takes about 10 s on
 a 2-core CPU, and the paper's budget is about 100k updates, so without CUDA the script

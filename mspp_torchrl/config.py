@@ -191,7 +191,7 @@ _PAPER = {f.name: (f.default_factory() if f.default_factory is not dataclasses.M
                             "envs_per_worker", "ray_address")}
 
 #: Presets as data: each maps field names to the defaults it sets. ``paper`` is the paper's
-#: setting (/work/shared/notes/algorithm.md), ``cpu`` state observations sized for a 2-core
+#: setting (Sec. 4 and its reference code), ``cpu`` state observations sized for a 2-core
 #: CPU (50k steps of cartpole-balance in about an hour), ``debug`` a few seconds.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": _PAPER,
