@@ -7,7 +7,7 @@ line that uses it is marked ``# <- mspp_torchrl``. Everything else is TorchRL / 
 
 Defaults: state cartpole-balance (frame skip 2, 500-step episodes), 2 random seed episodes,
 then 3 episodes collected with the MSPP planner, 40 update steps before each: 2,500 env
-steps, a few minutes on a 2-core CPU (3.5 min on a busy one). That is far too few to learn
+steps, minutes on a CPU (measured in docs/guides/compose.md). That is far too few to learn
 the task: the point is the composition (``mspp-train preset=cpu`` is the CPU-sized training
 run). It prints one line per collected episode and a summary::
 

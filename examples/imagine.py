@@ -50,7 +50,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="fresh model: random-action env steps to train on")
     p.add_argument("--train-updates", type=int, default=None,
                    help="fresh model: world-model + agent updates on them (default: 50 for "
-                   "states, 10 for pixels, about 3 s each on a CPU)")
+                   "states, 10 for pixels)")
     p.add_argument("--context", type=int, default=5,
                    help="real steps filtered into the start latent")
     p.add_argument("--steps", type=int, default=12, help="imagined steps per agent")

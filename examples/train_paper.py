@@ -4,8 +4,8 @@ A thin wrapper around the training pipeline ([`mspp_torchrl.pipeline`][mspp_torc
 ``mspp-train`` command): ``preset=paper`` (pixels, B = L = 50, 1200 CEM candidates, 500k env steps,
 the paper's hyperparameters) plus the task, algorithm and seed.
 
-**This is for a GPU.** One world-model update on a 50 x 50 pixel batch takes about 10 s on
-a 2-core CPU, and the paper's budget is about 100k updates, so without CUDA the script
+**This is for a GPU.** The paper's budget is about 100k world-model updates on 50 x 50 pixel
+batches, seconds each on a CPU (measured in docs/results.md), so without CUDA the script
 refuses to start unless ``--allow-cpu`` is given. ``--dry-run`` prints the resolved
 configuration and the equivalent command and exits (no env, no training)::
 
@@ -71,9 +71,10 @@ def main(argv=None) -> int:
     import torch
 
     if cfg.device in ("auto", "cpu") and not torch.cuda.is_available() and not args.allow_cpu:
-        print("train_paper: no CUDA device: the paper setting is for a GPU (about 10 s per "
-              "world-model update on a 2-core CPU). Use --dry-run, --allow-cpu, or "
-              "`mspp-train preset=cpu` for a CPU-sized run.", file=sys.stderr)
+        print("train_paper: no CUDA device: the paper setting is for a GPU (about 100k "
+              "pixel world-model updates, seconds each on a CPU; see docs/results.md). Use "
+              "--dry-run, --allow-cpu, or `mspp-train preset=cpu` for a CPU-sized run.",
+              file=sys.stderr)
         return 2
     from mspp_torchrl.pipeline import main as pipeline_main
 

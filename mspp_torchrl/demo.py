@@ -3,12 +3,10 @@
 Runs the ``cpu`` preset of ``algo=mspp`` on ``dmc:cartpole-balance`` for
 `DEMO_ENV_STEPS` environment steps (5 random seed episodes + 5 trained episodes of 500
 steps), evaluates at the end, and prints the final evaluation return and the paths of the
-learning-curve PNG, the evaluation video and the checkpoint. Measured on 2 CPU cores: 4 min
-35 s wall (4.4 min of training) while another single-threaded job ran beside it. A first,
-6000-step version took 12.0 min when the machine's load average was 5-6; on a machine that
-busy this 5000-step budget takes about 10 min. It demonstrates the pipeline end to end; it
-is far too short to learn the task (see ``docs/guides/presets.md``). Extra Hydra overrides
-on the command line are passed on, e.g. ``python -m mspp_torchrl.demo seed=1``.
+learning-curve PNG, the evaluation video and the checkpoint. It demonstrates the pipeline end
+to end; it is far too short to learn the task. Its measured running time (minutes on a CPU)
+and what a run that learns needs are in ``docs/guides/presets.md``. Extra Hydra overrides on
+the command line are passed on, e.g. ``python -m mspp_torchrl.demo seed=1``.
 """
 
 from __future__ import annotations

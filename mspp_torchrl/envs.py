@@ -307,7 +307,7 @@ class _DMCEnv(_FrameSkipEnv):
 
             try:
                 # One camera for the env's lifetime: physics.render() builds (and frees) a
-                # new Camera and scene on every call, about 3 ms of a 20 ms frame here.
+                # new Camera and scene on every call (cost: docs/install.md).
                 self._camera = engine.Camera(
                     self._env.physics, height=image_size, width=image_size, camera_id=0
                 )

@@ -108,8 +108,9 @@ def _resolve_actors(agents) -> nn.Module | None:
 def _fast_elu(x: torch.Tensor) -> torch.Tensor:
     """``elu(x) = max(x, exp(min(x, 0)) - 1)`` in place (``e^x - 1 >= x``).
 
-    ``F.elu`` evaluates ``expm1``, which is not vectorised on this CPU build (about 6x slower
-    than ``exp``); the two differ by at most one float32 ulp of 1 (6e-8) for x < 0.
+    ``F.elu`` evaluates ``expm1``, which torch's CPU kernels compute several times slower than
+    ``exp`` (measured in docs/guides/planner.md); the two differ by at most one float32 ulp of
+    1 (6e-8) for x < 0.
     """
     y = torch.clamp(x, max=0.0).exp_().sub_(1.0)
     return torch.maximum(x, y, out=x)
