@@ -99,9 +99,30 @@ def test_pixel_observations():
     planner = _policy(mode="dreamer", wm=wm).planner
     policy = make_real_world_policy(wm, planner, observation_key="pixels")
     assert policy.in_keys == ["pixels", "is_init", "belief"]
-    td = TensorDict({"pixels": torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)}, [2])
-    out = policy(td)
-    assert out["action"].shape == (2, ACT) and out["state"].shape == (2, STATE)
+    pixels = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    # Episode start (no belief yet): h_0 = 0 and s_0 = the posterior mean of e(o_0), the frame
+    # encoded without dequantisation noise (the centre of each 5-bit bin).
+    out = policy(TensorDict({"pixels": pixels.clone()}, [2]))
+    zero = torch.zeros(2, BELIEF)
+    with torch.no_grad():
+        mean, _, _ = wm.posterior_step(zero, wm.encode(pixels, dequantize=False))
+        noisy_mean, _, _ = wm.posterior_step(zero, wm.encode(pixels))  # dequantised: differs
+        action, _ = planner.plan(mean, zero)  # dreamer mode: tanh(mean) of agent i = 1
+        _, _, _, nxt = wm.prior_step(mean, zero, out["action"], torch.zeros_like(mean))
+    torch.testing.assert_close(out["belief"], zero)
+    torch.testing.assert_close(out["state"], mean)
+    assert (out["state"] - noisy_mean).abs().max() > 1e-6
+    torch.testing.assert_close(out["action"], action)
+    torch.testing.assert_close(out["next", "belief"], nxt)
+    assert out["pixels"].dtype == torch.uint8 and torch.equal(out["pixels"], pixels)
+    # The next step filters from the carried belief: the same frame now gives another state.
+    step = TensorDict({"pixels": pixels.clone(), "belief": nxt.clone(),
+                       "is_init": torch.zeros(2, 1, dtype=torch.bool)}, [2])
+    later = policy(step)
+    with torch.no_grad():
+        later_mean, _, _ = wm.posterior_step(nxt, wm.encode(pixels, dequantize=False))
+    torch.testing.assert_close(later["state"], later_mean)
+    assert (later["state"] - out["state"]).abs().max() > 1e-6
 
 
 def test_rollout_carries_the_belief():

@@ -194,12 +194,22 @@ def test_bad_arguments_are_named(world_model, kwargs, match):
 
 
 def test_set_keys_reads_renamed_latents(loss_fn):
-    loss_fn.set_keys(state="post_state", belief="post_belief")
     td = start_td()
-    td.rename_key_("state", "post_state")
-    td.rename_key_("belief", "post_belief")
-    out = loss_fn(td)
-    assert torch.isfinite(out["loss_actor_1"])
+    torch.manual_seed(5)
+    default = loss_fn(td.clone())
+    renamed = td.clone()
+    renamed.rename_key_("state", "post_state")
+    renamed.rename_key_("belief", ("next", "belief"))  # a nested key too
+    # Decoys under the default names: the renamed loss must not read them.
+    renamed.set("state", torch.full_like(td["state"], 9.0))
+    loss_fn.set_keys(state="post_state", belief=("next", "belief"))
+    assert loss_fn.tensor_keys.state == "post_state"
+    assert loss_fn.tensor_keys.belief == ("next", "belief")
+    torch.manual_seed(5)
+    out = loss_fn(renamed)
+    assert set(out.keys()) == set(default.keys())
+    for key in default.keys():  # same latents, same noise: identical values
+        assert torch.equal(out[key], default[key]), key
 
 
 class ToyLatentModel(nn.Module):

@@ -484,6 +484,26 @@ def test_cli_subprocess_exit_codes(tmp_path):
     assert helped.returncode == 0 and "--metric" in helped.stdout
 
 
-def test_module_all_is_public():
+def test_module_all_is_documented_on_the_api_page():
+    import inspect
+    import re
+
+    # __all__ is exactly the module's public functions.
+    public = {name for name, obj in vars(reporting).items()
+              if inspect.isfunction(obj) and obj.__module__ == reporting.__name__
+              and not name.startswith("_")}
+    assert set(reporting.__all__) == public
+    page = (Path(__file__).resolve().parents[1] / "docs" / "api" / "reporting.md").read_text()
+    assert "::: mspp_torchrl.reporting" in page  # the rendered reference of every docstring
+    # The page's function table: one row per name, with the function's real parameter names.
+    rows = dict(re.findall(r"^\| `(\w+)\(([^)]*)\)` \|", page, flags=re.M))
+    assert set(rows) == set(reporting.__all__)
     for name in reporting.__all__:
-        assert callable(getattr(reporting, name))
+        func = getattr(reporting, name)
+        params = inspect.signature(func).parameters
+        listed = [arg.split("=")[0].strip() for arg in rows[name].split(",") if arg.strip()]
+        assert listed and all(arg in params for arg in listed), (name, listed, list(params))
+        # Google style with a runnable example (collected by --doctest-modules).
+        doc = inspect.getdoc(func)
+        assert "Args:" in doc and "Examples:" in doc and ">>> " in doc, name
+        assert all(f"{arg}:" in doc for arg in params), (name, "an argument is not documented")
