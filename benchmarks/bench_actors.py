@@ -31,9 +31,9 @@ untimed calls per variant. Options:
 - ``--profile``: ``torch.profiler`` tables of ours4 at the largest size (self CPU, by op and by
   op + input shape) and the phase split (imagine / losses / backward / clip + Adam).
 - ``--variants``: prototypes of changes, defined here (the package is not modified):
-  ``ours4_gather`` (only deciding actors run), ``ours4_stepwise`` (plus reward/value heads
-  inside the step loop), ``*_bf16`` (CPU bf16 autocast of the forward, also for ours1 and
-  torchrl1 so the ratios stay like for like).
+  ``ours4_gather`` (only deciding actors run), ``ours4_stepwise`` (plus only the losses'
+  inputs kept: no ``Imagination``, no metrics), ``*_bf16`` (CPU bf16 autocast of the
+  forward, also for ours1 and torchrl1 so the ratios stay like for like).
 - ``--malloc-no-mmap``: glibc ``mallopt`` so big tensors reuse heap pages (both sides).
 
 Usage::
@@ -163,8 +163,10 @@ class GatherDecidersLoss(PruningActorsLoss):
     ``PruningActorsLoss.imagine`` evaluates all n actors at every step and discards the
     outputs of agents that repeat (60 actor evaluations for repeats 1-4, H = 15, of which 32
     are used); their backward still runs (on zero gradients). This variant uses
-    ``PruningActors.forward(agents=...)`` on the deciding agents only. Same maths, same noise
-    layout (entries at non-decision steps unused).
+    ``PruningActors.forward(agents=...)`` on the deciding agents only and is otherwise
+    ``imagine`` step for step (reward and value heads per step, the same ``Imagination``
+    fields): same maths, same noise layout (entries at non-decision steps unused), so with the
+    same noise its losses equal the library's.
     """
 
     def imagine(self, state, belief, *, action_noise=None, prior_noise=None) -> Imagination:
@@ -177,9 +179,8 @@ class GatherDecidersLoss(PruningActorsLoss):
             action_noise = torch.randn(n, num, horizon, wm.action_dim)
         if prior_noise is None:
             prior_noise = torch.randn(n, num, horizon, wm.state_dim)
-        decision = self.decision
-        deciders = [torch.nonzero(decision[:, t]).flatten() for t in range(horizon)]
-        states, beliefs, actions = [s], [h], []
+        deciders = [torch.nonzero(self.decision[:, t]).flatten() for t in range(horizon)]
+        states, beliefs, actions, rewards, next_values, values = [s], [h], [], [], [], []
         entropy = torch.zeros(n)
         action = s.new_zeros(n, num, wm.action_dim)
         with hold_out_net(wm):
@@ -192,38 +193,43 @@ class GatherDecidersLoss(PruningActorsLoss):
                 loc, scale = self.actors(s_in, h_in, agent_dim=True, agents=agents)
                 noise = action_noise[:, :, tau] if full else action_noise[idx, :, tau]
                 new = torch.tanh(loc + scale * noise)
-                if full:
-                    action = new
-                else:
-                    action = action.index_copy(0, idx, new)
+                action = new if full else action.index_copy(0, idx, new)
                 with torch.no_grad():
                     ent = (torch.log(scale) + _HALF_LOG_2PI_E).sum(-1) + torch.log1p(
                         -new.pow(2) + 1e-6
                     ).sum(-1)
                     entropy.index_add_(0, idx, ent.mean(-1))
+                values.append(self.values(s.detach(), h.detach(), agent_dim=True))
                 _, _, s, h = wm.prior_step(s, h, action, prior_noise[:, :, tau])
+                rewards.append(wm.reward(s, h))
+                with hold_out_net(self.values):
+                    next_values.append(self.values(s, h, agent_dim=True))
                 states.append(s)
                 beliefs.append(h)
                 actions.append(action)
-            state_seq = torch.stack(states, dim=-2)
-            belief_seq = torch.stack(beliefs, dim=-2)
-            reward = wm.reward(state_seq[..., 1:, :], belief_seq[..., 1:, :])
         entropy = entropy / self.decision.sum(-1).to(entropy.dtype)
         return Imagination(
-            state_seq, belief_seq, torch.stack(actions, dim=-2), reward, self.decision, entropy
+            torch.stack(states, dim=-2),
+            torch.stack(beliefs, dim=-2),
+            torch.stack(actions, dim=-2),
+            torch.stack(rewards, dim=-2),
+            torch.stack(next_values, dim=-2),
+            torch.stack(values, dim=-2),
+            self.decision,
+            entropy,
         )
 
 
 class StepwiseHeadsLoss(GatherDecidersLoss):
-    """Prototype: gather deciders *and* evaluate reward and value heads inside the step loop.
+    """Prototype: gather deciders *and* keep only what the losses need (no ``Imagination``).
 
-    ``PruningActorsLoss`` stacks s_0..s_H to ``[n, N, H + 1, .]`` and then runs the reward
-    head once and each value MLP twice over ``n * N * H`` rows: every hidden activation is one
-    ``[n, N * H, 200]`` tensor (120 MB at n = 4, N = 2500), i.e. above glibc's 32 MB mmap
-    ceiling, so each one is a fresh ``mmap`` whose pages fault in on first touch, and the
-    stack/slice backward fills and copies further full-size buffers. Here each head runs per
-    step on ``[n, N, .]`` (8 MB) right after the prior step; the maths is unchanged (targets
-    from the same rewards/values, same losses), only the evaluation order and tensor sizes.
+    ``PruningActorsLoss`` (like ``GatherDecidersLoss``) keeps s_0..s_H, the beliefs and the
+    actions of every step, stacks them into the ``Imagination`` and computes the entropy and
+    ``imagined_return`` metrics. Here only what the losses need is kept: per step the reward,
+    the held-out value of the next latent and the value of the detached current latent, each
+    ``[n, N, .]``, stacked once for the TD(lambda) targets. The maths of the losses is
+    unchanged (same targets, same losses; with the same noise they equal the library's), the
+    metrics are not computed.
     """
 
     def fused(self, state, belief, *, action_noise=None, prior_noise=None) -> TensorDict:

@@ -1,10 +1,10 @@
 """Environment steps per second of collection with the CEM planner: sync vs multi vs ray.
 
 The acting policy of ``train`` (encoder -> posterior -> fused CEM planner -> prior) with the
-``cpu`` preset's sizes (``algo=mspp``, 4 pruning agents, J = 100, U = 4, horizon 8), untrained
-weights, on ``dmc:cartpole-balance`` states (500 agent steps per episode at frame skip 2),
-collected by each engine of [`mspp_torchrl.collect`][mspp_torchrl.collect] exactly as ``train``
-does:
+sizes of a preset (``--preset``, default ``cpu``: ``algo=mspp``, 4 pruning agents, J = 100,
+U = 4, horizon 8; ``debug`` for a tiny run), untrained weights, on ``dmc:cartpole-balance``
+states (500 agent steps per episode at the ``cpu`` preset's frame skip 2), collected by each
+engine of [`mspp_torchrl.collect`][mspp_torchrl.collect] exactly as ``train`` does:
 
 * ``sync``: one episode at a time in this process, a fresh TorchRL ``Collector`` per episode;
 * ``multi``: a persistent ``MultiSyncCollector`` with ``--workers`` processes;
@@ -26,6 +26,7 @@ Usage::
 
     python benchmarks/bench_collect.py                     # sync, multi(2), ray(2)
     python benchmarks/bench_collect.py --workers 4 --json out.json
+    python benchmarks/bench_collect.py --preset debug --rounds 1 --engines sync   # seconds
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ import time
 import torch
 
 from mspp_torchrl.collect import ParallelCollector, collect_sync_episode, make_env_factories
-from mspp_torchrl.config import episode_limit, make_config
+from mspp_torchrl.config import PRESETS, episode_limit, make_config
 from mspp_torchrl.envs import make_env
 from mspp_torchrl.objectives import PruningActorsLoss
 from mspp_torchrl.planners import MSPPPlanner
@@ -145,6 +146,9 @@ def cpu_seconds(pids: list[int]) -> float | None:
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="dmc:cartpole-balance")
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
+                   help="planner, model and frame-skip sizes of this preset "
+                        "(default: %(default)s)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--envs-per-worker", type=int, default=1)
     p.add_argument("--rounds", type=int, default=3,
@@ -153,10 +157,17 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--threads", type=int, default=1, help="torch threads of this process")
     p.add_argument("--json", type=str, default=None, help="write every figure to this file")
     args = p.parse_args(argv)
+    for name in ("workers", "envs_per_worker", "rounds", "threads"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')}={getattr(args, name)}: must be >= 1")
+    names = [e for e in args.engines.split(",") if e]
+    unknown = sorted(set(names) - {"sync", "multi", "ray"})
+    if unknown or not names:
+        p.error(f"--engines={args.engines!r}: expected a comma-separated subset of "
+                "sync,multi,ray")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    cfg = make_config("cpu", algo="mspp", env=args.env)
-    names = [e for e in args.engines.split(",") if e]
+    cfg = make_config(args.preset, algo="mspp", env=args.env)
     if "ray" in names and importlib.util.find_spec("ray") is None:
         print("ray is not installed (pip install mspp_torchrl[ray]): skipping ray")
         names.remove("ray")
@@ -217,7 +228,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 def _report(r: dict) -> None:
     c = r["config"]
-    print(f"{c['env']}, cpu preset planner (J {c['planner']['num_candidates']}, "
+    print(f"{c['env']}, {c['preset']} preset planner (J {c['planner']['num_candidates']}, "
           f"U {c['planner']['optim_steps']}, horizon {c['planner']['planning_horizon']}, "
           f"agents {c['planner']['repeats']}), {c['rounds']} round(s) of one episode per "
           f"env, {c['cpu_count']} CPUs")

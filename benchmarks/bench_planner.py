@@ -9,7 +9,8 @@ adds four ``PruningActors``).
 
 The achieved GFLOP/s counts only the matmul FLOPs of the prior + reward head, analytically
 from the layer sizes (2 * in * out per Linear row, the two GRU matmuls), per planning call;
-the machine's fp32 matmul rate is measured in the same run on a 2048 x 2048 product.
+the machine's fp32 matmul rate is measured in the same run on a 2048 x 2048 product
+(``--matmul-size``, ``--matmul-repeats``).
 
 The configurations are timed round-robin (one call each per round) so that a change in the
 machine's load hits all of them alike; the median over the rounds is reported.
@@ -18,6 +19,8 @@ Usage::
 
     python benchmarks/bench_planner.py                 # paper sizes, H 12, U 10, J 1000, K 100
     python benchmarks/bench_planner.py --json out.json
+    python benchmarks/bench_planner.py --horizon 2 --iterations 1 --candidates 8 --top-k 2 \\
+        --state-dim 4 --belief-dim 8 --hidden-dim 8 --matmul-size 64   # a smoke run
 """
 
 from __future__ import annotations
@@ -96,12 +99,23 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--action-dim", type=int, default=1)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--matmul-size", type=int, default=2048,
+                   help="n of the n x n fp32 matmul that measures the peak rate")
+    p.add_argument("--matmul-repeats", type=int, default=10)
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     p.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
                    help="wall time (default) or this process's CPU time, which with "
                    "--threads 1 discounts the time other processes hold the cores")
     p.add_argument("--json", type=str, default=None, help="write every figure to this file")
     args = p.parse_args(argv)
+    for name in ("horizon", "iterations", "candidates", "top_k", "state_dim", "belief_dim",
+                 "hidden_dim", "action_dim", "repeats", "matmul_size", "matmul_repeats"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')}={getattr(args, name)}: must be >= 1")
+    if args.top_k > args.candidates:
+        p.error(f"--top-k={args.top_k}: must be <= --candidates={args.candidates}")
+    if args.warmup < 0:
+        p.error(f"--warmup={args.warmup}: must be >= 0")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -134,9 +148,10 @@ def main(argv: list[str] | None = None) -> dict:
         "mspp_planet_generic": lambda: planet_generic(td.clone()),
         "mspp_mspp_fused": lambda: mspp(td.clone()),
     }
-    peak_before = matmul_gflops(clock=args.clock)
+    peak_of = dict(n=args.matmul_size, repeats=args.matmul_repeats, clock=args.clock)
+    peak_before = matmul_gflops(**peak_of)
     medians, samples = round_robin(calls, args.warmup, args.repeats, args.clock)
-    peak_after = matmul_gflops(clock=args.clock)
+    peak_after = matmul_gflops(**peak_of)
     peak = max(peak_before, peak_after)
 
     per_step = step_flops(wm)
@@ -154,7 +169,8 @@ def main(argv: list[str] | None = None) -> dict:
         "config": vars(args) | {"torch_threads": torch.get_num_threads()},
         "load_average_before": load_before,
         "load_average_after": os.getloadavg(),
-        "matmul_2048_gflops": {"before": peak_before, "after": peak_after, "peak": peak},
+        "matmul_gflops": {"n": args.matmul_size, "before": peak_before, "after": peak_after,
+                          "peak": peak},
         "step_matmul_flops_per_candidate": per_step,
         "planning_call_gflop": {k: v / 1e9 for k, v in flops.items()},
         "seconds_per_action_median": medians,
@@ -184,9 +200,9 @@ def _report(r: dict) -> None:
           f"{c['repeats']} rounds after {c['warmup']} warm-up, {c['clock']} clock")
     print(f"load average before/after: {r['load_average_before'][0]:.2f} / "
           f"{r['load_average_after'][0]:.2f}")
-    peak = r["matmul_2048_gflops"]
-    print(f"fp32 matmul 2048x2048: {peak['before']:.1f} / {peak['after']:.1f} GFLOP/s "
-          f"(before / after), peak {peak['peak']:.1f}")
+    peak = r["matmul_gflops"]
+    print(f"fp32 matmul {peak['n']}x{peak['n']}: {peak['before']:.1f} / "
+          f"{peak['after']:.1f} GFLOP/s (before / after), peak {peak['peak']:.1f}")
     print(f"matmul FLOPs per planning call: CEMPlanner {r['planning_call_gflop']['cem']:.2f} "
           f"GFLOP, MSPPPlanner {r['planning_call_gflop']['mspp']:.2f} GFLOP")
     med, gf, frac = r["seconds_per_action_median"], r["achieved_gflops"], r["fraction_of_peak"]

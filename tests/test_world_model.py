@@ -582,45 +582,51 @@ def test_model_rejects_bad_shapes_and_sizes():
 
 def test_observe_with_start_latent_and_min_std():
     wm = _state_model(min_std=0.3)
+    e0 = torch.randn(2, 1, wm.embedding_dim)
     emb = torch.randn(2, 4, wm.embedding_dim)
-    action = torch.rand(2, 4, ACT_DIM)
+    action = torch.rand(2, 4, ACT_DIM) * 2 - 1
     state, belief = torch.randn(2, wm.state_dim), torch.randn(2, wm.belief_dim)
+    torch.manual_seed(7)
     post = wm.observe(emb, action, state=state, belief=belief)
     assert post.state.shape == (2, 4, wm.state_dim)
     assert post.prior_std.min() >= 0.3 and post.posterior_std.min() >= 0.3
+
+    # A manual filter from the given latent, drawing the same noise in the same order:
+    # h_{t+1}, p(s_{t+1}) = prior(s_t, h_t, a_t), s_{t+1} ~ q(h_{t+1}, e(o_{t+1})).
+    torch.manual_seed(7)
+    s, h, rows = state, belief, []
+    for t in range(4):
+        p_mean, p_std, _, h = wm.prior_step(s, h, action[:, t])
+        q_mean, q_std, s = wm.posterior_step(h, emb[:, t])
+        rows.append((s, h, p_mean, p_std, q_mean, q_std))
+    manual = Posterior(*(torch.stack(x, dim=-2) for x in zip(*rows)))
+    for field in Posterior._fields:
+        torch.testing.assert_close(getattr(post, field), getattr(manual, field),
+                                   atol=1e-6, rtol=1e-5, msg=field)
+    # The first belief is the GRU of the given latent (no noise involved): another start
+    # latent gives another belief, and so another filter.
+    with torch.no_grad():
+        first_belief = wm.prior_step(state, belief, action[:, 0], torch.zeros_like(state))[3]
+    torch.testing.assert_close(post.belief[:, 0], first_belief)
+    torch.manual_seed(7)
+    other = wm.observe(emb, action, state=torch.zeros_like(state), belief=torch.zeros_like(belief))
+    assert (other.belief[:, 0] - post.belief[:, 0]).abs().min() > 1e-4
+    assert (other.prior_mean[:, 0] - post.prior_mean[:, 0]).abs().max() > 1e-3
+
+    # Starting from s_0 ~ q(0, e(o_0)) and the zero belief is the filter without a start latent.
+    torch.manual_seed(3)
+    full = wm.observe(torch.cat([e0, emb], dim=1), action)
+    torch.manual_seed(3)
+    zero = torch.zeros_like(belief)
+    s0 = wm.posterior_step(zero, e0[:, 0])[2]
+    resumed = wm.observe(emb, action, state=s0, belief=zero)
+    for field in Posterior._fields:
+        torch.testing.assert_close(getattr(full, field), getattr(resumed, field), msg=field)
+
     with pytest.raises(ValueError, match="L = 4"):
         wm.observe(torch.randn(2, 5, wm.embedding_dim), action, state=state, belief=belief)
     with pytest.raises(ValueError, match="L \\+ 1 = 5"):
         wm.observe(emb, action)
-
-
-# ------------------------------------------------------------------------------------------
-# benchmark wiring
-def test_benchmark_runs_at_tiny_sizes(tmp_path):
-    """benchmarks/bench_world_model.py end to end at toy sizes: TorchRL's Dreamer wiring and
-    our prototypes stay valid (the prototypes' losses and gradients are checked against ours)."""
-    import importlib.util
-    import json
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_world_model.py"
-    spec = importlib.util.spec_from_file_location("bench_world_model", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    out = tmp_path / "bench.json"
-    args = (
-        "--cases states pixels --repeats-states 1 --repeats-pixels 1 --warmup 0 "
-        "--states-batch 2 3 --pixels-batch 1 2 --threads 1"
-    ).split()
-    report = bench.main([*args, "--json", str(out)])
-    saved = json.loads(out.read_text())
-    assert saved["results"][0]["case"] == "states" and saved["results"][1]["case"] == "pixels"
-    for res in report["results"]:
-        assert res["median_s"]["ours"] > 0 and res["median_s"]["torchrl"] > 0
-        assert all(diff < 1e-4 for diff in res["prototype_max_rel_diff"].values())
-    # Same architectures and sizes on both sides: identical parameter counts.
-    for res in report["results"]:
-        assert len(set(res["parameters"].values())) == 1, res["parameters"]
 
 
 def test_float_frames_in_unit_range_are_rejected():

@@ -1,0 +1,315 @@
+"""The scripts in benchmarks/, end to end at tiny sizes.
+
+Timings are not checked (no wall-clock thresholds): what is checked is that every script runs,
+that its JSON (or printed) report has every field with sane values (each side of a ratio
+present and positive, the ratio equal to their quotient, counts as configured), and that the
+prototypes in the benchmarks compute what the library computes. ``act_ablation.py`` and the
+full ``sample_efficiency.py`` study have their own tests (tests/test_act_ablation.py,
+tests/test_sample_efficiency.py).
+"""
+
+from __future__ import annotations
+
+import doctest
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+SCRIPTS = ["act_ablation", "bench_actors", "bench_collect", "bench_planner",
+           "bench_world_model", "sample_efficiency"]
+
+
+def _load(name: str):
+    """A benchmark script as a module of its own (``bench_<name>`` is not a package)."""
+    spec = importlib.util.spec_from_file_location(f"_benchmark_{name}", BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(autouse=True)
+def _restore_threads():
+    """The scripts call ``torch.set_num_threads``; later tests get the count back."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def _positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def _check_ratio(ratio: float, num: float, den: float):
+    assert _positive(num) and _positive(den), (num, den)
+    assert ratio == pytest.approx(num / den, rel=1e-9)
+
+
+def test_every_script_is_covered_and_its_doctests_pass():
+    assert sorted(p.stem for p in BENCHMARKS.glob("*.py")) == SCRIPTS
+    for name in SCRIPTS:
+        module = _load(name)
+        failed, _ = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+        assert failed == 0, name
+
+
+# ------------------------------------------------------------------------------------------
+# bench_actors.py
+@pytest.fixture(scope="module")
+def bench_actors():
+    return _load("bench_actors")
+
+
+def test_bench_actors_tiny_run_with_the_prototypes(bench_actors, tmp_path, capsys):
+    out = tmp_path / "actors.json"
+    variants = ["ours4_gather", "ours4_stepwise"]
+    result = bench_actors.main(["--sizes", "16", "--repeats", "1", "--warmup", "0",
+                                "--threads", "1", "--variants", *variants,
+                                "--json", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    assert result["command"].startswith("python benchmarks/bench_actors.py --sizes 16")
+    assert result["threads"] == 1 and result["horizon"] == bench_actors.HORIZON
+    run = result["runs"]["16"]
+    names = ["ours4", "ours1", "torchrl1", *variants]
+    med = {}
+    for name in names:
+        assert run[name]["n"] == 1 and len(run[name]["times_s"]) == 1
+        med[name] = run[name]["median_s"]
+        assert _positive(med[name]) and run[name]["min_s"] <= med[name] <= run[name]["max_s"]
+        assert _positive(run[name]["gemm_gmacs"]) and _positive(run[name]["gflops_per_s"])
+    ratios = run["ratios"]
+    _check_ratio(ratios["a_ours4_over_torchrl1"], med["ours4"], med["torchrl1"])
+    _check_ratio(ratios["b_ours4_over_ours1"], med["ours4"], med["ours1"])
+    _check_ratio(ratios["torchrl1_over_ours1"], med["torchrl1"], med["ours1"])
+    for name in variants:
+        _check_ratio(ratios[f"a_{name}_over_torchrl1"], med[name], med["torchrl1"])
+        _check_ratio(ratios[f"b_{name}_over_ours1"], med[name], med["ours1"])
+    # The work model by hand: four agents do four times one agent's work (all 4 x 15 actor
+    # evaluations), the prototypes evaluate only the 15 + 8 + 5 + 4 = 32 deciding actors.
+    model = result["work_model_macs_per_state_step"]
+    rest = model["prior_fwd_bwd"] + model["reward_fwd_bwd"] + model["value_fwd_bwd"]
+    one = 15 * (rest + model["actor_fwd_bwd"])
+    assert ratios["work_b_ours4_over_ours1"] == pytest.approx(4.0)
+    assert ratios["work_a_ours4_over_torchrl1"] == pytest.approx(4.0)
+    for name in variants:
+        expected = (4 * 15 * rest + 32 * model["actor_fwd_bwd"]) / one
+        assert ratios[f"work_{name}_over_ours1"] == pytest.approx(expected)
+    assert run["ours4"]["gemm_gmacs"] == pytest.approx(16 * 4 * one / 1e9)
+    printed = capsys.readouterr().out
+    assert "(a) ours4 / torchrl1" in printed and "ours4_gather: (a)" in printed
+
+
+@pytest.mark.parametrize("variant", ["GatherDecidersLoss", "StepwiseHeadsLoss"])
+def test_bench_actors_prototypes_equal_the_library(bench_actors, variant):
+    """Same weights, same noise: the prototypes' losses and gradients are the library's."""
+    from mspp_torchrl.objectives import PruningActorsLoss
+    from mspp_torchrl.world_model import RSSMWorldModel
+
+    wm = RSSMWorldModel(obs_shape=(3,), action_dim=2, state_dim=4, belief_dim=6,
+                        hidden_dim=8, embedding_dim=8)
+    sizes = dict(repeats=(1, 2, 3), horizon=5, actor_hidden=8, value_hidden=8, init_std=1.0)
+    ref = PruningActorsLoss(wm, **sizes)
+    proto = getattr(bench_actors, variant)(wm, **sizes)
+    proto.load_state_dict(ref.state_dict())
+    state, belief = torch.randn(7, 4), torch.randn(7, 6)
+    noise = dict(action_noise=torch.randn(3, 7, 5, 2), prior_noise=torch.randn(3, 7, 5, 4))
+    expected = ref.losses(ref.imagine(state, belief, **noise))
+    if variant == "GatherDecidersLoss":
+        imag = proto.imagine(state, belief, **noise)
+        assert imag._fields == ref.imagine(state, belief, **noise)._fields
+        got = proto.losses(imag)
+        assert set(got.keys()) == set(expected.keys())
+    else:
+        got = proto.fused(state, belief, **noise)
+        assert set(got.keys()) == {k for k in expected.keys() if k.startswith("loss_")}
+    for key in got.keys():
+        torch.testing.assert_close(got[key], expected[key], msg=key)
+    for losses in (expected, got):
+        sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+    for (name, p_ref), p_proto in zip(ref.named_parameters(), proto.parameters()):
+        torch.testing.assert_close(p_proto.grad, p_ref.grad, msg=name)
+
+
+# ------------------------------------------------------------------------------------------
+# bench_collect.py
+def _check_collect(result: dict, engines: list[str], rounds: int, frames_per_round: int):
+    assert list(result["engines"]) == engines
+    for name, out in result["engines"].items():
+        assert len(out["rounds"]) == rounds
+        assert out["frames"] == rounds * frames_per_round, name
+        assert _positive(out["collect_s"]) and out["startup_s"] >= 0
+        _check_ratio(out["steps_per_s"], out["frames"], out["collect_s"])
+        assert _positive(out["steps_per_s_median"])
+        if out["cpu_s"] is not None:  # psutil installed
+            _check_ratio(out["steps_per_cpu_s"], out["frames"], out["cpu_s"])
+    for name, ratio in result.get("speedup_vs_sync", {}).items():
+        _check_ratio(ratio, result["engines"][name]["steps_per_s"],
+                     result["engines"]["sync"]["steps_per_s"])
+    assert set(result.get("speedup_vs_sync", {})) == set(engines) - {"sync"}
+
+
+def test_bench_collect_sync_at_the_debug_preset(tmp_path, capsys):
+    from mspp_torchrl.config import PRESETS
+
+    bench = _load("bench_collect")
+    out = tmp_path / "collect.json"
+    result = bench.main(["--preset", "debug", "--rounds", "2", "--engines", "sync",
+                         "--json", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    planner = result["config"]["planner"]
+    assert result["config"]["preset"] == "debug"
+    assert planner["num_candidates"] == PRESETS["debug"]["num_candidates"]
+    # cartpole-balance: 1000 simulator steps = 125 agent steps at the debug frame skip 8.
+    _check_collect(result, ["sync"], rounds=2, frames_per_round=1000 // 8)
+    assert "debug preset planner" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_bench_collect_parallel_engines_at_the_debug_preset(tmp_path):
+    bench = _load("bench_collect")
+    engines = "sync,multi,ray" if importlib.util.find_spec("ray") else "sync,multi"
+    result = bench.main(["--preset", "debug", "--rounds", "1", "--workers", "1",
+                         "--engines", engines])
+    names = ["sync", "multi(1x1)"] + (["ray(1x1)"] if "ray" in engines else [])
+    _check_collect(result, names, rounds=1, frames_per_round=125)
+
+
+def test_bench_collect_refuses_bad_sizes(capsys):
+    bench = _load("bench_collect")
+    for argv, message in ((["--rounds", "0"], "--rounds=0: must be >= 1"),
+                          (["--workers", "0"], "--workers=0: must be >= 1"),
+                          (["--engines", "sync,gpu"], "--engines='sync,gpu'")):
+        with pytest.raises(SystemExit) as exit_info:
+            bench.main(argv)
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------
+# bench_planner.py
+TINY_PLANNER = ["--horizon", "3", "--iterations", "2", "--candidates", "16", "--top-k", "4",
+                "--state-dim", "4", "--belief-dim", "8", "--hidden-dim", "8",
+                "--warmup", "0", "--repeats", "2", "--threads", "1",
+                "--matmul-size", "32", "--matmul-repeats", "2"]
+
+
+def test_bench_planner_tiny_run(tmp_path):
+    bench = _load("bench_planner")
+    out = tmp_path / "planner.json"
+    result = bench.main([*TINY_PLANNER, "--json", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    names = ["cem_no_grad", "cem_grad", "mspp_planet_fused", "mspp_planet_generic",
+             "mspp_mspp_fused"]
+    med = result["seconds_per_action_median"]
+    assert list(med) == names
+    for name in names:
+        assert len(result["seconds_per_action_samples"][name]) == 2
+        assert _positive(med[name]) and result["seconds_per_action_min"][name] <= med[name]
+        assert _positive(result["achieved_gflops"][name])
+    for name in names[2:]:
+        _check_ratio(result["ratio_vs_cem_no_grad"][name], med[name], med["cem_no_grad"])
+        _check_ratio(result["ratio_vs_cem_grad"][name], med[name], med["cem_grad"])
+    peak = result["matmul_gflops"]
+    assert peak["n"] == 32 and peak["peak"] == max(peak["before"], peak["after"]) > 0
+    # Matmul FLOPs of one step by hand (2 a multiply-accumulate): prior projector [s, a] 5 -> 8
+    # (80), GRU 2 * 3 * 8 * (8 + 8) (768), prior head 8 -> 8 -> 2 x 4 (128 + 128), reward head
+    # [s, h] 12 -> 8 -> 8 -> 1 (192 + 128 + 16).
+    per_step = result["step_matmul_flops_per_candidate"]
+    assert per_step == 80 + 768 + 128 + 128 + 192 + 128 + 16
+    # J x H x U candidate-steps per call, plus the chosen plan's H-step rollout for MSPPPlanner.
+    assert result["planning_call_gflop"]["cem"] == pytest.approx(per_step * 16 * 3 * 2 / 1e9)
+    assert result["planning_call_gflop"]["mspp"] == pytest.approx(
+        per_step * (16 * 3 * 2 + 3) / 1e9)
+
+
+def test_bench_planner_refuses_bad_sizes(capsys):
+    bench = _load("bench_planner")
+    with pytest.raises(SystemExit):
+        bench.main(["--candidates", "4", "--top-k", "8"])
+    assert "--top-k=8: must be <= --candidates=4" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench.main(["--matmul-size", "0"])
+    assert "--matmul-size=0: must be >= 1" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------
+# bench_world_model.py
+def test_bench_world_model_tiny_run(tmp_path):
+    """TorchRL's Dreamer wiring and our prototypes stay valid (the prototypes' losses and
+    gradients are checked against ours inside the script)."""
+    bench = _load("bench_world_model")
+    out = tmp_path / "bench.json"
+    args = ("--cases states pixels --repeats-states 1 --repeats-pixels 1 --warmup 0 "
+            "--states-batch 2 3 --pixels-batch 1 2 --threads 1").split()
+    report = bench.main([*args, "--json", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(report))
+    assert [r["case"] for r in report["results"]] == ["states", "pixels"]
+    assert [(r["batch"], r["seq_len"]) for r in report["results"]] == [(2, 3), (1, 2)]
+    for res in report["results"]:
+        med = res["median_s"]
+        assert set(med) >= {"ours", "torchrl", "ours+unbind", "ours+unbind+precompute"}
+        assert ("ours+unbind+onepass" in med) == (res["case"] == "pixels")
+        for name, value in med.items():
+            assert len(res["times_s"][name]) == 1 and _positive(value)
+            _check_ratio(res["ratio_over_torchrl"][name], value, med["torchrl"])
+        _check_ratio(res["ratio_ours_over_torchrl"], med["ours"], med["torchrl"])
+        assert set(res["prototype_max_rel_diff"]) == set(med) - {"ours", "torchrl"}
+        assert all(0 <= diff < 1e-4 for diff in res["prototype_max_rel_diff"].values())
+        # Same architectures and sizes on both sides: identical parameter counts.
+        assert len(set(res["parameters"].values())) == 1, res["parameters"]
+
+
+# ------------------------------------------------------------------------------------------
+# sample_efficiency.py (the study itself: tests/test_sample_efficiency.py)
+@pytest.fixture()
+def study():
+    return _load("sample_efficiency")
+
+
+def test_sample_efficiency_dry_run_prints_every_run(study, tmp_path, capsys):
+    argv = ["--results-dir", str(tmp_path), "--algos", "mspp", "planet", "--seeds", "0", "1",
+            "--dry-run", "--", "total_env_steps=500"]
+    assert study.main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    # Longest first (MSPP before PlaNet), seeds interleaved; all fresh.
+    assert [line.split(" ", 1)[0] for line in lines] == [
+        "mspp_seed0", "mspp_seed1", "planet_seed0", "planet_seed1"]
+    for line in lines:
+        label = line.split(" ", 1)[0]
+        algo, seed = label.split("_seed")
+        assert "[fresh]" in line and "-m mspp_torchrl.pipeline" in line
+        # The extra override replaces the study's budget; exactly one of each key.
+        for item in (f"algo={algo}", f"seed={seed}", "env=dmc:cartpole-balance",
+                     "preset=cpu", "total_env_steps=500", "video=false", f"name={label}"):
+            assert f" {item}" in line, (item, line)
+        assert line.count("total_env_steps=") == 1
+    assert not (tmp_path / "cartpole-balance").exists()  # a dry run writes nothing
+
+
+def test_sample_efficiency_writes_repo_relative_paths(study, tmp_path, monkeypatch, capsys):
+    # A study under the repository root names its paths relative to the root: the command in
+    # command.txt and table.md, and the logs in the console output (committed as
+    # pool_output.txt).
+    monkeypatch.setattr(study, "REPO_ROOT", tmp_path.resolve())
+    monkeypatch.setattr(study, "_command", lambda run, status: [sys.executable, "-c", "pass"])
+    results = tmp_path / "results"
+    argv = ["--results-dir", str(results), "--algos", "dreamer", "--seeds", "0",
+            "--workers", "1"]
+    assert study.main(argv) == 1  # the stand-in run exits without finishing
+    command = "python benchmarks/sample_efficiency.py --results-dir results --algos dreamer " \
+              "--seeds 0 --workers 1"
+    study_dir = results / "cartpole-balance"
+    assert (study_dir / "command.txt").read_text() == command + "\n"
+    assert f"Command: `{command}`" in (study_dir / "table.md").read_text()
+    captured = capsys.readouterr()
+    assert "(log: results/cartpole-balance/logs/dreamer_seed0.log)" in captured.out
+    assert "see results/cartpole-balance/logs/dreamer_seed0.log" in captured.err
+    assert str(tmp_path) not in captured.out + captured.err
+    # --report-only keeps the recorded command.
+    assert study.main([*argv, "--report-only"]) == 0
+    assert f"Command: `{command}`" in (study_dir / "table.md").read_text()
