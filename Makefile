@@ -1,4 +1,5 @@
-# Two commands: `make demo` and `make test`. Both create .venv if missing and install the project.
+# `make demo` and `make test` (also: test-fast, lint, docs, bench, bench-study, clean-venv). Each
+# creates .venv if missing and installs the project (clean-venv removes it).
 # CUDA users: make demo TORCH_SPEC="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
 PYTHON ?= python3
 VENV ?= .venv
@@ -6,8 +7,10 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.mspp-installed
 PYTEST_ARGS ?=
+# Where `make bench` and `make bench-study` write their JSON (and the study its run folders).
+BENCH_OUT ?= bench-results
 
-.PHONY: demo test test-fast install lint docs bench clean-venv
+.PHONY: demo test test-fast install lint docs bench bench-study clean-venv
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -36,3 +39,24 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -m pytest -q -m "not slow" $(PYTEST_ARGS)
+
+# Every timing benchmark at its default size (minutes), one JSON file each under BENCH_OUT.
+bench: $(STAMP)
+	mkdir -p $(BENCH_OUT)
+	$(BIN)/python benchmarks/bench_world_model.py --json $(BENCH_OUT)/bench_world_model.json
+	$(BIN)/python benchmarks/bench_planner.py --json $(BENCH_OUT)/bench_planner.json
+	$(BIN)/python benchmarks/bench_actors.py --json $(BENCH_OUT)/bench_actors.json
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python benchmarks/bench_collect.py \
+		--json $(BENCH_OUT)/bench_collect.json
+
+# The sample-efficiency study at its default size (hours on a 2-core CPU; rerunning resumes),
+# then the acting ablation on its first MSPP run: runs and table under BENCH_OUT/cartpole-balance.
+bench-study: $(STAMP)
+	mkdir -p $(BENCH_OUT)
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python benchmarks/sample_efficiency.py \
+		--results-dir $(BENCH_OUT)
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python benchmarks/act_ablation.py \
+		$(BENCH_OUT)/cartpole-balance/runs/mspp_seed0 --json $(BENCH_OUT)/act_ablation.json
+
+clean-venv:
+	rm -rf $(VENV)
