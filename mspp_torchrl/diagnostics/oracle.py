@@ -128,12 +128,13 @@ class OracleModel(nn.Module):
 
     # -- the planner's interface ------------------------------------------------------------------
     def _rewards(self, states: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
-        """Task reward after each control step, ``[rows, steps, nstate]`` -> ``[rows, steps]``."""
+        """Task rewards ``[rows, steps]`` of states ``[rows, steps, nstate]`` reached under
+        controls ``[rows, steps, nu]``."""
         rows, steps = states.shape[:2]
         if self._fast_reward is not None:
             flat = states.reshape(rows * steps, -1)
-            ctrl_rep = np.repeat(ctrl, steps, axis=0)
-            return self._fast_reward(flat[:, self._qpos], flat[:, self._qvel], ctrl_rep).reshape(
+            flat_ctrl = ctrl.reshape(rows * steps, -1)
+            return self._fast_reward(flat[:, self._qpos], flat[:, self._qvel], flat_ctrl).reshape(
                 rows, steps)
         import mujoco
 
@@ -143,8 +144,8 @@ class OracleModel(nn.Module):
         saved_ctrl = physics.data.ctrl.copy()
         try:
             for i in range(rows):
-                physics.data.ctrl[:] = ctrl[i]
                 for j in range(steps):
+                    physics.data.ctrl[:] = ctrl[i, j]
                     mujoco.mj_setState(self._model, physics.data.ptr, states[i, j], self._spec)
                     mujoco.mj_forward(self._model, physics.data.ptr)
                     out[i, j] = self._task.get_reward(physics)
@@ -155,32 +156,49 @@ class OracleModel(nn.Module):
         return out
 
     @torch.no_grad()
+    def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor,
+                                                                         torch.Tensor]:
+        """Agent steps of every row in one ``mujoco.rollout`` call.
+
+        Args:
+            state: ``[rows, state_dim]`` physics states.
+            actions: ``[rows, steps, action_dim]`` actions in [-1, 1] (clipped, then mapped
+                to the actuator range as the env does), each held for the frame skip.
+
+        Returns:
+            The last physics states ``[rows, state_dim]`` and the rewards of every agent step
+            ``[rows, steps]`` (float64, on ``state``'s device).
+        """
+        from mujoco import rollout
+
+        rows, steps = actions.shape[:2]
+        s = state.reshape(rows, self.state_dim).detach().to("cpu", torch.float64).numpy()
+        a = actions.detach().to("cpu", torch.float64).clamp(-1, 1)
+        if self._rescale:
+            a = a * self._scale + self._offset
+        ctrl = a.numpy()  # [rows, steps, nu]
+        per_step = self.frame_skip * self._n_sub
+        controls = np.repeat(ctrl, per_step, axis=1)  # every physics step of an agent step
+        states, _ = rollout.rollout(self._model, self._data, np.ascontiguousarray(s), controls)
+        # The task rewards the state after each control step (n_sub physics steps each).
+        after = states[:, self._n_sub - 1 :: self._n_sub]  # [rows, steps * frame_skip, n]
+        ctrl_per = np.repeat(ctrl, self.frame_skip, axis=1)
+        reward = self._rewards(after, ctrl_per).reshape(rows, steps, self.frame_skip).sum(-1)
+        last = torch.from_numpy(np.ascontiguousarray(states[:, -1])).to(state.device)
+        return last, torch.from_numpy(reward).to(state.device)
+
     def prior_step(
         self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor,
         noise: torch.Tensor | None = None,
     ) -> tuple[None, None, torch.Tensor, torch.Tensor]:
-        """One agent step of every row: ``(None, None, next_state, reward [rows, 1])``.
+        """One agent step of every row: ``(None, None, next_state, reward [*batch, 1])``.
 
-        ``action`` is in [-1, 1] (clipped, then mapped to the actuator range as the env does);
         ``belief`` and ``noise`` are ignored (the dynamics are deterministic).
         """
-        from mujoco import rollout
-
         batch = state.shape[:-1]
-        s = state.reshape(-1, self.state_dim).detach().to("cpu", torch.float64).numpy()
-        a = action.reshape(-1, self.action_dim).detach().to("cpu", torch.float64).clamp(-1, 1)
-        if self._rescale:
-            a = a * self._scale + self._offset
-        ctrl = a.numpy()
-        steps = self.frame_skip * self._n_sub
-        controls = np.repeat(ctrl[:, None, :], steps, axis=1)
-        states, _ = rollout.rollout(self._model, self._data, np.ascontiguousarray(s), controls)
-        # The task rewards the state after each control step (n_sub physics steps each).
-        after = states[:, self._n_sub - 1 :: self._n_sub]
-        reward = self._rewards(after, ctrl).sum(axis=1)
-        out_state = torch.from_numpy(np.ascontiguousarray(states[:, -1])).to(state.device)
-        out_reward = torch.from_numpy(reward).to(state.device).unsqueeze(-1)
-        return None, None, out_state.reshape(*batch, -1), out_reward.reshape(*batch, 1)
+        last, reward = self.rollout(state.reshape(-1, self.state_dim),
+                                    action.reshape(-1, 1, self.action_dim))
+        return None, None, last.reshape(*batch, -1), reward.reshape(*batch, 1)
 
     def reward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
         """The reward of the step that led to ``state`` (carried in ``belief``)."""
@@ -215,15 +233,10 @@ def rollout_value_fn(
 
     def value_fn(state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
         s = state.reshape(-1, oracle.state_dim)
-        a = torch.full((s.shape[0], oracle.action_dim), float(action), dtype=torch.float64)
-        total = torch.zeros(s.shape[0], 1, dtype=torch.float64)
-        weight = 1.0
-        r = torch.zeros(s.shape[0], 1, dtype=torch.float64)
-        for _ in range(steps):
-            _, _, s, r = oracle.prior_step(s, r, a)
-            total += weight * r
-            weight *= discount
-        return total.reshape(*state.shape[:-1], 1).to(state.device)
+        actions = torch.full((s.shape[0], steps, oracle.action_dim), float(action))
+        _, rewards = oracle.rollout(s, actions)
+        weights = discount ** torch.arange(steps, dtype=torch.float64, device=rewards.device)
+        return (rewards @ weights).reshape(*state.shape[:-1], 1)
 
     return value_fn
 
