@@ -14,16 +14,23 @@ line.
 
 [`validate_config`][mspp_torchrl.config.validate_config] checks every field before any work starts
 and raises [`ConfigError`][mspp_torchrl.config.ConfigError] whose one-line message starts with
-``<field>=<value>``; the console script prints it and exits with status 2.
+``<field>=<value>``; the console script prints it and exits with status 2. The same holds for a
+value of the wrong type (``seed='abc': expected an integer``) and an unknown field, which is
+answered with the closest real one (``batchsize='3': unknown field; did you mean batch_size?``),
+on the command line, in [`make_config`][mspp_torchrl.config.make_config] and in
+[`config_from_dict`][mspp_torchrl.config.config_from_dict].
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import functools
 import json
 import math
 import numbers
 import os
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -260,6 +267,68 @@ def _fail(name: str, value: Any, why: str) -> ConfigError:
     return ConfigError(f"{name}={value!r}: {why}")
 
 
+# ---------------------------------------------------------------------------------------------
+# Field names and types: the messages of parse_overrides, make_config and config_from_dict
+_TYPES = typing.get_type_hints(TrainConfig)
+_TYPE_WORDS = {int: ("an integer", "integers"), float: ("a number", "numbers"),
+               bool: ("true or false", "booleans"), str: ("a string", "strings")}
+_CLI_HINT = " (see mspp-train --help)"
+_API_HINT = " (see mspp_torchrl.config.TrainConfig)"
+
+
+def _expected(tp: Any) -> str:
+    """What a value of type ``tp`` looks like, in words: ``int | None`` -> 'an integer or null'."""
+    args = typing.get_args(tp)
+    if type(None) in args:
+        return " or ".join(_expected(a) for a in args if a is not type(None)) + " or null"
+    if typing.get_origin(tp) is list and len(args) == 1:
+        plural = _TYPE_WORDS.get(args[0], (None, f"{args[0].__name__} values"))[1]
+        return f"a list of {plural}" + (", e.g. [1,2]" if args[0] is int else "")
+    return _TYPE_WORDS.get(tp, (f"a {getattr(tp, '__name__', tp)}",))[0]
+
+
+def _unknown(key: str, value: Any, hint: str) -> ConfigError:
+    # An unknown key is most often a typo of a real one: name the closest. The cutoff (difflib's
+    # default is 0.6) keeps far-fetched guesses out: learning_rate is not training_repeats.
+    close = difflib.get_close_matches(key, list(_FIELDS), n=1, cutoff=0.7)
+    suggestion = f"; did you mean {close[0]}?" if close else ""
+    return _fail(key, value, f"unknown field{suggestion}{hint}")
+
+
+@functools.lru_cache(maxsize=1)
+def _schema() -> DictConfig:
+    # OmegaConf.merge copies its first argument, so the cached schema is never changed.
+    return OmegaConf.structured(TrainConfig)
+
+
+def _typed(values: dict[str, Any], hint: str) -> dict[str, Any]:
+    """``values`` converted to their fields' types by OmegaConf, as Hydra converts overrides.
+
+    Raises ConfigError for the first unknown key (with the closest field name) or the first
+    value that does not convert (``<field>=<value>: expected <type>``).
+    """
+    from omegaconf.errors import InterpolationResolutionError
+
+    for key in values:
+        if key not in _FIELDS:
+            raise _unknown(key, values[key], hint)
+    try:
+        checked = OmegaConf.to_object(OmegaConf.merge(_schema(), values))
+    except Exception as err:
+        # OmegaConf's own message ("Value 'abc' of type 'str' could not be converted to
+        # Integer full_key: seed object_type=TrainConfig") does not say what is expected: find
+        # the value and say it in words.
+        for key, value in values.items():
+            try:
+                OmegaConf.to_object(OmegaConf.merge(_schema(), {key: value}))
+            except InterpolationResolutionError as inner:
+                raise _fail(key, value, _first_line(inner)) from None
+            except Exception:
+                raise _fail(key, value, f"expected {_expected(_TYPES[key])}") from None
+        raise ConfigError(_first_line(err)) from None
+    return {key: getattr(checked, key) for key in values}
+
+
 def _first_line(err: BaseException) -> str:
     text = str(err).strip() or type(err).__name__
     return " ".join(line.strip() for line in text.splitlines() if line.strip())
@@ -281,8 +350,9 @@ def parse_overrides(argv: list[str]) -> TrainConfig:
         The (not yet validated) config.
 
     Raises:
-        ConfigError: an unknown key, a value of the wrong type, an unknown preset, a
-            malformed override, or a resume with overrides it does not allow.
+        ConfigError: an unknown key (the message names the closest field), a value of the
+            wrong type (``<field>=<value>: expected <type>``), an unknown preset, a malformed
+            override, or a resume with overrides it does not allow.
 
     Examples:
         >>> cfg = parse_overrides(["env=dmc:cartpole-balance", "preset=debug", "batch_size=4"])
@@ -294,6 +364,15 @@ def parse_overrides(argv: list[str]) -> TrainConfig:
         Traceback (most recent call last):
         ...
         mspp_torchrl.config.ConfigError: nope='1': unknown field (see mspp-train --help)
+        >>> parse_overrides(["batchsize=3"])  # doctest: +NORMALIZE_WHITESPACE
+        Traceback (most recent call last):
+        ...
+        mspp_torchrl.config.ConfigError: batchsize='3': unknown field; did you mean batch_size?
+        (see mspp-train --help)
+        >>> parse_overrides(["seed=abc"])
+        Traceback (most recent call last):
+        ...
+        mspp_torchrl.config.ConfigError: seed='abc': expected an integer
     """
     from hydra import compose, initialize
     from hydra.core.global_hydra import GlobalHydra
@@ -311,10 +390,12 @@ def parse_overrides(argv: list[str]) -> TrainConfig:
         key = override.key_or_group
         if key not in _FIELDS:
             value = item.split("=", 1)[1] if "=" in item else None
-            raise _fail(key, value, "unknown field (see mspp-train --help)")
+            raise _unknown(key, value, _CLI_HINT)
         if override.is_sweep_override():
             raise _fail(key, item.split("=", 1)[1], "sweeps are not supported")
         explicit[key] = override.value()
+    # Checked here, not left to compose: its error says only "Error merging override seed=abc".
+    explicit = _typed(explicit, _CLI_HINT)
 
     if explicit.get("resume") is not None:
         return _resume_config(explicit)
@@ -371,13 +452,15 @@ def make_config(preset: str = "cpu", **overrides: Any) -> TrainConfig:
 
     Args:
         preset: ``"paper"``, ``"cpu"`` or ``"debug"``.
-        **overrides: field values; they win over the preset.
+        **overrides: field values; they win over the preset. Each is converted to its field's
+            type as on the command line (OmegaConf's rules: ``"3"`` -> ``3`` for an integer).
 
     Returns:
         The (not yet validated) config.
 
     Raises:
-        ConfigError: an unknown preset or field.
+        ConfigError: an unknown preset or field (the message names the closest field), or a
+            value of the wrong type.
 
     Examples:
         >>> cfg = make_config("debug", algo="planet", seed=3)
@@ -385,12 +468,19 @@ def make_config(preset: str = "cpu", **overrides: Any) -> TrainConfig:
         ('planet', 3, False, 4)
         >>> make_config("paper").from_pixels
         True
+        >>> make_config("debug", top_k="many")
+        Traceback (most recent call last):
+        ...
+        mspp_torchrl.config.ConfigError: top_k='many': expected an integer
+        >>> make_config("debug", topk=8)  # doctest: +NORMALIZE_WHITESPACE
+        Traceback (most recent call last):
+        ...
+        mspp_torchrl.config.ConfigError: topk=8: unknown field; did you mean top_k?
+        (see mspp_torchrl.config.TrainConfig)
     """
-    for key in overrides:
-        if key not in _FIELDS:
-            raise _fail(key, overrides[key], "unknown field")
-    cfg = dataclasses.replace(TrainConfig(preset=preset), **overrides)
-    return _apply_preset(cfg, overrides.keys())
+    typed = _typed({"preset": preset, **overrides}, _API_HINT)
+    cfg = dataclasses.replace(TrainConfig(preset=typed.pop("preset")), **typed)
+    return _apply_preset(cfg, typed.keys())
 
 
 def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
@@ -416,19 +506,16 @@ def config_from_dict(values: dict[str, Any] | DictConfig) -> TrainConfig:
         True
         >>> config_from_dict({"preset": "debug", "seed": 3}) == make_config("debug", seed=3)
         True
+        >>> config_from_dict({"repeats": [1, "two"]})
+        Traceback (most recent call last):
+        ...
+        mspp_torchrl.config.ConfigError: repeats=[1, 'two']: expected a list of integers, e.g. [1,2]
     """
     if isinstance(values, DictConfig):
         values = OmegaConf.to_container(values, resolve=True)
-    unknown = sorted(set(values) - set(_FIELDS))
-    if unknown:
-        raise _fail(unknown[0], values[unknown[0]], "unknown field")
-    try:
-        node = OmegaConf.merge(OmegaConf.structured(TrainConfig), values)
-    except Exception as err:
-        raise ConfigError(_first_line(err)) from None
-    checked = OmegaConf.to_object(node)
-    given = {k: getattr(checked, k) for k in values if k != "preset"}
-    return make_config(checked.preset, **given)
+    values = dict(values)
+    preset = values.pop("preset", _FIELDS["preset"].default)
+    return make_config(preset, **values)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -561,7 +648,7 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
 
         if importlib.util.find_spec(package) is None:
             raise _fail("logger", cfg.logger, f"the {package!r} package is not installed "
-                        f"(pip install {package})")
+                        f"(pip install mspp_torchrl[{package}])")
     _check_device(cfg.device)
     _check_collector(cfg)
     if check_env:
@@ -677,6 +764,8 @@ def help_text() -> str:
         "usage: mspp-train [key=value ...]   (Hydra overrides; e.g. env=dmc:cartpole-balance "
         "algo=dreamer seed=3 preset=cpu total_env_steps=20000)",
         "       mspp-train resume=RUN_DIR [total_env_steps=N]",
+        "       mspp-train [key=value ...] --print-config   (or --cfg job): print the resolved "
+        "config (preset and overrides applied, validated) as YAML and exit; nothing is run",
         f"presets: {', '.join(PRESETS)} (a preset sets defaults; explicit overrides win)",
         "fields (default = paper preset):",
     ]

@@ -6,6 +6,7 @@ import dataclasses
 import os
 import subprocess
 import sys
+import typing
 from pathlib import Path
 
 import pytest
@@ -107,6 +108,71 @@ def test_unknown_preset_and_field():
         parse_overrides(["seed=abc"])
 
 
+# A value of the wrong type for every field type of TrainConfig: (command-line text, the same
+# value in Python, the words the message uses for the type).
+WRONG_TYPE = {
+    int: ("abc", "abc", "expected an integer"),
+    float: ("abc", "abc", "expected a number"),
+    bool: ("maybe", "maybe", "expected true or false"),
+    str: ("[1,2]", [1, 2], "expected a string"),
+    str | None: ("[1,2]", [1, 2], "expected a string or null"),
+    int | None: ("abc", "abc", "expected an integer or null"),
+    list[int]: ("[1,x]", [1, "x"], "expected a list of integers, e.g. [1,2]"),
+}
+FIELD_TYPES = typing.get_type_hints(TrainConfig)
+
+
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(TrainConfig)])
+def test_a_value_of_the_wrong_type_names_the_field_the_value_and_the_type(name):
+    assert FIELD_TYPES[name] in WRONG_TYPE, f"add a wrong value for {FIELD_TYPES[name]}"
+    text, value, words = WRONG_TYPE[FIELD_TYPES[name]]
+    expected = f"{name}={value!r}: {words}"
+    for build in (
+        lambda: parse_overrides([f"{name}={text}"]),
+        lambda: make_config(**{name: value}),
+        lambda: config_from_dict({name: value}),
+        lambda: config_from_dict({"preset": "debug", "seed": 1, name: value}),
+    ):
+        with pytest.raises(ConfigError) as info:
+            build()
+        assert str(info.value) == expected
+
+
+def test_type_conversion_follows_the_command_line():
+    # OmegaConf's rules, as for an override: the text of an integer is an integer, and so on.
+    cfg = make_config("debug", seed="3", free_nats=1, repeats=(1, 3), name=7)
+    assert (cfg.seed, cfg.free_nats, cfg.repeats, cfg.name) == (3, 1.0, [1, 3], "7")
+    assert type(cfg.free_nats) is float and type(cfg.repeats) is list
+    assert cfg == parse_overrides(["preset=debug", "seed=3", "free_nats=1", "repeats=[1,3]",
+                                   "name=7"])
+    with pytest.raises(ConfigError, match=r"^seed=1\.5: expected an integer$"):
+        parse_overrides(["seed=1.5"])
+    with pytest.raises(ConfigError, match=r"^seed=None: expected an integer$"):
+        parse_overrides(["seed=null"])
+
+
+@pytest.mark.parametrize(
+    ("key", "close"),
+    [("batchsize", "batch_size"), ("batch-size", "batch_size"), ("topk", "top_k"),
+     ("seeds", "seed"), ("pixels", "from_pixels"), ("learning_rate", None), ("nope", None)],
+)
+def test_an_unknown_field_suggests_the_closest(key, close):
+    hint = f"; did you mean {close}?" if close else ""
+    with pytest.raises(ConfigError) as info:
+        parse_overrides([f"{key}=3"])
+    assert str(info.value) == f"{key}='3': unknown field{hint} (see mspp-train --help)"
+    python = f"{key}=3: unknown field{hint} (see mspp_torchrl.config.TrainConfig)"
+    for build in (lambda: make_config("debug", **{key: 3}), lambda: config_from_dict({key: 3})):
+        with pytest.raises(ConfigError) as info:
+            build()
+        assert str(info.value) == python
+
+
+def test_a_wrong_type_with_resume_is_named_before_the_run_is_read(tmp_path):
+    with pytest.raises(ConfigError, match=r"^total_env_steps='many': expected an integer$"):
+        parse_overrides([f"resume={tmp_path}", "total_env_steps=many"])
+
+
 def _cli(*args: str, env: dict | None = None, cwd: Path | None = None):
     full_env = {**os.environ, **(env or {})}
     return subprocess.run(
@@ -129,7 +195,9 @@ def _cli(*args: str, env: dict | None = None, cwd: Path | None = None):
         (["total_env_steps=0"], "total_env_steps"),
         (["eval_episodes=-1"], "eval_episodes"),
         (["bogus=3"], "bogus"),
-        (["seed=abc"], "seed"),
+        (["batchsize=3"], "did you mean batch_size?"),
+        (["seed=abc"], "seed='abc': expected an integer"),
+        (["free_nats=x"], "free_nats='x': expected a number"),
         (["logger=tensorboard"], "logger"),  # not installed here
         (["resume=/nonexistent/run"], "resume"),
     ],
@@ -187,3 +255,4 @@ def test_help_lists_every_field(capsys):
     out = capsys.readouterr().out
     for f in dataclasses.fields(TrainConfig):
         assert f"  {f.name}=" in out
+    assert "--print-config" in out and "--cfg job" in out
