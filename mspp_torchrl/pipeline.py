@@ -688,18 +688,44 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """The ``mspp-train`` console script: Hydra overrides in, exit status out.
 
+    ``--print-config`` (or Hydra's ``--cfg job``) prints the resolved config (preset and
+    overrides applied, validated without building the env) as YAML and exits 0; nothing is
+    trained and no run directory is created.
+
     Args:
-        argv: the overrides (default ``sys.argv[1:]``); ``-h``/``--help`` prints every field.
+        argv: the overrides (default ``sys.argv[1:]``); ``-h``/``--help`` prints every field,
+            ``--print-config`` the resolved config.
 
     Returns:
         The exit status (0, 2, 3 or 130; see the module docstring).
     """
+    from mspp_torchrl.console import plain_logs_unless_tty
+
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a in ("-h", "--help") for a in argv):
         print(help_text())
         return 0
+    print_config = "--print-config" in argv
+    argv = [a for a in argv if a != "--print-config"]
+    for flag in ("--cfg", "-c"):  # Hydra's spelling; only its "job" part exists here
+        while flag in argv:
+            at = argv.index(flag)
+            what = argv[at + 1] if at + 1 < len(argv) else None
+            if what != "job":
+                print(f"mspp-train: {flag} {what or ''}: only '{flag} job' is supported (the "
+                      "resolved training config; also --print-config)", file=sys.stderr)
+                return EXIT_CONFIG
+            print_config = True
+            del argv[at:at + 2]
+    plain_logs_unless_tty()
     try:
         cfg = parse_overrides(argv)
+        if print_config:
+            from omegaconf import OmegaConf
+
+            validate_config(cfg, check_env=False)
+            print(OmegaConf.to_yaml(config_to_dict(cfg)), end="")
+            return 0
         summary = train(cfg)
     except ConfigError as err:
         print(f"mspp-train: invalid configuration: {err}", file=sys.stderr)

@@ -220,6 +220,31 @@ def test_non_finite_message_names_the_loss_and_step(tmp_path, monkeypatch, capsy
     assert "loss_model_kl=inf" in err and "update step 1" in err
 
 
+def test_main_print_config_prints_the_resolved_yaml_and_runs_nothing(tmp_path, capsys):
+    import yaml
+
+    from mspp_torchrl import pipeline
+    from mspp_torchrl.config import config_to_dict, make_config
+
+    args = ["batch_size=4", "preset=debug", "seed=3", f"runs_root={tmp_path}"]
+    assert pipeline.main([*args, "--print-config"]) == 0
+    out = capsys.readouterr().out
+    printed = yaml.safe_load(out)
+    # The preset applied under the explicit overrides, every field, in the dataclass's order.
+    expected = config_to_dict(make_config("debug", batch_size=4, seed=3, runs_root=str(tmp_path)))
+    assert printed == expected and list(printed) == list(expected)
+    assert (printed["batch_size"], printed["seq_len"], printed["seed"]) == (4, 10, 3)
+    assert pipeline.main(["--cfg", "job", *args]) == 0  # Hydra's spelling, anywhere on the line
+    assert capsys.readouterr().out == out
+    assert not any(tmp_path.iterdir()), "--print-config must not create a run directory"
+    # Validated: an invalid value is refused as without the flag; only --cfg job exists.
+    assert pipeline.main([*args, "top_k=64", "--print-config"]) == pipeline.EXIT_CONFIG
+    assert "top_k=64: must be <= num_candidates (32)" in capsys.readouterr().err
+    assert pipeline.main([*args, "--cfg", "hydra"]) == pipeline.EXIT_CONFIG
+    assert "only '--cfg job'" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
 @pytest.mark.slow
 def test_debug_preset_learns_cartpole_balance(tmp_path):
     """A learning check (not a timing check): the trained policy beats random actions."""

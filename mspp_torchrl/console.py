@@ -1,0 +1,78 @@
+"""Plain console output when it is not a terminal (a log file, a pipe, a CI job).
+
+TorchRL installs one handler on its ``torchrl`` logger whose formatter wraps every record in
+ANSI colour codes (``\\x1b[92m...\\x1b[0m``), whatever the stream; redirected to a file they
+show up as ``^[[92m`` garbage. [`plain_logs_unless_tty`][mspp_torchrl.console.plain_logs_unless_tty]
+strips them from the handlers whose stream is not a terminal (or from all of them when the
+``NO_COLOR`` environment variable is set, https://no-color.org). ``mspp-train`` calls it at
+start; a script of your own can too.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+
+__all__ = ["plain_logs_unless_tty"]
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+class _PlainFormatter(logging.Formatter):
+    """Another formatter's output, without its ANSI colour codes (the layout is unchanged)."""
+
+    def __init__(self, inner: logging.Formatter) -> None:
+        super().__init__()
+        self.inner = inner
+
+    def format(self, record: logging.LogRecord) -> str:
+        return _ANSI.sub("", self.inner.format(record))
+
+
+def _is_tty(stream) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # no isatty, or a closed file
+        return False
+
+
+def plain_logs_unless_tty(logger_name: str = "torchrl") -> int:
+    """Strips the colour codes of a logger's stream handlers that do not write to a terminal.
+
+    Imports ``torchrl`` first (that is when it installs its coloured handler). Calling it
+    again is harmless.
+
+    Args:
+        logger_name: the logger whose handlers to change (default: TorchRL's).
+
+    Returns:
+        How many handlers were made plain by this call.
+
+    Examples:
+        >>> import io, logging
+        >>> from mspp_torchrl.console import plain_logs_unless_tty
+        >>> log = logging.getLogger("example.coloured")
+        >>> handler = logging.StreamHandler(io.StringIO())  # not a terminal
+        >>> handler.setFormatter(logging.Formatter("\\x1b[92m[%(levelname)s]\\x1b[0m %(message)s"))
+        >>> log.addHandler(handler)
+        >>> plain_logs_unless_tty("example.coloured"), plain_logs_unless_tty("example.coloured")
+        (1, 0)
+        >>> log.warning("hello")
+        >>> handler.stream.getvalue()
+        '[WARNING] hello\\n'
+    """
+    if logger_name == "torchrl":
+        import torchrl  # noqa: F401  (installs torchrl_logger's handler)
+
+    no_color = bool(os.environ.get("NO_COLOR"))
+    changed = 0
+    for handler in logging.getLogger(logger_name).handlers:
+        if not isinstance(handler, logging.StreamHandler):
+            continue
+        if isinstance(handler.formatter, _PlainFormatter):
+            continue
+        if no_color or not _is_tty(handler.stream):
+            handler.setFormatter(_PlainFormatter(handler.formatter or logging.Formatter()))
+            changed += 1
+    return changed
