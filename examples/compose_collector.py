@@ -37,42 +37,77 @@ from torchrl.envs import (  # noqa: E402
 )
 from torchrl.envs.utils import ExplorationType  # noqa: E402
 
+from mspp_torchrl.console import plain_logs_unless_tty  # <- mspp_torchrl
 from mspp_torchrl.envs import make_env  # <- mspp_torchrl (only for --env-backend mspp)
-from mspp_torchrl.objectives import PruningActorsLoss  # <- mspp_torchrl
+from mspp_torchrl.objectives import PruningActorsLoss, validate_repeats  # <- mspp_torchrl
 from mspp_torchrl.planners import MSPPPlanner  # <- mspp_torchrl
 from mspp_torchrl.policy import make_real_world_policy  # <- mspp_torchrl
 from mspp_torchrl.replay import make_sequence_replay, sample_sequences  # <- mspp_torchrl
 from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss  # <- mspp_torchrl
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--domain", default="cartpole")
-    p.add_argument("--task", default="balance")
+    p.add_argument("--domain", default="cartpole", help="dm_control domain")
+    p.add_argument("--task", default="balance", help="dm_control task of the domain")
     p.add_argument("--env-backend", choices=("torchrl", "mspp"), default="torchrl",
                    help="torchrl: DMControlEnv + transforms; mspp: mspp_torchrl.envs.make_env")
-    p.add_argument("--frame-skip", type=int, default=2)
+    p.add_argument("--frame-skip", type=int, default=2, help="simulator steps per agent step")
     p.add_argument("--seed-episodes", type=int, default=2, help="S: random episodes first")
     p.add_argument("--episodes", type=int, default=3, help="episodes collected by the planner")
     p.add_argument("--updates", type=int, default=40, help="C: update steps per episode")
-    p.add_argument("--batch-size", type=int, default=16, help="B")
-    p.add_argument("--seq-len", type=int, default=32, help="L")
-    p.add_argument("--repeats", type=int, nargs="+", default=[1, 2, 3, 4], help="I")
+    p.add_argument("--batch-size", type=int, default=16, help="B: sequences per update batch")
+    p.add_argument("--seq-len", type=int, default=32, help="L: steps per sequence")
+    p.add_argument("--repeats", type=int, nargs="+", default=[1, 2, 3, 4],
+                   help="I: the repeat i of each pruning agent")
     p.add_argument("--horizon", type=int, default=15, help="H: imagination horizon")
-    p.add_argument("--state-dim", type=int, default=16)
-    p.add_argument("--belief-dim", type=int, default=64)
+    p.add_argument("--state-dim", type=int, default=16, help="size of the RSSM state s_t")
+    p.add_argument("--belief-dim", type=int, default=64, help="size of the RSSM belief h_t")
     p.add_argument("--hidden", type=int, default=64, help="world-model and agent widths")
-    p.add_argument("--planning-horizon", type=int, default=8)
+    p.add_argument("--planning-horizon", type=int, default=8, help="CEM planning horizon")
     p.add_argument("--optim-steps", type=int, default=4, help="U: CEM iterations")
     p.add_argument("--candidates", type=int, default=100, help="J: CEM candidates")
-    p.add_argument("--top-k", type=int, default=10, help="K")
+    p.add_argument("--top-k", type=int, default=10,
+                   help="K: candidates kept to refit the CEM Gaussian (2 <= K <= J)")
     p.add_argument("--max-episode-steps", type=int, default=None,
-                   help="cut episodes to this many agent steps (tests use it)")
-    p.add_argument("--seed", type=int, default=0)
+                   help="cut episodes to this many agent steps (tests use it); None: no cut")
+    p.add_argument("--seed", type=int, default=0, help="seed of torch and the env")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (more than 1 is slower for these small nets on a busy CPU)")
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    """The arguments, checked: a bad value exits with status 2 and one line naming the flag."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    minimum = {"--frame-skip": 1, "--seed-episodes": 1, "--episodes": 1, "--updates": 1,
+               "--batch-size": 1, "--seq-len": 1, "--horizon": 1, "--state-dim": 1,
+               "--belief-dim": 1, "--hidden": 1, "--planning-horizon": 1, "--optim-steps": 1,
+               "--candidates": 1, "--top-k": 2, "--max-episode-steps": 1, "--seed": 0,
+               "--threads": 1}
+    for flag, low in minimum.items():
+        value = getattr(args, flag[2:].replace("-", "_"))
+        if value is not None and value < low:
+            p.error(f"{flag} {value}: must be >= {low}")
+    if args.seed >= 2**32:
+        p.error(f"--seed {args.seed}: must be < 2**32")
+    if args.top_k > args.candidates:
+        p.error(f"--top-k {args.top_k}: must be <= --candidates ({args.candidates})")
+    if args.candidates < len(args.repeats):
+        p.error(f"--candidates {args.candidates}: must be >= the number of agents "
+                f"({len(args.repeats)}, --repeats)")
+    try:
+        validate_repeats(args.repeats)  # <- mspp_torchrl
+    except ValueError as err:
+        p.error(f"--repeats {' '.join(map(str, args.repeats))}: {err}")
+    from dm_control import suite
+
+    if (args.domain, args.task) not in suite.ALL_TASKS:
+        p.error(f"--domain {args.domain} --task {args.task}: not a dm_control task (e.g. "
+                "--domain cartpole --task balance)")
+    return args
 
 
 def make_user_env(args) -> TransformedEnv:
@@ -98,6 +133,7 @@ def make_user_env(args) -> TransformedEnv:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    plain_logs_unless_tty()  # <- mspp_torchrl: no colour codes in TorchRL's log lines in a file
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     t0 = time.time()
@@ -106,6 +142,10 @@ def main(argv=None) -> dict:
     env = make_user_env(args)
     td = env.reset()
     episode_len = int(env.rollout(10_000, break_when_any_done=True).shape[0])  # 500 here
+    if args.seq_len > episode_len:  # a sequence lies inside one episode
+        env.close()
+        build_parser().error(f"--seq-len {args.seq_len}: must be <= the episode length "
+                             f"({episode_len} steps)")
     obs_dim = env.observation_spec["observation"].shape[-1]
     action_dim = env.action_spec.shape[-1]
     del td

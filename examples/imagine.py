@@ -28,28 +28,31 @@ from tensordict import TensorDict  # noqa: E402
 from tensordict.nn import TensorDictModule  # noqa: E402
 
 from mspp_torchrl import ActionRepeat, RSSMWorldModelEnv  # noqa: E402
+from mspp_torchrl.console import plain_logs_unless_tty  # noqa: E402
 from mspp_torchrl.envs import make_env  # noqa: E402
-from mspp_torchrl.objectives import PruningActorsLoss  # noqa: E402
+from mspp_torchrl.objectives import PruningActorsLoss, validate_repeats  # noqa: E402
 from mspp_torchrl.reporting import write_video  # noqa: E402
 from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss  # noqa: E402
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", default=None,
-                   help="mspp-train run directory or its checkpoint.pt (else: a fresh model)")
+                   help="mspp-train run directory or its checkpoint.pt (None: a fresh model)")
     p.add_argument("--env", default="dmc:cartpole-balance", help="task of a fresh model")
     p.add_argument("--pixels", action="store_true", help="fresh model: 64x64 pixel observations")
     p.add_argument("--repeats", type=int, nargs="+", default=[1, 2, 3, 4],
                    help="fresh model: the agents' repeats I")
-    p.add_argument("--state-dim", type=int, default=16)
-    p.add_argument("--belief-dim", type=int, default=64)
-    p.add_argument("--hidden", type=int, default=64)
+    p.add_argument("--state-dim", type=int, default=16,
+                   help="fresh model: size of the RSSM state s_t")
+    p.add_argument("--belief-dim", type=int, default=64,
+                   help="fresh model: size of the RSSM belief h_t")
+    p.add_argument("--hidden", type=int, default=64, help="fresh model: network widths")
     p.add_argument("--collect-steps", type=int, default=200,
                    help="fresh model: random-action env steps to train on")
     p.add_argument("--train-updates", type=int, default=None,
-                   help="fresh model: world-model + agent updates on them (default: 50 for "
+                   help="fresh model: world-model + agent updates on them (None: 50 for "
                    "states, 10 for pixels, about 3 s each on a CPU)")
     p.add_argument("--context", type=int, default=5,
                    help="real steps filtered into the start latent")
@@ -57,9 +60,46 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--deterministic", action="store_true",
                    help="act with tanh(loc) instead of sampling the actors")
     p.add_argument("--video", default="imagined.mp4", help="mp4 of a pixel model's imagination")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
-    return p.parse_args(argv)
+    p.add_argument("--seed", type=int, default=0, help="seed of torch and the env")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    return p
+
+
+#: The smallest value of each integer flag (None, where allowed, means "the default rule").
+MINIMUM = {"--state-dim": 1, "--belief-dim": 1, "--hidden": 1, "--collect-steps": 1,
+           "--train-updates": 0, "--context": 1, "--steps": 1, "--seed": 0, "--threads": 1}
+
+
+def check_args(p: argparse.ArgumentParser, args: argparse.Namespace,
+               minimum: dict[str, int]) -> argparse.Namespace:
+    """A bad value exits with status 2 and one line naming the flag (``p.error``)."""
+    for flag, low in minimum.items():
+        value = getattr(args, flag[2:].replace("-", "_"))
+        if value is not None and value < low:
+            p.error(f"{flag} {value}: must be >= {low}")
+    if args.seed >= 2**32:
+        p.error(f"--seed {args.seed}: must be < 2**32")
+    try:
+        validate_repeats(args.repeats)
+    except ValueError as err:
+        p.error(f"--repeats {' '.join(map(str, args.repeats))}: {err}")
+    if args.checkpoint is not None:
+        path = Path(args.checkpoint)
+        if path.is_dir() and not (path / "checkpoint.pt").is_file():
+            p.error(f"--checkpoint {args.checkpoint}: no checkpoint.pt in that directory")
+        if not path.exists():
+            p.error(f"--checkpoint {args.checkpoint}: no such file or directory")
+    else:
+        try:
+            make_env(args.env, seed=args.seed).close()  # make_env's own check of the name
+        except ValueError as err:
+            p.error(f"--env {args.env}: {str(err).removeprefix(f'name={args.env!r}: ')}")
+    return args
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = build_parser()
+    return check_args(p, p.parse_args(argv), MINIMUM)
 
 
 # -------------------------------------------------------------------------------------------
@@ -160,6 +200,7 @@ def to_uint8(decoded: torch.Tensor) -> torch.Tensor:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    plain_logs_unless_tty()  # no colour codes in TorchRL's log lines in a file
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     t0 = time.time()

@@ -25,40 +25,68 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # for imagine.py's loaders
 
 import torch  # noqa: E402
-from imagine import fresh_model, load_checkpoint, start_latent  # noqa: E402
+from imagine import (  # noqa: E402
+    MINIMUM,
+    check_args,
+    fresh_model,
+    load_checkpoint,
+    start_latent,
+)
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
+from mspp_torchrl.console import plain_logs_unless_tty  # noqa: E402
 from mspp_torchrl.envs import make_env  # noqa: E402
 from mspp_torchrl.planners import MSPPPlanner  # noqa: E402
 from mspp_torchrl.policy import make_real_world_policy  # noqa: E402
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", default=None,
-                   help="mspp-train run directory or its checkpoint.pt (else: a fresh model)")
+                   help="mspp-train run directory or its checkpoint.pt (None: a fresh model)")
     p.add_argument("--env", default="dmc:cartpole-balance", help="task of a fresh model")
     p.add_argument("--pixels", action="store_true", help="fresh model: pixel observations")
-    p.add_argument("--repeats", type=int, nargs="+", default=[1, 2, 3, 4])
-    p.add_argument("--state-dim", type=int, default=16)
-    p.add_argument("--belief-dim", type=int, default=64)
-    p.add_argument("--hidden", type=int, default=64)
-    p.add_argument("--collect-steps", type=int, default=200)
+    p.add_argument("--repeats", type=int, nargs="+", default=[1, 2, 3, 4],
+                   help="fresh model: the agents' repeats I")
+    p.add_argument("--state-dim", type=int, default=16,
+                   help="fresh model: size of the RSSM state s_t")
+    p.add_argument("--belief-dim", type=int, default=64,
+                   help="fresh model: size of the RSSM belief h_t")
+    p.add_argument("--hidden", type=int, default=64, help="fresh model: network widths")
+    p.add_argument("--collect-steps", type=int, default=200,
+                   help="fresh model: random-action env steps to train on")
     p.add_argument("--train-updates", type=int, default=None,
-                   help="fresh model: updates (default: 50 for states, 10 for pixels)")
+                   help="fresh model: updates (None: 50 for states, 10 for pixels)")
     p.add_argument("--context", type=int, default=5, help="real steps before planning")
     # Algorithm 1's sizes (paper / reference-code defaults).
-    p.add_argument("--planning-horizon", type=int, default=8, help="H")
-    p.add_argument("--optim-steps", type=int, default=10, help="U")
-    p.add_argument("--candidates", type=int, default=1200, help="J")
-    p.add_argument("--top-k", type=int, default=100, help="K")
+    p.add_argument("--planning-horizon", type=int, default=8, help="H: planning horizon")
+    p.add_argument("--optim-steps", type=int, default=10, help="U: CEM iterations")
+    p.add_argument("--candidates", type=int, default=1200, help="J: CEM candidates")
+    p.add_argument("--top-k", type=int, default=100,
+                   help="K: candidates kept to refit the CEM Gaussian (2 <= K <= J)")
     p.add_argument("--trials", type=int, default=3, help="plans per mode from the same state")
     p.add_argument("--mpc-steps", type=int, default=30,
                    help="real steps of closed-loop MPC per mode (0: skip)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
-    return p.parse_args(argv)
+    p.add_argument("--seed", type=int, default=0, help="seed of torch and the env")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    return p
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    """The arguments, checked: a bad value exits with status 2 and one line naming the flag."""
+    p = build_parser()
+    minimum = {**{k: v for k, v in MINIMUM.items() if k != "--steps"},  # imagine.py's only
+               "--planning-horizon": 1, "--optim-steps": 1, "--candidates": 1, "--top-k": 2,
+               "--trials": 1, "--mpc-steps": 0}
+    args = check_args(p, p.parse_args(argv), minimum)
+    if args.top_k > args.candidates:
+        p.error(f"--top-k {args.top_k}: must be <= --candidates ({args.candidates})")
+    # A checkpoint's agents are known only once it is loaded; MSPPPlanner checks them then.
+    if args.checkpoint is None and args.candidates < len(args.repeats):
+        p.error(f"--candidates {args.candidates}: must be >= the number of agents "
+                f"({len(args.repeats)}, --repeats)")
+    return args
 
 
 def fmt_share(repeats, share) -> str:
@@ -67,6 +95,7 @@ def fmt_share(repeats, share) -> str:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    plain_logs_unless_tty()  # no colour codes in TorchRL's log lines in a file
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     t0 = time.time()
@@ -76,6 +105,9 @@ def main(argv=None) -> dict:
     state, belief, _ = start_latent(wm, env, args.context)  # the same (s_t, h_t) for all
     env.close()
     repeats = list(agents.repeats)
+    if args.candidates < len(repeats):  # the checkpoint's agents (a fresh model's: parse_args)
+        build_parser().error(f"--candidates {args.candidates}: must be >= the number of the "
+                             f"checkpoint's agents ({len(repeats)})")
 
     sizes = dict(planning_horizon=args.planning_horizon, optim_steps=args.optim_steps,
                  num_candidates=args.candidates, top_k=args.top_k)

@@ -24,21 +24,30 @@ import sys
 from mspp_torchrl.config import ConfigError, config_to_dict, parse_overrides, validate_config
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--env", default="dmc:cartpole-balance",
                    help="task (paper: cartpole-balance, hopper-hop, gym:Ant-v5, ...)")
-    p.add_argument("--algo", choices=("mspp", "dreamer", "planet"), default="mspp")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--algo", choices=("mspp", "dreamer", "planet"), default="mspp",
+                   help="MSPP, or a baseline on the same code path")
+    p.add_argument("--seed", type=int, default=0, help="seed of the run")
     p.add_argument("--device", default="auto", help="'auto', 'cuda', 'cuda:<n>' or 'cpu'")
     p.add_argument("--dry-run", action="store_true",
                    help="print the resolved config and the command, then exit")
     p.add_argument("--allow-cpu", action="store_true",
                    help="run even without CUDA (days to weeks; for smoke tests with overrides)")
-    p.add_argument("overrides", nargs="*",
+    p.add_argument("overrides", nargs="*", default=[],
                    help="more mspp-train overrides (key=value), e.g. total_env_steps=100000")
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
+
+
+#: The config fields this script's flags set: their errors name the flag.
+FLAGS = {"env": "--env", "algo": "--algo", "seed": "--seed", "device": "--device"}
 
 
 def command_line(overrides: list[str]) -> str:
@@ -47,13 +56,19 @@ def command_line(overrides: list[str]) -> str:
 
 
 def main(argv=None) -> int:
-    args = parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     overrides = ["preset=paper", f"env={args.env}", f"algo={args.algo}", f"seed={args.seed}",
                  f"device={args.device}", *args.overrides]
     try:
         cfg = parse_overrides(overrides)  # the paper preset, then the overrides
         validate_config(cfg, check_env=not args.dry_run)
     except ConfigError as err:
+        field = str(err).split("=", 1)[0]
+        if field in FLAGS and not any(o.startswith(f"{field}=") for o in args.overrides):
+            value = getattr(args, field)
+            why = str(err).removeprefix(f"{field}={value!r}: ")  # "<field>=<value>: <why>"
+            parser.error(f"{FLAGS[field]} {value}: {why}")
         print(f"train_paper: invalid configuration: {err}", file=sys.stderr)
         return 2
     episode_steps = 1000 // cfg.frame_skip  # DMC tasks: 1000 simulator steps

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import os
 import re
@@ -51,6 +52,100 @@ def test_every_example_has_help(tmp_path):
     assert sorted(p.name for p in EXAMPLES.glob("*.py")) == sorted(SCRIPTS)
 
 
+def load(script: str):
+    """An example as a module (in this process: its imports are most of a subprocess's time)."""
+    sys.path.insert(0, str(EXAMPLES))  # planner_only imports imagine
+    try:
+        spec = importlib.util.spec_from_file_location(Path(script).stem, EXAMPLES / script)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(EXAMPLES))
+    return module
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_every_flag_has_a_help_text_and_shows_its_default(script):
+    parser = load(script).build_parser()
+    actions = [a for a in parser._actions if not isinstance(a, argparse._HelpAction)]
+    assert len(actions) >= 6, script
+    for action in actions:
+        name = "/".join(action.option_strings) or action.dest
+        assert action.help and action.help.strip(), f"{script} {name}: no help text"
+        formatter = parser.formatter_class(prog=parser.prog)
+        formatter.add_argument(action)
+        text = " ".join(formatter.format_help().split())  # undo the line wrapping
+        assert f"(default: {action.default})" in text, f"{script} {name}: {text}"
+
+
+@pytest.mark.parametrize(
+    ("script", "args", "message"),
+    [
+        ("compose_collector.py", ["--top-k", "500"], "--top-k 500: must be <= --candidates (100)"),
+        ("compose_collector.py", ["--top-k", "1"], "--top-k 1: must be >= 2"),
+        ("compose_collector.py", ["--candidates", "3", "--top-k", "2"],
+         "--candidates 3: must be >= the number of agents (4, --repeats)"),
+        ("compose_collector.py", ["--repeats", "1", "1"],
+         "--repeats 1 1: repeats must not contain duplicates, got (1, 1)"),
+        ("compose_collector.py", ["--episodes", "0"], "--episodes 0: must be >= 1"),
+        ("compose_collector.py", ["--seed", "-1"], "--seed -1: must be >= 0"),
+        ("compose_collector.py", ["--domain", "cartpol"],
+         "--domain cartpol --task balance: not a dm_control task (e.g. --domain cartpole "
+         "--task balance)"),
+        ("compose_collector.py", ["--seq-len", "600"],
+         "--seq-len 600: must be <= the episode length (500 steps)"),
+        ("imagine.py", ["--steps", "0"], "--steps 0: must be >= 1"),
+        ("imagine.py", ["--train-updates", "-1"], "--train-updates -1: must be >= 0"),
+        ("imagine.py", ["--repeats", "0", "2"],
+         "--repeats 0 2: repeats must be integers >= 1, got (0, 2)"),
+        ("imagine.py", ["--env", "dmc:cartpole-swing"],
+         "--env dmc:cartpole-swing: unknown task 'swing' for domain 'cartpole'; known tasks: "
+         "balance, balance_sparse, swingup, swingup_sparse, three_poles, two_poles"),
+        ("imagine.py", ["--checkpoint", "{tmp}/none"],
+         "--checkpoint {tmp}/none: no such file or directory"),
+        ("imagine.py", ["--checkpoint", "{tmp}"],
+         "--checkpoint {tmp}: no checkpoint.pt in that directory"),
+        ("planner_only.py", ["--top-k", "2000"], "--top-k 2000: must be <= --candidates (1200)"),
+        ("planner_only.py", ["--candidates", "3", "--top-k", "2"],
+         "--candidates 3: must be >= the number of agents (4, --repeats)"),
+        ("planner_only.py", ["--mpc-steps", "-1"], "--mpc-steps -1: must be >= 0"),
+        ("planner_only.py", ["--trials", "0"], "--trials 0: must be >= 1"),
+        ("train_paper.py", ["--dry-run", "--seed", "-1"],
+         "--seed -1: must be an integer in [0, 2**32)"),
+        ("train_paper.py", ["--dry-run", "--device", "tpu"],
+         "--device tpu: expected 'auto', 'cpu', 'cuda' or 'cuda:<n>'"),
+        ("train_paper.py", ["--dry-run", "--env", "cartpole"],
+         "--env cartpole: expected 'dmc:<domain>-<task>' or 'gym:<EnvId>'"),
+    ],
+)
+def test_a_bad_argument_exits_2_with_one_line_naming_the_flag(tmp_path, capsys, script, args,
+                                                               message):
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    message = message.replace("{tmp}", str(tmp_path))
+    threads = torch.get_num_threads()
+    try:
+        with pytest.raises(SystemExit) as info:
+            load(script).main(args)
+    finally:
+        torch.set_num_threads(threads)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].endswith(f": error: {message}"), err
+    assert not any(p.name != "none" for p in tmp_path.iterdir()), "no output may be written"
+
+
+def test_compose_collector_bad_top_k_exits_2_without_a_traceback(tmp_path):
+    # The reported case, end to end: the script as a user runs it.
+    proc = subprocess.run([sys.executable, str(EXAMPLES / "compose_collector.py"), "--top-k",
+                           "500"], cwd=tmp_path, env=_env(), capture_output=True, text=True,
+                          timeout=240)
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+    assert proc.stderr.splitlines()[-1] == (
+        "compose_collector.py: error: --top-k 500: must be <= --candidates (100)")
+
+
 def test_compose_collector_world_model_loss_decreases(tmp_path):
     out = run(
         "compose_collector.py", "--max-episode-steps", "60", "--seed-episodes", "1",
@@ -59,6 +154,8 @@ def test_compose_collector_world_model_loss_decreases(tmp_path):
         "--candidates", "32", "--top-k", "8", "--optim-steps", "2", "--planning-horizon", "4",
         cwd=tmp_path,
     )
+    # TorchRL logs its replay storage to stdout: plain text in a pipe, no colour codes.
+    assert "[torchrl][INFO]" in out and "\x1b[" not in out
     episodes = re.findall(r"^episode +(\d+) \| steps +(\d+)", out, flags=re.M)
     assert [int(e) for e, _ in episodes] == [0, 1, 2]
     assert int(episodes[-1][1]) == 180  # 3 episodes cut at 60 steps, all in the replay
@@ -157,10 +254,7 @@ def test_train_paper_dry_run_prints_the_paper_config(tmp_path, capsys):
     assert "preset=paper" in command and "algo=dreamer" in command
     assert "total_env_steps=100000" in command
     # An invalid override: exit status 2, one line naming the field (in-process, to save time).
-    spec = importlib.util.spec_from_file_location("train_paper", EXAMPLES / "train_paper.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    assert module.main(["--dry-run", "top_k=5000"]) == 2
+    assert load("train_paper.py").main(["--dry-run", "top_k=5000"]) == 2
     assert "top_k=5000" in capsys.readouterr().err
 
 
