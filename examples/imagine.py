@@ -28,11 +28,14 @@ from tensordict import TensorDict  # noqa: E402
 from tensordict.nn import TensorDictModule  # noqa: E402
 
 from mspp_torchrl import ActionRepeat, RSSMWorldModelEnv  # noqa: E402
+from mspp_torchrl.config import make_config  # noqa: E402
 from mspp_torchrl.console import plain_logs_unless_tty  # noqa: E402
 from mspp_torchrl.envs import make_env  # noqa: E402
 from mspp_torchrl.objectives import PruningActorsLoss, validate_repeats  # noqa: E402
+from mspp_torchrl.pipeline import make_optimizers, update_step  # noqa: E402
 from mspp_torchrl.reporting import write_video  # noqa: E402
-from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss  # noqa: E402
+from mspp_torchrl.runs import build_run, load_run  # noqa: E402
+from mspp_torchrl.world_model import RSSMWorldModel  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -105,42 +108,27 @@ def parse_args(argv=None) -> argparse.Namespace:
 # -------------------------------------------------------------------------------------------
 # World model and agents: from a checkpoint, or fresh and briefly trained
 def load_checkpoint(path: str):
-    from mspp_torchrl.checkpoint import load_checkpoint as load
-
+    """A trained run's world model, agents and (evaluation-seeded) env, via ``load_run``."""
     path = Path(path)
-    if path.is_dir():
-        path = path / "checkpoint.pt"
-    saved = load(path)
-    cfg = saved["config"]
-    if saved.get("agents") is None:
-        raise SystemExit(f"{path}: algo={cfg['algo']!r} has no pruning agents to imagine with")
-    env = make_env(cfg["env"], from_pixels=cfg["from_pixels"], frame_skip=cfg["frame_skip"],
-                   seed=cfg["seed"] + 1, image_size=cfg["image_size"])
-    obs_key = env.base_env.obs_key
-    wm = RSSMWorldModel(
-        obs_shape=tuple(env.observation_spec[obs_key].shape),
-        action_dim=int(env.action_spec.shape[-1]), state_dim=cfg["state_dim"],
-        belief_dim=cfg["belief_dim"], hidden_dim=cfg["hidden_dim"],
-        embedding_dim=cfg["embedding_dim"])
-    wm.load_state_dict(saved["world_model"])
-    repeats = cfg["repeats"] if cfg["algo"] == "mspp" else [1]
-    agents = PruningActorsLoss(wm, repeats=repeats, horizon=cfg["imagination_horizon"],
-                               actor_hidden=cfg["actor_hidden"], value_hidden=cfg["actor_hidden"])
-    agents.load_state_dict(saved["agents"])
-    print(f"loaded {path} ({cfg['algo']}, {cfg['env']}, pixels={cfg['from_pixels']}, "
-          f"{saved['state']['env_steps']} env steps)")
-    return wm, agents, env
+    run = load_run(path if path.is_dir() else path.parent, envs=False)  # <- mspp_torchrl
+    cfg = run.cfg
+    if run.agents is None:
+        raise SystemExit(f"{path}: algo={cfg.algo!r} has no pruning agents to imagine with")
+    print(f"loaded {run.run_dir} ({cfg.algo}, {cfg.env}, pixels={cfg.from_pixels}, "
+          f"{run.checkpoint['state']['env_steps']} env steps)")
+    return run.world_model, run.agents, run.make_env(run.eval_seed, primer=False)
 
 
 def fresh_model(args):
-    env = make_env(args.env, from_pixels=args.pixels, seed=args.seed)
-    obs_key = env.base_env.obs_key
-    wm = RSSMWorldModel(obs_shape=tuple(env.observation_spec[obs_key].shape),
-                        action_dim=int(env.action_spec.shape[-1]), state_dim=args.state_dim,
-                        belief_dim=args.belief_dim, hidden_dim=args.hidden,
-                        embedding_dim=args.hidden)
-    agents = PruningActorsLoss(wm, repeats=args.repeats, horizon=15,
-                               actor_hidden=args.hidden, value_hidden=args.hidden)
+    """A fresh run of the example's sizes (``build_run``), briefly trained on random data."""
+    cfg = make_config(  # <- mspp_torchrl: the debug preset, resized by the flags
+        "debug", env=args.env, from_pixels=args.pixels, frame_skip=2, seed=args.seed,
+        repeats=list(args.repeats), state_dim=args.state_dim, belief_dim=args.belief_dim,
+        hidden_dim=args.hidden, embedding_dim=args.hidden, actor_hidden=args.hidden,
+        imagination_horizon=15,
+    )
+    run = build_run(cfg, envs=False)
+    env = run.make_env(args.seed, primer=False)
     if args.train_updates is None:
         args.train_updates = 10 if args.pixels else 50
     if args.train_updates > 0:
@@ -149,24 +137,14 @@ def fresh_model(args):
         seq_len = min(16, data.shape[0])
         n = data.shape[0] // seq_len
         batch = data[: n * seq_len].reshape(n, seq_len)
-        model_loss = WorldModelLoss(wm)
-        model_opt = torch.optim.Adam(wm.parameters(), lr=1e-3, eps=1e-7)
-        agent_opt = torch.optim.Adam(agents.parameters(), lr=8e-5, eps=1e-7)
+        optimizers = make_optimizers(run)
         for u in range(args.train_updates):
-            losses = model_loss(batch)
-            total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-            model_opt.zero_grad()
-            total.backward()
-            model_opt.step()
-            ac = agents(batch["next"])
-            agent_opt.zero_grad()
-            sum(v for k, v in ac.items() if k.startswith("loss_")).backward()
-            agents.clip_grad_norm_(100.0)
-            agent_opt.step()
+            losses = update_step(run, optimizers, batch)  # <- the pipeline's own update step
             if u == 0 or u == args.train_updates - 1:
+                total = sum(v for k, v in losses.items() if k.startswith("loss_model"))
                 print(f"train update {u + 1}/{args.train_updates}: world-model loss "
-                      f"{float(total.detach()):.3f}")
-    return wm, agents, env
+                      f"{total:.3f}")
+    return run.world_model, run.agents, env
 
 
 # -------------------------------------------------------------------------------------------

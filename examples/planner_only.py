@@ -17,15 +17,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # for imagine.py's loaders
 
 import torch  # noqa: E402
-from imagine import (  # noqa: E402
+from imagine import (  # noqa: E402  (this script's folder is on sys.path)
     MINIMUM,
     check_args,
     fresh_model,
@@ -38,6 +36,7 @@ from mspp_torchrl.console import plain_logs_unless_tty  # noqa: E402
 from mspp_torchrl.envs import make_env  # noqa: E402
 from mspp_torchrl.planners import MSPPPlanner  # noqa: E402
 from mspp_torchrl.policy import make_real_world_policy  # noqa: E402
+from mspp_torchrl.runs import read_run_config  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -141,14 +140,11 @@ def main(argv=None) -> dict:
     # ---- closed-loop MPC in the real env -----------------------------------------------------
     mpc = {}
     if args.mpc_steps > 0:
-        env_kwargs = {}
         if args.checkpoint:
-            from mspp_torchrl.checkpoint import load_checkpoint as load
-
             path = Path(args.checkpoint)
-            cfg = load(path / "checkpoint.pt" if path.is_dir() else path)["config"]
-            name, env_kwargs = cfg["env"], dict(from_pixels=cfg["from_pixels"],
-                                                frame_skip=cfg["frame_skip"])
+            cfg = read_run_config(path if path.is_dir() else path.parent)
+            name, env_kwargs = cfg.env, dict(from_pixels=cfg.from_pixels,
+                                             frame_skip=cfg.frame_skip)
         else:
             name, env_kwargs = args.env, dict(from_pixels=args.pixels)
         for mode, planner in planners.items():

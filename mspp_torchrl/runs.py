@@ -34,6 +34,7 @@ __all__ = [
     "eval_seed",
     "load_run",
     "planner_kwargs",
+    "read_run_config",
     "resolve_device",
 ]
 

@@ -205,21 +205,20 @@ def test_imagine_pixel_model_writes_the_imagined_frames(tmp_path):
 
 
 def _debug_checkpoint(path: Path) -> Path:
-    """A checkpoint in the pipeline's format (the fields the examples read), untrained."""
+    """A run directory in the pipeline's format (config.json, checkpoint.pt), untrained."""
+    import json
+
     from mspp_torchrl.checkpoint import atomic_save
     from mspp_torchrl.config import config_to_dict, make_config
-    from mspp_torchrl.objectives import PruningActorsLoss
-    from mspp_torchrl.world_model import RSSMWorldModel
+    from mspp_torchrl.runs import build_run
 
     cfg = make_config("debug", repeats=[1, 3])
-    wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=cfg.state_dim,
-                        belief_dim=cfg.belief_dim, hidden_dim=cfg.hidden_dim,
-                        embedding_dim=cfg.embedding_dim)
-    agents = PruningActorsLoss(wm, repeats=cfg.repeats, horizon=cfg.imagination_horizon,
-                               actor_hidden=cfg.actor_hidden, value_hidden=cfg.actor_hidden)
+    run = build_run(cfg, envs=False)
     path.mkdir()
+    (path / "config.json").write_text(json.dumps(config_to_dict(cfg)))
     return atomic_save({"config": config_to_dict(cfg), "state": {"env_steps": 0},
-                        "world_model": wm.state_dict(), "agents": agents.state_dict()},
+                        "world_model": run.world_model.state_dict(),
+                        "agents": run.agents.state_dict()},
                        path / "checkpoint.pt")
 
 
