@@ -161,7 +161,9 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
     Returns:
         [`contrast_scores`][mspp_torchrl.diagnostics.contrast_scores]' dict plus
         ``"horizon"``, ``"predicted"`` and ``"true"`` (the mean return of each sequence over
-        the starts, the policy's own last) and ``"sequence_names"``.
+        the starts, the policy's own last), ``"sequence_names"`` and ``"replay_error"``
+        (the largest gap between the simulator's return of the policy's own window and the
+        rewards really collected in it: about 0 unless the env is not deterministic).
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -172,7 +174,7 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
     env = run.make_env(seed)
     oracle = OracleModel(env)
     fixed = action_sequences(horizon, oracle.action_dim, noise=noise, seed=seed)
-    latents, physics, sequences = [], [], []
+    latents, physics, sequences, real = [], [], [], []
     with torch.random.fork_rng(devices=[]), set_exploration_type(
         ExplorationType.DETERMINISTIC
     ), torch.no_grad():
@@ -187,10 +189,12 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
             traj = env.rollout(run.episode_limit, run.policy, tensordict=td, auto_reset=False,
                                break_when_any_done=True, callback=record)
             actions = traj.get("action").cpu()
+            rewards = traj.get(("next", "reward")).reshape(-1).double().cpu()
             for t in range(0, actions.shape[0] - horizon + 1, every):
                 latents.append((traj.get("state")[t], traj.get("belief")[t]))
                 physics.append(states[t])
                 sequences.append(torch.cat([fixed, actions[t:t + horizon].unsqueeze(0)]))
+                real.append(float(rewards[t:t + horizon].sum()))
     env.close()
     if not latents:
         raise ValueError(f"horizon={horizon}: longer than every held-out episode")
@@ -208,6 +212,9 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
     out: dict[str, Any] = contrast_scores(predicted, true)
     names = [f"constant {c:+.1f}" for c in (-1.0, -0.5, 0.0, 0.5, 1.0)]
     names += [f"noise {k}" for k in range(noise)] + ["policy"]
-    out.update(horizon=horizon, sequence_names=names,
-               predicted=predicted.mean(0).tolist(), true=true.mean(0).tolist())
+    # Self-check: the simulator replays the policy's own windows exactly (the physics states
+    # and actions line up with the real rewards).
+    replay_error = float((true[:, -1] - torch.tensor(real, dtype=torch.float64)).abs().max())
+    out.update(horizon=horizon, sequence_names=names, predicted=predicted.mean(0).tolist(),
+               true=true.mean(0).tolist(), replay_error=replay_error)
     return out

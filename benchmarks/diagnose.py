@@ -1,0 +1,250 @@
+"""Take learning apart: reference policies, the planner with the true simulator, a trained run.
+
+Three subcommands, each printing a table and optionally writing JSON (``--json PATH``; an
+existing file is kept):
+
+``references``: the reference policies (zero action, uniform random, the scripted controller
+where one exists) on a task's evaluation episodes::
+
+    python benchmarks/diagnose.py references --env dmc:cartpole-balance --episodes 10
+
+``oracle``: ``MSPPPlanner`` planning with the true simulator
+(``mspp_torchrl.diagnostics.OracleModel``) for one or more planner settings, so a setting is
+judged with learning taken out. ``--value zero-rollout`` adds a crude terminal value (the
+discounted return of 100 steps of the zero action from the plan's last state)::
+
+    python benchmarks/diagnose.py oracle --env dmc:cartpole-balance --episodes 2 \\
+        --candidates 100 --top-k 10 --optim-steps 4 --horizon 8 --value none zero-rollout
+
+``run RUN_DIR``: a trained run's world model and agents acted with several policies on the
+run's evaluation episodes (its planner as trained, the planner with and without the agents'
+terminal value, agent i = 1's actor alone, optionally a longer horizon), the reference
+policies on the same episodes, and the action-contrast check of the world model::
+
+    python benchmarks/diagnose.py run runs/<run> --episodes 5
+
+The default seed is the evaluation seed of a run with seed 0 (``mspp_torchrl.runs.eval_seed``),
+so ``references`` and ``oracle`` meet the evaluation episodes of ``mspp-train seed=0``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+
+
+def _positive(name: str):
+    def check(text: str) -> int:
+        value = int(text)
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {value}")
+        return value
+
+    return check
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from mspp_torchrl.runs import eval_seed
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--episodes", type=_positive("--episodes"), default=2,
+                        help="deterministic episodes per policy")
+    common.add_argument("--json", type=Path, default=None, help="write the results here")
+    common.add_argument("--threads", type=_positive("--threads"), default=1,
+                        help="torch threads")
+    task = argparse.ArgumentParser(add_help=False)
+    task.add_argument("--env", default="dmc:cartpole-balance", help="the task")
+    task.add_argument("--frame-skip", type=_positive("--frame-skip"), default=2,
+                      help="simulator steps per agent step")
+    task.add_argument("--seed", type=int, default=eval_seed(0),
+                      help="initial-state seed (default: a seed-0 run's evaluation seed)")
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    sub.add_parser("references", parents=[common, task], formatter_class=fmt,
+                   help="reference policies on a task's evaluation episodes")
+    oracle = sub.add_parser("oracle", parents=[common, task], formatter_class=fmt,
+                            help="the planner with the true simulator as its model")
+    oracle.add_argument("--candidates", type=_positive("--candidates"), default=100, help="J")
+    oracle.add_argument("--top-k", type=_positive("--top-k"), default=10, help="K")
+    oracle.add_argument("--optim-steps", type=_positive("--optim-steps"), default=4, help="U")
+    oracle.add_argument("--horizon", type=_positive("--horizon"), nargs="+", default=[8],
+                        help="planning horizons to try")
+    oracle.add_argument("--value", nargs="+", choices=("none", "zero-rollout"),
+                        default=["none"], help="terminal values to try")
+    oracle.add_argument("--value-steps", type=_positive("--value-steps"), default=100,
+                        help="steps of the zero-rollout value")
+    oracle.add_argument("--discount", type=float, default=0.99,
+                        help="per-step discount of the score (with a value; 1 without)")
+    oracle.add_argument("--smoothing", type=float, default=1.0, help="Eq. 29's alpha")
+    oracle.add_argument("--limit", type=_positive("--limit"), default=None,
+                        help="steps per episode (default: the whole episode)")
+    run = sub.add_parser("run", parents=[common], formatter_class=fmt,
+                         help="a trained run: acting ablation, references, action contrast")
+    run.add_argument("run_dir", type=Path, help="a run directory of mspp-train")
+    run.add_argument("--long-horizon", type=int, default=0,
+                     help="also act with this planning horizon (0: skip)")
+    run.add_argument("--contrast-episodes", type=int, default=2,
+                     help="held-out episodes of the action-contrast check (0: skip)")
+    run.add_argument("--contrast-horizon", type=int, default=None,
+                     help="steps per sequence of the check (default: the planning horizon)")
+    return parser
+
+
+def _row(name: str, result: dict[str, Any], seconds: float, note: str = "") -> str:
+    returns = ", ".join(f"{r:.1f}" for r in result["returns"])
+    return (f"  {name:<34} {result['mean']:8.1f} +- {result['std']:6.1f}  ({returns}; "
+            f"{seconds:.0f} s){note}")
+
+
+def references(env, episodes: int, seed: int) -> dict[str, Any]:
+    """Every reference policy of ``env`` on the episodes of ``seed``."""
+    from mspp_torchrl.diagnostics import reference_policies
+    from mspp_torchrl.evaluate import evaluate_policy
+
+    out = {}
+    for name, policy in reference_policies(env).items():
+        t0 = time.time()
+        result = evaluate_policy(env, policy, episodes, seed=seed)
+        result.pop("frames")
+        out[name] = dict(result, seconds=time.time() - t0)
+        print(_row(name, result, out[name]["seconds"], "  (reference)"), flush=True)
+    return out
+
+
+def oracle_settings(args) -> dict[str, Any]:
+    """The oracle planner for every (horizon, value) pair of the arguments."""
+    from mspp_torchrl.diagnostics import OracleModel, OraclePolicy, rollout_value_fn
+    from mspp_torchrl.envs import make_env
+    from mspp_torchrl.evaluate import evaluate_policy
+    from mspp_torchrl.planners import MSPPPlanner
+    from mspp_torchrl.world_model import RSSMWorldModelEnv
+
+    env = make_env(args.env, frame_skip=args.frame_skip, seed=args.seed)
+    oracle = OracleModel(env)
+    out = {}
+    for horizon in args.horizon:
+        for value in args.value:
+            value_fn = None
+            if value == "zero-rollout":
+                value_fn = rollout_value_fn(oracle, steps=args.value_steps,
+                                            discount=args.discount)
+            planner = MSPPPlanner(
+                RSSMWorldModelEnv(oracle), mode="planet", planning_horizon=horizon,
+                optim_steps=args.optim_steps, num_candidates=args.candidates,
+                top_k=args.top_k, smoothing=args.smoothing, value_fn=value_fn,
+                discount=args.discount if value_fn is not None else 1.0,
+            )
+            name = (f"J{args.candidates}/K{args.top_k}/U{args.optim_steps}/H{horizon}"
+                    f" value={value}")
+            t0 = time.time()
+            result = evaluate_policy(env, OraclePolicy(env, planner), args.episodes,
+                                     seed=args.seed, limit=args.limit)
+            result.pop("frames")
+            out[name] = dict(result, seconds=time.time() - t0, horizon=horizon, value=value)
+            print(_row(name, result, out[name]["seconds"]), flush=True)
+    env.close()
+    return out
+
+
+def run_ablation(args) -> dict[str, Any]:
+    """Acting ablation, references and action contrast of a trained run."""
+    from mspp_torchrl.diagnostics import action_contrast
+    from mspp_torchrl.evaluate import evaluate_policy
+    from mspp_torchrl.planners import agents_value_fn
+    from mspp_torchrl.runs import load_run
+
+    run = load_run(args.run_dir)
+    cfg = run.cfg
+    seed = run.eval_seed
+    print(f"{args.run_dir} (algo={cfg.algo}, {run.checkpoint['state']['env_steps']} env steps),"
+          f" {args.episodes} deterministic episodes each, evaluation seed {seed}")
+    variants: dict[str, Any] = {"as trained": run.policy}
+    if run.agents is not None:
+        mode = "mspp" if cfg.algo == "mspp" else "planet"
+        value = agents_value_fn(run.agents.values, reduce="mean")
+        variants["planner, agents' terminal value"] = run.make_policy(run.make_planner(
+            mode=mode, value_fn=value, discount=cfg.gamma))
+        variants["planner, no terminal value"] = run.make_policy(run.make_planner(
+            mode=mode, value_fn=None, discount=1.0))
+        variants["actor i=1 alone"] = run.make_policy(run.make_planner(mode="dreamer"))
+    if args.long_horizon:
+        variants[f"planner, horizon {args.long_horizon}"] = run.make_policy(
+            run.make_planner(planning_horizon=args.long_horizon))
+    out: dict[str, Any] = {"run_dir": str(args.run_dir), "seed": seed, "acting": {}}
+    for name, policy in variants.items():
+        t0 = time.time()
+        result = evaluate_policy(run.eval_env, policy, args.episodes, seed=seed)
+        result.pop("frames")
+        out["acting"][name] = dict(result, seconds=time.time() - t0)
+        print(_row(name, result, out["acting"][name]["seconds"]), flush=True)
+    out["references"] = references(run.eval_env, args.episodes, seed)
+    if args.contrast_episodes > 0 and cfg.env.startswith("dmc:"):
+        t0 = time.time()
+        check = action_contrast(run, episodes=args.contrast_episodes,
+                                horizon=args.contrast_horizon)
+        out["contrast"] = check
+        print(f"  action contrast, {check['horizon']} steps, {check['starts']} starts x "
+              f"{check['sequences']} sequences: rank correlation "
+              f"{check['rank_correlation']:.3f}, spread ratio (predicted / true) "
+              f"{check['spread_ratio']:.3f}, mean |error| {check['mean_abs_error']:.3f} "
+              f"({time.time() - t0:.0f} s)")
+        for name, pred, true in zip(check["sequence_names"], check["predicted"], check["true"]):
+            print(f"    {name:<14} predicted {pred:7.3f}  true {true:7.3f}")
+    run.close()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.json is not None and args.json.exists():
+        parser.error(f"--json {args.json}: already exists (not overwritten)")
+    if args.command == "run":
+        for flag in ("long_horizon", "contrast_episodes"):
+            if getattr(args, flag) < 0:
+                parser.error(f"--{flag.replace('_', '-')} {getattr(args, flag)}: must be >= 0")
+        if not (args.run_dir / "checkpoint.pt").is_file():
+            parser.error(f"run_dir {args.run_dir}: no checkpoint.pt there")
+    else:
+        if not 0 <= args.seed < 2**32:
+            parser.error(f"--seed {args.seed}: must lie in [0, 2**32)")
+        if args.command == "oracle":
+            if args.top_k < 2 or args.top_k > args.candidates:
+                parser.error(f"--top-k {args.top_k}: must lie in [2, --candidates "
+                             f"({args.candidates})]")
+            if not args.env.startswith("dmc:"):
+                parser.error(f"--env {args.env}: the oracle supports DMC tasks only")
+    torch.set_num_threads(args.threads)
+    if args.command == "references":
+        from mspp_torchrl.envs import make_env
+
+        env = make_env(args.env, frame_skip=args.frame_skip, seed=args.seed)
+        print(f"{args.env}, frame skip {args.frame_skip}, {args.episodes} episodes, "
+              f"seed {args.seed}")
+        result: dict[str, Any] = {"references": references(env, args.episodes, args.seed)}
+        env.close()
+    elif args.command == "oracle":
+        print(f"{args.env}, frame skip {args.frame_skip}, oracle planner, {args.episodes} "
+              f"episodes, seed {args.seed}")
+        result = {"oracle": oracle_settings(args)}
+    else:
+        result = run_ablation(args)
+    if args.json is not None:
+        args.json.write_text(json.dumps({"command": args.command, **result}, indent=2,
+                                        default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,219 @@
+"""Diagnostics: reference policies, the oracle model and the action-contrast check."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mspp_torchrl.diagnostics import (
+    CartpoleController,
+    OracleModel,
+    OraclePolicy,
+    RandomPolicy,
+    ZeroPolicy,
+    action_sequences,
+    contrast_scores,
+    model_returns,
+    reference_policies,
+    rollout_value_fn,
+)
+from mspp_torchrl.envs import make_env
+from mspp_torchrl.evaluate import evaluate_policy
+
+
+@pytest.fixture()
+def env():
+    e = make_env("dmc:cartpole-balance", frame_skip=2, seed=3)
+    yield e
+    e.close()
+
+
+def test_reference_policies_on_cartpole_balance_bracket_the_task(env):
+    # The measured facts docs/results.md relies on: zero ~750, random ~330, scripted ~1000.
+    results = {name: evaluate_policy(env, policy, 2, seed=11)["mean"]
+               for name, policy in reference_policies(env).items()}
+    assert set(results) == {"zero", "random", "scripted"}
+    assert 650 < results["zero"] < 850
+    assert 200 < results["random"] < 450
+    assert results["scripted"] > 990
+    # Same seed, same episodes: the zero policy's returns repeat exactly.
+    assert evaluate_policy(env, ZeroPolicy(env.action_spec), 2, seed=11)["mean"] == results[
+        "zero"]
+
+
+def test_scripted_controller_swings_up():
+    env = make_env("dmc:cartpole-swingup", frame_skip=2, seed=0)
+    ret = evaluate_policy(env, CartpoleController(env.action_spec), 1, seed=0)["mean"]
+    env.close()
+    assert ret > 750  # zero action scores ~30 here
+
+
+def test_scripted_controller_only_for_single_pole_cartpole():
+    env = make_env("dmc:pendulum-swingup", frame_skip=2, seed=0)
+    assert sorted(reference_policies(env)) == ["random", "zero"]
+    env.close()
+
+
+def test_random_policy_is_uniform_and_seeded(env):
+    policy = RandomPolicy(env.action_spec)
+    a = evaluate_policy(env, policy, 1, seed=5)["returns"]
+    b = evaluate_policy(env, policy, 1, seed=5)["returns"]
+    assert a == b
+    torch.manual_seed(0)
+    from tensordict import TensorDict
+
+    actions = policy(TensorDict({"observation": torch.zeros(20000, 5)}, [20000]))["action"]
+    assert abs(float(actions.mean())) < 0.02 and abs(float(actions.var()) - 1 / 3) < 0.01
+
+
+def test_oracle_reward_equals_the_tasks_own_reward(env):
+    """The vectorised cartpole reward vs dm_control's get_reward on random states."""
+    import mujoco
+
+    oracle = OracleModel(env)
+    base = env.base_env._env
+    physics, task = base.physics, base.task
+    rng = np.random.default_rng(0)
+    states = []
+    env.reset()
+    for _ in range(20):
+        physics.data.qpos[:] = rng.uniform(-2, 2, size=2)
+        physics.data.qvel[:] = rng.uniform(-6, 6, size=2)
+        state = np.empty(oracle.state_dim)
+        mujoco.mj_getState(physics.model.ptr, physics.data.ptr, state, oracle._spec)
+        states.append(state)
+    states = np.stack(states)[:, None]  # [20, 1, nstate]
+    ctrl = rng.uniform(-1, 1, size=(20, 1, 1))
+    fast = oracle._rewards(states, ctrl)
+    oracle._fast_reward = None  # the generic path: task.get_reward on each state
+    slow = oracle._rewards(states, ctrl)
+    assert np.allclose(fast, slow, atol=1e-12)
+    assert slow.std() > 0.05  # the states differ in reward
+
+
+def test_oracle_steps_like_the_real_env(env):
+    oracle = OracleModel(env)
+    td = env.reset()
+    state = oracle.physics_state(env).unsqueeze(0)
+    actions = torch.tensor([0.7, -0.4, 1.0, -1.0, 0.0])
+    total, belief = 0.0, torch.zeros(1, 1)
+    for a in actions:
+        td = env.step(td.set("action", a.view(1)))
+        _, _, state, belief = oracle.prior_step(state, belief, a.view(1, 1))
+        assert torch.allclose(state[0], oracle.physics_state(env))
+        assert float(belief) == pytest.approx(float(td["next", "reward"]), abs=1e-5)
+        total += float(td["next", "reward"])
+        td = td["next"]
+    assert total > 0
+
+
+def test_rollout_value_is_the_discounted_zero_action_return(env):
+    oracle = OracleModel(env)
+    env.reset()
+    s = oracle.physics_state(env).unsqueeze(0)
+    value = rollout_value_fn(oracle, steps=6, discount=0.9)(s, torch.zeros(1, 1))
+    expected, state, belief = 0.0, s, torch.zeros(1, 1)
+    for t in range(6):
+        _, _, state, belief = oracle.prior_step(state, belief, torch.zeros(1, 1))
+        expected += 0.9**t * float(belief)
+    assert float(value) == pytest.approx(expected, rel=1e-9)
+
+
+def test_oracle_planner_beats_random_and_its_score_sees_the_rail(env):
+    """Planning with the true model (tiny search, 60 steps): far better than random."""
+    from mspp_torchrl.planners import MSPPPlanner
+    from mspp_torchrl.world_model import RSSMWorldModelEnv
+
+    oracle = OracleModel(env)
+    planner = MSPPPlanner(RSSMWorldModelEnv(oracle), mode="planet", planning_horizon=8,
+                          optim_steps=3, num_candidates=64, top_k=8)
+    planned = evaluate_policy(env, OraclePolicy(env, planner), 1, seed=2, limit=60)["mean"]
+    rand = evaluate_policy(env, RandomPolicy(env.action_spec), 1, seed=2, limit=60)["mean"]
+    assert planned > rand + 10
+
+
+def test_oracle_policy_needs_an_oracle_planner(env):
+    from mspp_torchrl.planners import MSPPPlanner
+    from mspp_torchrl.world_model import RSSMWorldModel
+
+    wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=2, belief_dim=4,
+                        hidden_dim=8, embedding_dim=8)
+    planner = MSPPPlanner(world_model=wm, mode="planet", num_candidates=8, top_k=2)
+    with pytest.raises(ValueError, match="OracleModel"):
+        OraclePolicy(env, planner)
+
+
+def test_oracle_refuses_gym_tasks():
+    env = make_env("gym:Pendulum-v1", frame_skip=1, seed=0)
+    with pytest.raises(ValueError, match="DMC env"):
+        OracleModel(env)
+    env.close()
+
+
+# -- action contrast ----------------------------------------------------------------------------
+def test_contrast_scores_known_answers():
+    true = torch.tensor([[1.0, 2.0, 3.0, 4.0], [4.0, 1.0, 3.0, 2.0]])
+    same = contrast_scores(true.clone(), true)
+    assert same["rank_correlation"] == pytest.approx(1.0)
+    assert same["spread_ratio"] == pytest.approx(1.0) and same["mean_abs_error"] == 0
+    reversed_ = contrast_scores(-true, true)
+    assert reversed_["rank_correlation"] == pytest.approx(-1.0)
+    flat = contrast_scores(torch.full_like(true, 5.0), true)
+    assert flat["rank_correlation"] == 0 and flat["spread_ratio"] == 0
+    # Hand-computed: one swapped pair of 4 -> Spearman 1 - 6 * 2 / (4 * 15) = 0.8.
+    swapped = contrast_scores(torch.tensor([[2.0, 1.0, 3.0, 4.0]]), true[:1])
+    assert swapped["rank_correlation"] == pytest.approx(0.8)
+    with pytest.raises(ValueError, match="S >= 2"):
+        contrast_scores(torch.zeros(2, 1), torch.zeros(2, 1))
+
+
+def test_contrast_scores_ties_share_ranks():
+    # Predicted ties on two sequences: average ranks (Spearman with ties).
+    scores = contrast_scores(torch.tensor([[1.0, 1.0, 2.0]]), torch.tensor([[1.0, 2.0, 3.0]]))
+    # ranks (0.5, 0.5, 2) vs (0, 1, 2): centred (-0.5,-0.5,1), (-1,0,1) -> 1.5 / sqrt(1.5*2)
+    assert scores["rank_correlation"] == pytest.approx(1.5 / (1.5 * 2) ** 0.5)
+
+
+def test_action_contrast_of_the_simulator_itself_is_perfect(env):
+    """A model with a known answer: the oracle as the 'world model' gives rank 1, spread 1."""
+    oracle = OracleModel(env)
+    starts = []
+    td = env.reset()
+    for t in range(40):
+        td = env.step(td.set("action", torch.zeros(1)))["next"]
+        if t % 10 == 0:
+            starts.append(oracle.physics_state(env))
+    s = torch.stack(starts)
+    seqs = action_sequences(8, 1, noise=3).unsqueeze(0).expand(len(starts), -1, -1, -1)
+    true = model_returns(oracle, s, torch.zeros(len(starts), 1, dtype=torch.float64), seqs)
+    scores = contrast_scores(true.clone(), true)
+    assert scores["rank_correlation"] == pytest.approx(1.0)
+    assert scores["spread_ratio"] == pytest.approx(1.0)
+    # The sequences really differ in return (the check has something to rank).
+    assert float(true.std(-1).mean()) > 0.1
+    # A model that ignores the actions has no contrast: rank correlation 0, spread 0.
+    const = contrast_scores(true.mean(-1, keepdim=True).expand_as(true), true)
+    assert const["rank_correlation"] == 0 and const["spread_ratio"] == 0
+
+
+def test_action_sequences_are_fixed():
+    a, b = action_sequences(5, 2, seed=1), action_sequences(5, 2, seed=1)
+    assert torch.equal(a, b) and a.shape == (8, 5, 2)
+    assert torch.equal(a[:5, 0, 0], torch.tensor([-1.0, -0.5, 0.0, 0.5, 1.0]))
+    assert bool((a[5:].abs() <= 1).all()) and not torch.equal(a[5], a[6])
+
+
+def test_action_contrast_of_a_run_replays_its_own_windows():
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.diagnostics import action_contrast
+    from mspp_torchrl.runs import build_run
+
+    torch.manual_seed(0)
+    run = build_run(make_config("debug", algo="dreamer", frame_skip=4), envs=False)
+    check = action_contrast(run, episodes=1, horizon=5, every=40)
+    assert check["starts"] == 7 and check["sequences"] == 9  # 250 steps, windows at 0..240
+    assert check["replay_error"] < 1e-4
+    assert check["sequence_names"][-1] == "policy" and len(check["true"]) == 9
+    # An untrained model has no idea: its rank correlation is far from the simulator's 1.
+    assert check["rank_correlation"] < 0.9
