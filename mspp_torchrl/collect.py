@@ -28,7 +28,18 @@ episode at the end of a stream is held back and written, with its continuation i
 once it ends; so the replay's ``SliceSampler`` never draws a slice across workers, envs or episodes,
 and an episode that runs past the end of a batch is one contiguous trajectory.
 [`batch_to_replay`][mspp_torchrl.collect.batch_to_replay] is its stateless counterpart for a single
-batch (it also cuts at the batch's ends).
+batch (it also cuts at the batch's ends), and
+[`episode_to_replay`][mspp_torchrl.collect.episode_to_replay] the ``sync`` engine's (one whole
+episode from [`collect_sync_episode`][mspp_torchrl.collect.collect_sync_episode]).
+
+Env streams: given a first stream id, all three also write ``("collector", "stream_ids")``
+(`STREAM_KEY`), one id per env stream, the same for all its episodes (``sync``: the single
+env is one stream; ``multi``/``ray``: stream ``first_stream_id + k`` is env ``k`` of the
+worker-major ``[num_workers * envs_per_worker]`` layout, so ids are unique across workers and
+envs). A replay made with ``make_sequence_replay(..., cross_episodes=True)`` samples slices
+along these streams, over episode ends (see [`mspp_torchrl.replay`][mspp_torchrl.replay]).
+Use a fresh range of stream ids for every new collector (for instance per training session),
+so that a stream never continues across two collectors' envs.
 """
 
 from __future__ import annotations
@@ -37,6 +48,7 @@ import contextlib
 import copy
 import dataclasses
 import functools
+import numbers
 import random
 import signal
 import threading
@@ -55,6 +67,7 @@ if TYPE_CHECKING:
     from torchrl.envs.transforms import TensorDictPrimer
 
 __all__ = [
+    "STREAM_KEY",
     "TRAJ_KEY",
     "EnvFactory",
     "ParallelCollector",
@@ -63,6 +76,7 @@ __all__ = [
     "collect_sync_episode",
     "completed_episodes",
     "env_seeds",
+    "episode_to_replay",
     "init_ray",
     "make_env_factories",
     "worker_seed",
@@ -70,6 +84,8 @@ __all__ = [
 
 #: The replay's trajectory key (what ``SliceSampler`` splits episodes on).
 TRAJ_KEY = ("collector", "traj_ids")
+#: The replay's env-stream key (what a ``cross_episodes=True`` replay splits streams on).
+STREAM_KEY = ("collector", "stream_ids")
 #: ``total_frames`` of a never-ending ``RayCollector`` (it stops at ``collected >= total``).
 _ENDLESS = 2**62
 
@@ -250,8 +266,76 @@ def _flag(rows: TensorDictBase, key: NestedKey) -> torch.Tensor:
     return rows.get(key).reshape(rows.shape).bool()
 
 
+def _check_id(name: str, value: Any) -> int:
+    if not isinstance(value, (numbers.Integral, np.integer)) or isinstance(value, bool) or (
+        value < 0
+    ):
+        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
+def _set_ids(rows: TensorDictBase, key: NestedKey, ids: torch.Tensor) -> None:
+    rows.set(key, ids.to(device=rows.device, dtype=torch.int64))
+
+
+def episode_to_replay(
+    episode: TensorDictBase,
+    traj_id: int,
+    *,
+    keys: Sequence[NestedKey] | None = None,
+    stream_id: int | None = None,
+) -> TensorDictBase:
+    """The replay rows of one whole episode of the ``sync`` engine.
+
+    Keeps ``keys`` (``None``: all) of ``episode`` (``[T]``, in time order, e.g. from
+    [`collect_sync_episode`][mspp_torchrl.collect.collect_sync_episode]) and sets
+    ``("collector", "traj_ids")`` to ``traj_id`` on every row (the collector's own ids restart
+    at 0 with every fresh collector, so they are replaced). With ``stream_id`` it also sets
+    ``("collector", "stream_ids")``: give every episode of the same env the same id, and write
+    them in the order they were collected, so that a ``cross_episodes=True`` replay samples
+    slices across their ends.
+
+    Args:
+        episode: the episode, ``[T]`` with ``T >= 1``.
+        traj_id: its id, unique over the replay.
+        keys: entries to keep (``None``: all); the ids are added.
+        stream_id: the env stream's id (``None``: no stream id written).
+
+    Returns:
+        The ``[T]`` rows (a new tensordict; ``episode`` is not modified).
+
+    Raises:
+        ValueError: ``episode`` not 1-D or empty, or an id not an integer >= 0.
+
+    Examples:
+        >>> ep = TensorDict({"t": torch.arange(3), "is_init": torch.tensor([True, False, False])},
+        ...                 [3])
+        >>> rows = episode_to_replay(ep, 7, keys=["t"], stream_id=0)
+        >>> rows["collector", "traj_ids"].tolist(), rows["collector", "stream_ids"].tolist()
+        ([7, 7, 7], [0, 0, 0])
+        >>> sorted(rows.keys())
+        ['collector', 't']
+    """
+    if episode.ndim != 1 or episode.shape[0] < 1:
+        raise ValueError(
+            f"episode must be a non-empty 1-D tensordict [T], got batch_size "
+            f"{tuple(episode.batch_size)}"
+        )
+    traj_id = _check_id("traj_id", traj_id)
+    rows = episode.select(*keys) if keys is not None else episode.copy()
+    n = episode.shape[0]
+    _set_ids(rows, TRAJ_KEY, torch.full((n,), traj_id))
+    if stream_id is not None:
+        _set_ids(rows, STREAM_KEY, torch.full((n,), _check_id("stream_id", stream_id)))
+    return rows
+
+
 def batch_to_replay(
-    batch: TensorDictBase, first_id: int, keys: Sequence[NestedKey] | None = None
+    batch: TensorDictBase,
+    first_id: int,
+    keys: Sequence[NestedKey] | None = None,
+    *,
+    first_stream_id: int | None = None,
 ) -> tuple[TensorDictBase, int]:
     """Flattens one collected batch into 1-D replay rows with unique episode-piece ids.
 
@@ -267,12 +351,15 @@ def batch_to_replay(
     id ``first_id + j`` under ``("collector", "traj_ids")``. A partial episode at the end of
     a batch is thus never glued to the next stream or to its own continuation in the next
     batch (which gets a new id): ``SliceSampler`` slices stay inside one worker, env,
-    episode and batch. Rows are written stream after stream, each in time order.
+    episode and batch. Rows are written stream after stream, each in time order. With
+    ``first_stream_id``, stream ``k``'s rows also get ``("collector", "stream_ids")``
+    ``first_stream_id + k``.
 
     Args:
         batch: the collector's output, with ``is_init`` and ``("next", "done")``.
         first_id: the first id to use (ids must be unique over the whole replay).
         keys: entries to keep (``None``: all); the id is added.
+        first_stream_id: the first env-stream id (``None``: no stream ids written).
 
     Returns:
         ``(rows, next_id)``: the ``[R * T]`` rows and the first unused id.
@@ -285,10 +372,14 @@ def batch_to_replay(
         >>> init[0, 4] = True
         >>> batch = TensorDict({"is_init": init, ("next", "done"): done,
         ...                     "t": torch.arange(T).expand(2, T)}, [2, T])
-        >>> rows, next_id = batch_to_replay(batch, first_id=10, keys=["t"])
+        >>> rows, next_id = batch_to_replay(batch, first_id=10, keys=["t"], first_stream_id=4)
         >>> rows["collector", "traj_ids"].tolist(), next_id
         ([10, 10, 10, 10, 11, 11, 12, 12, 12, 12, 12, 12], 13)
+        >>> rows["collector", "stream_ids"].tolist()
+        [4, 4, 4, 4, 4, 4, 5, 5, 5, 5, 5, 5]
     """
+    if first_stream_id is not None:
+        first_stream_id = _check_id("first_stream_id", first_stream_id)
     rows = _rows(batch)
     n_rows, steps = rows.shape
     start = _flag(rows, "is_init").clone()
@@ -299,6 +390,9 @@ def batch_to_replay(
     if keys is not None:
         out = out.select(*keys)
     out.set(TRAJ_KEY, (piece + int(first_id)).to(torch.int64))
+    if first_stream_id is not None:
+        stream = torch.arange(n_rows, device=start.device).repeat_interleave(steps)
+        _set_ids(out, STREAM_KEY, stream + first_stream_id)
     return out, int(first_id) + int(start.sum())
 
 
@@ -326,8 +420,14 @@ class ReplayWriter:
     own; a held-back tail whose stream continues with a new episode (``is_init``) without
     the old one ending is written as a piece of its own.
 
+    Env streams: with ``first_stream_id``, stream ``k``'s rows also get
+    ``("collector", "stream_ids")`` ``first_stream_id + k`` (`STREAM_KEY`), in every batch;
+    the episodes of one stream are written in the order they end, so a ``cross_episodes=True``
+    replay samples slices over their ends. Use a new range for a new collector.
+
     Args:
         keys: entries to keep (``None``: all); the id is added under ``TRAJ_KEY``.
+        first_stream_id: the first env-stream id (``None``: no stream ids written).
 
     Examples:
         >>> def batch(done_at, init_at, t0):  # one env, 4 steps
@@ -343,10 +443,19 @@ class ReplayWriter:
         >>> rows, next_id = writer.write(batch([2], [3], 4), first_id=next_id)  # t = 2..6
         >>> rows["t"].tolist(), rows["collector", "traj_ids"].tolist(), next_id
         ([2, 3, 4, 5, 6], [1, 1, 1, 1, 1], 2)
+        >>> writer = ReplayWriter(keys=["t"], first_stream_id=3)
+        >>> rows, _ = writer.write(batch([1], [0, 2], 0), first_id=0)
+        >>> rows["collector", "stream_ids"].tolist()
+        [3, 3]
     """
 
-    def __init__(self, keys: Sequence[NestedKey] | None = None):
+    def __init__(
+        self, keys: Sequence[NestedKey] | None = None, *, first_stream_id: int | None = None
+    ):
         self.keys = None if keys is None else list(keys)
+        self.first_stream_id = (
+            None if first_stream_id is None else _check_id("first_stream_id", first_stream_id)
+        )
         self._tails: list[TensorDictBase | None] | None = None
 
     @property
@@ -403,11 +512,15 @@ class ReplayWriter:
             piece = start[:cut].cumsum(0) - 1 + next_id
             written = stream[:cut]
             written.set(TRAJ_KEY, piece.to(torch.int64).to(written.device))
+            if self.first_stream_id is not None:
+                _set_ids(written, STREAM_KEY, torch.full((cut,), self.first_stream_id + r))
             out.append(written)
             next_id += int(start[:cut].sum())
         if not out:
             empty = data.reshape(-1)[:0].clone()
             empty.set(TRAJ_KEY, torch.zeros(0, dtype=torch.int64, device=empty.device))
+            if self.first_stream_id is not None:
+                _set_ids(empty, STREAM_KEY, torch.zeros(0, dtype=torch.int64))
             return empty, next_id
         return torch.cat(out), next_id
 

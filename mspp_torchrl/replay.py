@@ -1,25 +1,48 @@
-"""Sequence replay: fixed-length, single-episode slices for world-model training.
+"""Sequence replay: fixed-length slices for world-model training.
 
 [`make_sequence_replay`][mspp_torchrl.replay.make_sequence_replay] builds a TorchRL
 ``TensorDictReplayBuffer`` with a ``SliceSampler(slice_len=L, strict_length=True)``;
 [`sample_sequences`][mspp_torchrl.replay.sample_sequences] draws ``B`` slices and returns them
-as a ``[B, L]`` TensorDict. Every slice is ``L`` consecutive transitions of one episode:
-episodes shorter than ``L`` are never sampled, and no slice crosses an episode boundary or
-the ring buffer's write cursor.
+as a ``[B, L]`` TensorDict. Two layouts:
 
-How episodes are identified (checked at sampling time, by TorchRL's ``SliceSampler``):
+* per episode (default): every slice is ``L`` consecutive transitions of one episode.
+  Episodes shorter than ``L`` are never sampled, and no slice crosses an episode boundary or
+  the ring buffer's write cursor.
+* across episode ends (``cross_episodes=True``, as DreamerV3 samples): every slice is ``L``
+  consecutive transitions of one *env stream*, the consecutive episodes of one env in the
+  order they were collected. A slice may run over episode ends; the stored ``is_init`` marks
+  where a new episode starts inside it, and the world model restarts its latent there (see
+  [`WorldModelLoss`][mspp_torchrl.world_model.WorldModelLoss]). So tasks whose episodes end
+  early (Gymnasium's Hopper, Walker2d, Ant) can be trained with any ``L``. No slice crosses the
+  write cursor or joins two streams.
 
-1. by the trajectory id under ``traj_key`` when the stored data has it. TorchRL collectors
-   write ``("collector", "traj_ids")`` (the default), unique per episode and per env. A new
-   episode starts wherever the id changes between two consecutive storage rows.
-2. otherwise by the end flags under ``end_key`` (default ``("next", "done")``): an episode
-   ends at a row whose flag is ``True``. This needs the data written in time order from a
-   single env stream (``env.rollout`` output, or one chunk after another of the same env): two
-   chunks from different envs written back to back would be taken for one episode. Use
-   trajectory ids for multi-env collectors.
+How episodes (or streams) are identified (checked at sampling time, by TorchRL's
+``SliceSampler``):
+
+1. per episode, by the trajectory id under ``traj_key`` when the stored data has it. TorchRL
+   collectors write ``("collector", "traj_ids")`` (the default), unique per episode and per
+   env. A new episode starts wherever the id changes between two consecutive storage rows.
+2. per episode, otherwise by the end flags under ``end_key`` (default ``("next", "done")``):
+   an episode ends at a row whose flag is ``True``. This needs the data written in time order
+   from a single env stream (``env.rollout`` output, or one chunk after another of the same
+   env): two chunks from different envs written back to back would be taken for one episode.
+   Use trajectory ids for multi-env collectors.
+3. across episodes, by the stream id under ``stream_key`` (default
+   ``("collector", "stream_ids")``), which the data must have: one id per env (and per
+   collector run), the same for all its episodes. A new stream starts wherever the id
+   changes between two consecutive storage rows. [`mspp_torchrl.collect`][mspp_torchrl.collect]
+   writes it (``episode_to_replay(..., stream_id=k)``, ``ReplayWriter(first_stream_id=k)``).
 
 Data must be written as 1-D batches in time order, e.g. ``rb.extend(batch.reshape(-1))`` for a
 ``[n_envs, T]`` collector batch (each env's ``T`` steps then stay contiguous).
+
+The write cursor: once the ring buffer is full, the newest row (the last one written) is
+followed in storage by the oldest one. TorchRL's ``SliceSampler`` makes the newest row the end
+of its episode / stream, so no slice joins them; a slice may run across the end of the storage
+array (row ``capacity - 1`` to row ``0``), which rows written in one go do. The cursor is
+kept in the storage object only (not in ``rb.state_dict()``);
+[`sample_sequences`][mspp_torchrl.replay.sample_sequences] restores it from the writer when a
+full buffer was loaded from a checkpoint.
 
 Pixel replays (``pixel_obs=True``) live in a ``LazyMemmapStorage`` on disk, so a 1e6-step
 64 x 64 replay (about 12 GB per stored pixel entry) does not need that much RAM; state replays
@@ -37,7 +60,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import (
     LazyMemmapStorage,
     LazyTensorStorage,
@@ -60,6 +83,48 @@ def _to_device(data: TensorDictBase, *, device: torch.device) -> TensorDictBase:
     return data.to(device)
 
 
+class _StreamSliceSampler(SliceSampler):
+    """``SliceSampler`` over env streams (``traj_key`` = the stream key) that refuses data it
+    would mis-slice instead of falling back.
+
+    Without the stream key in the storage, TorchRL's ``SliceSampler`` falls back to its
+    ``end_key`` for good, so later samples would cut the data where it should not (or never
+    sample again) even after stream ids are written. Without a stored ``is_init`` a slice that
+    runs over an episode end could not be told apart from one that does not, and a model
+    would learn the jump from one episode's last observation to the next one's first as a
+    transition. Both raise a ``KeyError`` naming the missing entry instead.
+    """
+
+    def __init__(self, **kwargs: Any):
+        super().__init__(**kwargs)
+        self._has_stream_key = False
+
+    def sample(self, storage, batch_size: int):
+        if not self._has_stream_key and len(storage):
+            # Entries are never removed from a storage: once seen, the key stays.
+            if unravel_key(self.traj_key) not in storage[:].keys(include_nested=True):
+                raise KeyError(
+                    f"cross_episodes=True samples along env streams, but the stored data has "
+                    f"no stream id {self.traj_key!r}: write one id per env stream with the "
+                    f"data (mspp_torchrl.collect.episode_to_replay(..., stream_id=k) or "
+                    f"ReplayWriter(first_stream_id=k))"
+                )
+            self._has_stream_key = True
+        index, info = super().sample(storage, batch_size)
+        if self.init_key not in info:  # only set when the storage has the flag
+            raise KeyError(
+                f"cross_episodes=True needs the episode-start flag {self.init_key!r} stored "
+                f"with the data (TorchRL's InitTracker; make_env adds it): without it a "
+                f"slice that runs over an episode end cannot be reset there"
+            )
+        return index, info
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        state["_has_stream_key"] = False  # re-checked against whatever storage it meets
+        return state
+
+
 def make_sequence_replay(
     capacity: int,
     *,
@@ -69,9 +134,11 @@ def make_sequence_replay(
     scratch_dir: str | os.PathLike | None = None,
     traj_key: NestedKey | None = ("collector", "traj_ids"),
     end_key: NestedKey = ("next", "done"),
+    cross_episodes: bool = False,
+    stream_key: NestedKey = ("collector", "stream_ids"),
     device: torch.device | str = "cpu",
 ) -> TensorDictReplayBuffer:
-    """Builds a replay buffer that samples ``batch_size`` single-episode slices of ``slice_len``.
+    """Builds a replay buffer that samples ``batch_size`` slices of ``slice_len`` steps.
 
     The buffer's own ``batch_size`` is ``batch_size * slice_len``: ``rb.sample()`` returns the
     ``B`` slices concatenated along one dim (TorchRL's convention), and
@@ -87,8 +154,18 @@ def make_sequence_replay(
     * ``cache_values=True``: episode boundaries are computed once per storage write, not on
       every sample.
     * when the stored data has ``is_init`` (``InitTracker``), the sampler sets it ``True`` at
-      the first step of every slice (TorchRL's ``init_key`` default), so a recurrent model
-      restarts its state at each slice start.
+      the first step of every slice (TorchRL's ``init_key`` default, OR-ed with the stored
+      flag), so a recurrent model restarts its state at each slice start.
+
+    With ``cross_episodes=True`` the sampler splits the storage by ``stream_key`` instead of
+    by episode (``traj_key`` and ``end_key`` are not used): a slice is ``slice_len``
+    consecutive transitions of one env stream and may run over episode ends, so episodes
+    shorter than ``slice_len`` are sampled too (DreamerV3's replay does the same). Streams
+    are drawn uniformly, then a start uniformly among the stream's windows; a slice may start
+    on any row, an episode's first one included. The sampled ``is_init`` is the stored flag
+    (``True`` at every episode start inside the slice) plus ``True`` at the slice's first step,
+    which the world-model loss reads to restart its latent. The stored data must have
+    ``stream_key`` and ``is_init``; sampling raises a ``KeyError`` naming the one missing.
 
     Storage: ``LazyTensorStorage(capacity, device=device)`` for states; for
     ``pixel_obs=True`` a ``LazyMemmapStorage`` (CPU, on disk) in a fresh directory
@@ -112,6 +189,9 @@ def make_sequence_replay(
             always use ``end_key``.
         end_key: key of the end-of-episode flags, used when ``traj_key`` is ``None`` or
             missing from the data.
+        cross_episodes: sample slices of env streams that may run over episode ends
+            (``False``: slices inside one episode).
+        stream_key: key of the per-stream ids (``cross_episodes=True`` only).
         device: device of the sampled batches.
 
     Returns:
@@ -120,8 +200,8 @@ def make_sequence_replay(
 
     Raises:
         ValueError: ``capacity``, ``slice_len`` or ``batch_size`` not a positive integer,
-            ``slice_len > capacity``, ``pixel_obs`` not a bool, or ``scratch_dir`` an
-            existing file.
+            ``slice_len > capacity``, ``pixel_obs`` or ``cross_episodes`` not a bool, or
+            ``scratch_dir`` an existing file.
 
     Examples:
         >>> import torch
@@ -141,6 +221,21 @@ def make_sequence_replay(
         True
         >>> bool((batch["collector", "traj_ids"] != 1).all())  # episode 1 is too short
         True
+
+        Across episode ends: episodes of 2 and 3 steps, one env stream, slices of 4.
+
+        >>> rb = make_sequence_replay(1000, slice_len=4, batch_size=2, cross_episodes=True)
+        >>> for i, n in enumerate([2, 3, 2, 3]):
+        ...     _ = rb.extend(ep(i, n).update({
+        ...         "is_init": torch.arange(n) == 0,
+        ...         ("collector", "stream_ids"): torch.zeros(n, dtype=torch.long)}))
+        >>> batch = sample_sequences(rb)
+        >>> batch.batch_size
+        torch.Size([2, 4])
+        >>> ids = batch["collector", "traj_ids"]
+        >>> starts = torch.cat([torch.ones(2, 1, dtype=torch.bool), ids[:, 1:] != ids[:, :-1]], 1)
+        >>> torch.equal(batch["is_init"], starts)  # True at the slice start and episode starts
+        True
     """
     capacity = _check_positive_int("capacity", capacity)
     slice_len = _check_positive_int("slice_len", slice_len)
@@ -151,15 +246,16 @@ def make_sequence_replay(
         )
     if not isinstance(pixel_obs, bool):
         raise ValueError(f"pixel_obs must be a bool, got {pixel_obs!r}")
+    if not isinstance(cross_episodes, bool):
+        raise ValueError(f"cross_episodes must be a bool, got {cross_episodes!r}")
     device = torch.device(device)
-    sampler = SliceSampler(
-        slice_len=slice_len,
-        traj_key=traj_key,
-        end_key=end_key,
-        strict_length=True,
-        cache_values=True,
-        truncated_key=None,
-    )
+    common = dict(slice_len=slice_len, strict_length=True, cache_values=True, truncated_key=None)
+    if cross_episodes:
+        # The stream key serves as both split signals: with the key missing the sampler
+        # never falls back to cutting at episode ends (_StreamSliceSampler raises first).
+        sampler = _StreamSliceSampler(traj_key=stream_key, end_key=stream_key, **common)
+    else:
+        sampler = SliceSampler(traj_key=traj_key, end_key=end_key, **common)
     if pixel_obs:
         if scratch_dir is None:
             path = tempfile.mkdtemp(prefix=_SCRATCH_PREFIX)
@@ -182,14 +278,38 @@ def make_sequence_replay(
     return rb
 
 
+def _restore_write_cursor(rb: TensorDictReplayBuffer) -> None:
+    """Gives a full storage loaded from a checkpoint its last-written row back.
+
+    ``SliceSampler`` ends a trajectory at the storage's last-written row, so that no slice
+    runs from the newest rows into the oldest ones. The storage keeps that row outside its
+    ``state_dict``: after ``rb.load_state_dict`` (or re-pointing a memmap storage) it is
+    unknown until the next write, and a full buffer would look like one ring. The writer's
+    cursor (saved) is the row after it.
+    """
+    storage = rb.storage
+    if not getattr(storage, "_is_full", False) or storage._last_cursor_index is not None:
+        return
+    cursor = getattr(rb._writer, "_cursor", None)
+    if isinstance(cursor, numbers.Integral) or (
+        isinstance(cursor, torch.Tensor) and cursor.numel() == 1
+    ):
+        storage._set_last_cursor((int(cursor) - 1) % storage.max_size)
+
+
 def sample_sequences(rb: TensorDictReplayBuffer) -> TensorDictBase:
-    """Samples ``B`` single-episode slices of ``L`` steps as a ``[B, L]`` TensorDict.
+    """Samples ``B`` slices of ``L`` steps as a ``[B, L]`` TensorDict.
 
     ``L`` is the sampler's ``slice_len`` and ``B = rb.batch_size // L``. Along dim 1 the steps
-    are consecutive transitions of one episode; every stored entry keeps its trailing shape
-    (e.g. ``pixels`` ``[B, L, 3, 64, 64]`` uint8, ``("next", "reward")`` ``[B, L, 1]``) and
-    TorchRL adds ``index`` ``[B, L, 1]`` (storage rows). With stored ``is_init``,
-    ``batch["is_init"][:, 0]`` is ``True``.
+    are consecutive transitions of one episode (of one env stream for a
+    ``cross_episodes=True`` replay); every stored entry keeps its trailing shape (e.g.
+    ``pixels`` ``[B, L, 3, 64, 64]`` uint8, ``("next", "reward")`` ``[B, L, 1]``) and TorchRL
+    adds ``index`` ``[B, L, 1]`` (storage rows). With stored ``is_init``,
+    ``batch["is_init"][:, 0]`` is ``True``, and so is every step where an episode starts.
+
+    A full buffer restored from a checkpoint first gets its last-written row back from the
+    writer's cursor (the storage does not save it), so that no slice joins the newest rows
+    to the oldest ones.
 
     Args:
         rb: a buffer from ``make_sequence_replay`` (any ``TensorDictReplayBuffer`` whose
@@ -200,7 +320,10 @@ def sample_sequences(rb: TensorDictReplayBuffer) -> TensorDictBase:
 
     Raises:
         ValueError: the buffer's sampler is not a ``SliceSampler`` with ``slice_len``.
-        RuntimeError: the buffer is empty, or no stored episode has ``L`` steps yet.
+        RuntimeError: the buffer is empty, or no stored episode (env stream) has ``L``
+            steps yet.
+        KeyError: ``cross_episodes=True`` and the stored data has no stream id or no
+            ``is_init``.
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
@@ -226,13 +349,17 @@ def sample_sequences(rb: TensorDictReplayBuffer) -> TensorDictBase:
         raise RuntimeError(
             f"cannot sample sequences of slice_len={slice_len}: the replay buffer is empty"
         )
+    _restore_write_cursor(rb)
     try:
         flat = rb.sample()
     except RuntimeError as err:
         if "sufficient length" not in str(err):
             raise
+        what = (
+            "env stream" if isinstance(sampler, _StreamSliceSampler) else "episode"
+        )
         raise RuntimeError(
-            f"cannot sample sequences of slice_len={slice_len}: no stored episode has "
+            f"cannot sample sequences of slice_len={slice_len}: no stored {what} has "
             f"{slice_len} steps yet ({len(rb)} transitions stored); collect more data first"
         ) from err
     return flat.reshape(-1, slice_len)

@@ -11,12 +11,14 @@ import torch
 from tensordict import TensorDict
 
 from mspp_torchrl.collect import (
+    STREAM_KEY,
     TRAJ_KEY,
     ParallelCollector,
     ReplayWriter,
     batch_to_replay,
     completed_episodes,
     env_seeds,
+    episode_to_replay,
     make_env_factories,
     worker_seed,
 )
@@ -249,6 +251,100 @@ def test_replay_writer_batch_starting_with_an_episode():
         writer.write(torch.stack([restart, restart]), next_id)
     writer.reset()
     assert writer.pending_frames == 0
+
+
+def test_stream_ids_name_each_env_in_every_batch():
+    # Same two batches as above. Stream k = worker-major env index + first_stream_id, in both
+    # batches and for both writers; no first_stream_id: no stream ids (today's rows).
+    b0 = fake_batch(0, {(0, 0): [5, 11], (0, 1): [3], (1, 0): [11], (1, 1): [7]})
+    b1 = fake_batch(1, {(0, 0): [11], (0, 1): [4, 11], (1, 0): [11], (1, 1): [2, 11]},
+                    first_episode={(0, 0): 2, (0, 1): 1, (1, 0): 1, (1, 1): 1},
+                    carried={(0, 1): 8, (1, 1): 4})
+    writer = ReplayWriter(KEYS, first_stream_id=10)
+    stateless = []
+    for b in (b0, b1):
+        rows, _ = writer.write(b, first_id=0)
+        expected = 10 + rows["worker"] * 2 + rows["env"]
+        assert torch.equal(rows[STREAM_KEY], expected) and rows[STREAM_KEY].dtype == torch.int64
+        flat, _ = batch_to_replay(b, 0, KEYS, first_stream_id=3)
+        assert torch.equal(flat[STREAM_KEY], 3 + flat["worker"] * 2 + flat["env"])
+        stateless.append(flat)
+    assert STREAM_KEY not in ReplayWriter(KEYS).write(b0, 0)[0].keys(True)
+    assert STREAM_KEY not in batch_to_replay(b0, 0, KEYS)[0].keys(True)
+    # Nothing complete in a batch: the empty rows carry the (empty) stream ids too.
+    quiet = ReplayWriter(KEYS, first_stream_id=0)
+    empty, _ = quiet.write(fake_batch(0, {}, workers=1, envs=1, steps=4), 0)
+    assert empty.shape == (0,) and empty[STREAM_KEY].dtype == torch.int64
+    with pytest.raises(ValueError, match="first_stream_id"):
+        ReplayWriter(KEYS, first_stream_id=-1)
+    with pytest.raises(ValueError, match="first_stream_id"):
+        batch_to_replay(b0, 0, KEYS, first_stream_id=1.5)
+
+
+def test_cross_episode_replay_of_writer_rows_spans_episodes_never_envs():
+    # 4 envs (2 workers x 2), short episodes (2-4 steps), 3 batches of 12 steps, through the
+    # writer; windows of 6 steps run over episode ends, inside one env and in time order.
+    rng = torch.Generator().manual_seed(0)
+    batches, first_episode, carried = [], {}, {}
+    for b in range(3):
+        ends, nxt_first, nxt_carried = {}, {}, {}
+        for w in range(2):
+            for e in range(2):
+                t = -carried.get((w, e), 0) - 1
+                ends[w, e] = []
+                while True:
+                    t += int(torch.randint(2, 5, (1,), generator=rng))
+                    if t >= 12:
+                        break
+                    if t >= 0:
+                        ends[w, e].append(t)
+                last = ends[w, e][-1] if ends[w, e] else -1 - carried.get((w, e), 0)
+                nxt_first[w, e] = first_episode.get((w, e), 0) + len(ends[w, e])
+                if last < 11:
+                    nxt_carried[w, e] = 11 - last
+        batches.append(fake_batch(b, ends, first_episode=dict(first_episode),
+                                  carried=dict(carried)))
+        first_episode, carried = nxt_first, nxt_carried
+    writer = ReplayWriter(KEYS, first_stream_id=0)
+    rb = make_sequence_replay(10_000, slice_len=6, batch_size=64, cross_episodes=True)
+    next_id = 0
+    for batch in batches:
+        rows, next_id = writer.write(batch, next_id)
+        rb.extend(rows)
+    spanned = 0
+    for _ in range(20):
+        sample = sample_sequences(rb)
+        for key in ("worker", "env"):
+            assert bool((sample[key] == sample[key][:, :1]).all()), key
+        clock = sample["batch"] * 12 + sample["t"]  # the env's own time
+        assert bool((clock.diff(dim=1) == 1).all())
+        new_episode = sample["episode"].diff(dim=1) != 0
+        init = sample["is_init"].squeeze(-1)
+        assert torch.equal(init[:, 1:], new_episode) and bool(init[:, 0].all())
+        assert torch.equal(sample["next", "done"].squeeze(-1)[:, :-1], new_episode)
+        spanned += int(new_episode.any(-1).sum())
+    assert spanned > 0
+
+
+def test_episode_to_replay_sets_ids_and_keeps_keys():
+    ep = TensorDict({"t": torch.arange(4), "is_init": torch.tensor([1, 0, 0, 0]).bool(),
+                     ("next", "done"): torch.tensor([0, 0, 0, 1]).bool(),
+                     ("collector", "traj_ids"): torch.zeros(4, dtype=torch.int64)}, [4])
+    rows = episode_to_replay(ep, 12, keys=["t", "is_init", ("next", "done")], stream_id=3)
+    assert rows[TRAJ_KEY].tolist() == [12] * 4 and rows[STREAM_KEY].tolist() == [3] * 4
+    assert set(rows.keys(True, True)) == {"t", "is_init", ("next", "done"), TRAJ_KEY,
+                                          STREAM_KEY}
+    assert ep[TRAJ_KEY].tolist() == [0] * 4 and STREAM_KEY not in ep.keys(True)  # untouched
+    assert STREAM_KEY not in episode_to_replay(ep, 0).keys(True)
+    assert episode_to_replay(ep, 0)["t"].tolist() == [0, 1, 2, 3]  # keys=None: all kept
+    for kwargs, name in [(dict(traj_id=-1), "traj_id"), (dict(traj_id=True), "traj_id"),
+                         (dict(traj_id=0, stream_id=2.0), "stream_id")]:
+        with pytest.raises(ValueError, match=name):
+            episode_to_replay(ep, **kwargs)
+    with pytest.raises(ValueError, match="episode"):
+        episode_to_replay(ep[:0], 0)
+    with pytest.raises(ValueError, match="episode"):
+        episode_to_replay(ep.unsqueeze(0), 0)
 
 
 def test_env_seeds_are_distinct_across_runs_envs_and_phases():

@@ -1,4 +1,5 @@
-"""Tests for mspp_torchrl.replay: single-episode [B, L] slices, memmap pixel storage."""
+"""Tests for mspp_torchrl.replay: [B, L] slices of one episode or of one env stream (over
+episode ends), the write cursor, memmap pixel storage."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from torchrl.data import (
     LazyMemmapStorage,
     LazyTensorStorage,
     RandomSampler,
+    SliceSampler,
     TensorDictReplayBuffer,
 )
 
@@ -247,6 +249,8 @@ def test_scratch_dir_must_be_a_directory(tmp_path: Path):
         ({"batch_size": 0}, "batch_size"),
         ({"batch_size": "4"}, "batch_size"),
         ({"pixel_obs": 1}, "pixel_obs"),
+        ({"cross_episodes": 1}, "cross_episodes"),
+        ({"cross_episodes": None}, "cross_episodes"),
     ],
 )
 def test_invalid_arguments_rejected(kwargs, name):
@@ -262,3 +266,183 @@ def test_sample_sequences_needs_a_slice_sampler():
     )
     with pytest.raises(ValueError, match="SliceSampler"):
         sample_sequences(rb)
+
+
+# ------------------------------------------------------------------------------------------
+# cross_episodes=True: slices of env streams that run over episode ends
+STREAM = ("collector", "stream_ids")
+
+
+def _stream(stream: int, lengths: list[int], *, t0: int = 0, first_ep: int = 0) -> TensorDict:
+    """Consecutive episodes of ``lengths`` steps of one env stream, in time order.
+
+    ``t`` is the stream's global step (consecutive over episode ends), ``ep_check`` the
+    episode, ``step_count`` the step inside it; ``is_init`` marks each episode's first step.
+    """
+    parts = []
+    for i, n in enumerate(lengths):
+        ep = _episode(first_ep + i, n)
+        ep["is_init"] = (torch.arange(n) == 0).unsqueeze(-1)
+        parts.append(ep)
+    data = torch.cat(parts)
+    total = data.shape[0]
+    data["t"] = torch.arange(t0, t0 + total)
+    data[STREAM] = torch.full((total,), stream)
+    data["stream_check"] = torch.full((total,), stream)
+    return data
+
+
+def _check_stream_batch(batch: TensorDict, slice_len: int) -> None:
+    """One stream per slice, consecutive stream steps, ``is_init`` = stored flag | slice start."""
+    assert batch.batch_size[1] == slice_len
+    stream = batch["stream_check"]
+    assert (stream == stream[:, :1]).all(), stream
+    assert (batch["t"].diff(dim=1) == 1).all(), batch["t"]
+    step = batch["step_count"].squeeze(-1)
+    stored_init = step == 0
+    expected = stored_init.clone()
+    expected[:, 0] = True
+    assert torch.equal(batch["is_init"].squeeze(-1), expected)
+    # A new episode starts exactly where the previous row's episode ended.
+    ep = batch["ep_check"]
+    assert torch.equal(ep.diff(dim=1) != 0, stored_init[:, 1:])
+    assert torch.equal(batch["next", "done"].squeeze(-1)[:, :-1], stored_init[:, 1:])
+
+
+def test_cross_episode_slices_follow_one_stream_over_episode_ends():
+    # Two env streams, written in chunks of whole episodes, alternating; most episodes are
+    # shorter than L = 6 (they could never be sampled per episode).
+    slice_len = 6
+    rb = make_sequence_replay(1000, slice_len=slice_len, batch_size=32, cross_episodes=True)
+    chunks = [(0, [2, 3, 1, 4]), (1, [5, 2]), (0, [3, 3]), (1, [1, 2, 2, 9])]
+    t = {0: 0, 1: 0}
+    ep = 0
+    for stream, lengths in chunks:
+        rb.extend(_stream(stream, lengths, t0=t[stream], first_ep=ep))
+        t[stream] += sum(lengths)
+        ep += len(lengths)
+    # Runs of one stream in storage: 10, 7, 6, 14 rows -> 5, 2, 1, 9 windows of 6 steps.
+    starts, crossing, short_eps = set(), 0, set()
+    for _ in range(200):
+        batch = sample_sequences(rb)
+        assert batch.batch_size == (32, slice_len)
+        _check_stream_batch(batch, slice_len)
+        starts.update(zip(batch["stream_check"][:, 0].tolist(), batch["t"][:, 0].tolist()))
+        crossing += int(batch["is_init"][:, 1:].any(-1).sum())
+        short_eps.update(batch["ep_check"].flatten().tolist())
+    # Every window of every run is drawn: runs start at t = 0 / 10 (stream 0) and 0 / 7
+    # (stream 1); the runs of a stream are not joined (the other stream lies between them).
+    expected = {(0, s) for s in range(0, 5)} | {(0, s) for s in range(10, 11)}
+    expected |= {(1, s) for s in range(0, 2)} | {(1, s) for s in range(7, 16)}
+    assert starts == expected
+    assert crossing > 0
+    assert short_eps == set(range(12))  # every episode, the 1-step ones included
+
+
+def test_cross_episode_slices_may_start_on_an_episode_start():
+    rb = make_sequence_replay(100, slice_len=3, batch_size=64, cross_episodes=True)
+    rb.extend(_stream(0, [2, 2, 2]))
+    first_steps = set()
+    for _ in range(20):
+        batch = sample_sequences(rb)
+        _check_stream_batch(batch, 3)
+        first_steps.update(batch["step_count"][:, 0, 0].tolist())
+    assert first_steps == {0, 1}  # windows start on an is_init row and in the middle
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 13])
+def test_cross_episode_ring_wrap_never_joins_newest_to_oldest(chunk):
+    """One stream (the worst case: the same stream id on every row) in a small, repeatedly
+    wrapped ring. No slice may run from the newest row (the write cursor) into the oldest one,
+    but slices that cross the end of the storage array (row capacity - 1 -> 0) must come."""
+    capacity, slice_len = 40, 6
+    rb = make_sequence_replay(capacity, slice_len=slice_len, batch_size=64, cross_episodes=True)
+    data = _stream(0, [3, 1, 7, 2, 5, 4, 9, 2, 3, 6] * 4)
+    across_array_end = 0
+    for start in range(0, data.shape[0], chunk):
+        rb.extend(data[start:start + chunk])
+        if len(rb) < slice_len:
+            continue
+        newest = int(data["t"][min(start + chunk, data.shape[0]) - 1])
+        batch = sample_sequences(rb)
+        _check_stream_batch(batch, slice_len)  # consecutive t: never newest -> oldest
+        assert (batch["t"] <= newest).all() and (batch["t"] > newest - capacity).all()
+        rows = batch["index"].squeeze(-1)
+        across_array_end += int((rows.diff(dim=1) < 0).any(-1).sum())
+    assert len(rb) == capacity
+    assert across_array_end > 0
+
+
+def test_cross_episode_restored_full_replay_keeps_the_cursor_boundary():
+    """A full buffer loaded from rb.state_dict(): the storage forgets its last-written row
+    (TorchRL keeps it outside the state dict); sample_sequences restores it from the writer."""
+    capacity, slice_len = 50, 6
+    rb = make_sequence_replay(capacity, slice_len=slice_len, batch_size=64, cross_episodes=True)
+    data = _stream(0, [4, 9, 3, 7, 5, 6] * 3)  # 102 steps: wrapped twice, cursor mid-array
+    for start in range(0, data.shape[0], 17):
+        rb.extend(data[start:start + 17])
+    assert rb.storage._is_full and rb.storage._last_cursor_index == (102 - 1) % capacity
+
+    def joins(sample) -> int:
+        flat = sample().reshape(-1, slice_len)
+        return int((flat["t"].diff(dim=1) != 1).any(-1).sum())
+
+    raw = make_sequence_replay(capacity, slice_len=slice_len, batch_size=64, cross_episodes=True)
+    raw.load_state_dict(rb.state_dict())
+    assert raw.storage._last_cursor_index is None
+    # Control: TorchRL's own sampling of the restored buffer joins newest and oldest rows.
+    assert sum(joins(raw.sample) for _ in range(10)) > 0
+
+    restored = make_sequence_replay(
+        capacity, slice_len=slice_len, batch_size=64, cross_episodes=True
+    )
+    restored.load_state_dict(rb.state_dict())
+    for _ in range(20):
+        _check_stream_batch(sample_sequences(restored), slice_len)
+    assert restored.storage._last_cursor_index == rb.storage._last_cursor_index
+
+
+def test_cross_episode_replay_needs_stream_ids_and_is_init():
+    rb = make_sequence_replay(100, slice_len=3, batch_size=2, cross_episodes=True)
+    rb.extend(_stream(0, [4, 4]).exclude(STREAM))
+    with pytest.raises(KeyError, match=r"stream id \('collector', 'stream_ids'\)"):
+        sample_sequences(rb)
+    with pytest.raises(KeyError, match="stream id"):
+        rb.sample()  # TorchRL's entry point too: no silent fall-back to the done flags
+
+    rb = make_sequence_replay(100, slice_len=3, batch_size=2, cross_episodes=True)
+    rb.extend(_stream(0, [4, 4]).exclude("is_init"))
+    with pytest.raises(KeyError, match="'is_init'"):
+        sample_sequences(rb)
+
+    # A custom stream key is read instead.
+    rb = make_sequence_replay(
+        100, slice_len=3, batch_size=8, cross_episodes=True, stream_key="env_stream"
+    )
+    data = _stream(0, [2, 2]).exclude(STREAM)
+    data["env_stream"] = torch.zeros(4, dtype=torch.long)
+    rb.extend(data)
+    _check_stream_batch(sample_sequences(rb), 3)
+
+
+def test_cross_episode_not_enough_data_names_streams():
+    rb = make_sequence_replay(100, slice_len=5, batch_size=4, cross_episodes=True)
+    rb.extend(_stream(0, [1, 2]))
+    rb.extend(_stream(1, [3]))
+    with pytest.raises(RuntimeError, match=r"slice_len=5.*no stored env stream has 5 steps"):
+        sample_sequences(rb)
+    rb.extend(_stream(1, [1, 1], t0=3, first_ep=1))  # stream 1's run is now 5 steps long
+    batch = sample_sequences(rb)
+    assert (batch["stream_check"] == 1).all() and (batch["t"][:, 0] == 0).all()
+
+
+def test_default_replay_still_samples_per_episode():
+    rb = make_sequence_replay(100, slice_len=3, batch_size=4)
+    assert type(rb.sampler) is SliceSampler
+    assert rb.sampler.traj_key == TRAJ and rb.sampler.end_key == ("next", "done")
+    rb.extend(_stream(0, [2, 2, 4]))  # stream ids are stored, but per-episode sampling
+    for _ in range(10):
+        batch = sample_sequences(rb)
+        assert (batch["ep_check"] == 2).all()
+        assert torch.equal(batch["is_init"].squeeze(-1), torch.tensor([[True, False, False]] * 4))
+    assert rb.sampler.init_key == "is_init"  # the slice-start marker
