@@ -632,3 +632,178 @@ def test_float_frames_in_unit_range_are_rejected():
     whole = torch.randint(0, 256, (3, 8, 8)).float()
     assert torch.equal(preprocess_pixels(whole, dequantize=False),
                        preprocess_pixels(whole.to(torch.uint8), dequantize=False))
+
+
+# ------------------------------------------------------------------------------------------
+# (i) sequences that run over episode ends (replay cross_episodes=True): is_init restarts
+def _episodes_batch(batch: int, lengths: list[int], *, pixels: bool = False) -> TensorDict:
+    """``[batch, sum(lengths)]`` rows: consecutive episodes of ``lengths`` steps (the first
+    may be the tail of a longer one). Each episode has its own ``o_0 .. o_n``: its last
+    ``("next", observation)`` (a terminal one) is not the next episode's first observation.
+    ``is_init`` is ``True`` at every episode's first row, as the replay samples it."""
+    obs_key = "pixels" if pixels else "observation"
+    parts = []
+    for n in lengths:
+        if pixels:
+            obs = torch.randint(0, 256, (batch, n + 1, *PIXELS), dtype=torch.uint8)
+        else:
+            obs = torch.randn(batch, n + 1, OBS_DIM)
+        is_init = torch.zeros(batch, n, 1, dtype=torch.bool)
+        is_init[:, 0] = True
+        terminated = torch.zeros(batch, n, 1, dtype=torch.bool)
+        terminated[:, -1] = True
+        parts.append(TensorDict({
+            obs_key: obs[:, :-1],
+            "action": torch.rand(batch, n, ACT_DIM) * 2 - 1,
+            "is_init": is_init,
+            "next": {obs_key: obs[:, 1:], "reward": torch.randn(batch, n, 1),
+                     "terminated": terminated, "done": terminated.clone()},
+        }, batch_size=[batch, n]))
+    return torch.cat(parts, dim=1)
+
+
+@pytest.mark.parametrize("pixels", [False, True], ids=["states", "pixels"])
+def test_window_over_an_episode_end_equals_its_two_episodes(pixels):
+    """A window of 3 steps of episode A (the last one terminal) and 4 of episode B gives, row
+    for row, the latents and the losses of a window of A's 3 steps and one of B's 4 steps with
+    the same noise: the latent restarts at B's first row from B's own first observation, and
+    no term holds the jump from A's terminal observation into B.
+
+    Same noise: state model, real noise; A's window draws exactly what the long window draws
+    before B starts (the first posterior, then a prior and a posterior sample per step), and
+    the restart draws one posterior sample for the batch, as B's window does first, so running
+    B's window right after A's continues the same random stream. Pixel model: all noise zero
+    (the restart encodes B's first frame in a pass of its own, with its own dequantisation).
+    """
+    wm = _pixel_model() if pixels else _state_model()
+    loss_fn = WorldModelLoss(wm)
+    len_a, len_b = 3, 4
+    window = _episodes_batch(2, [len_a, len_b], pixels=pixels)
+    part_a, part_b = window[:, :len_a].clone(), window[:, len_a:].clone()
+    noise = _zero_noise if pixels else contextlib.nullcontext
+    with noise():
+        torch.manual_seed(1)
+        out_a, out_b = _values(loss_fn(part_a)), _values(loss_fn(part_b))
+        torch.manual_seed(1)
+        out = _values(loss_fn(window))
+    for key in out:  # every term is a mean over the rows: the rows' weighted mean
+        expected = (len_a * out_a[key] + len_b * out_b[key]) / (len_a + len_b)
+        assert out[key] == pytest.approx(expected, rel=1e-5, abs=1e-6), key
+    for key in ("state", "belief"):
+        torch.testing.assert_close(
+            window["next", key], torch.cat([part_a["next", key], part_b["next", key]], 1)
+        )
+    assert (window["next", "belief"][:, :len_a] != 0).all()
+
+    # Control: without is_init the long window filters through the episode end, and B's rows
+    # come out different (so the equality above is the restart's doing).
+    blind = window.exclude("is_init")
+    with noise():
+        torch.manual_seed(1)
+        loss_fn(blind)
+    assert not torch.allclose(blind["next", "belief"][:, len_a:], part_b["next", "belief"])
+
+
+def test_mixed_restarts_in_one_batch_match_each_episode_alone():
+    """Three windows in one batch: starts at rows 2; none; 1 and 4. Each window's latents and
+    per-row losses are those of its episodes computed one by one (zero noise, so each piece
+    can be filtered on its own), and a window without a start is untouched by its
+    neighbours' restarts."""
+    wm = _state_model()
+    loss_fn = WorldModelLoss(wm)
+    layouts = [[2, 4], [6], [1, 3, 2]]
+    windows = [_episodes_batch(1, lengths) for lengths in layouts]
+    mixed = torch.cat(windows, dim=0)
+    with _zero_noise():
+        out = _values(loss_fn(mixed))
+        per_row = {key: [] for key in out}
+        for i, (w, lengths) in enumerate(zip(windows, layouts)):
+            t = 0
+            for n in lengths:
+                piece = w[:, t:t + n].clone()
+                values = _values(loss_fn(piece))
+                for key in per_row:
+                    per_row[key] += [values[key]] * n
+                for key in ("state", "belief"):
+                    torch.testing.assert_close(mixed["next", key][i, t:t + n],
+                                               piece["next", key][0])
+                t += n
+    for key in out:
+        assert out[key] == pytest.approx(sum(per_row[key]) / 18, rel=1e-5, abs=1e-6), key
+
+
+@pytest.mark.parametrize("pixels", [False, True], ids=["states", "pixels"])
+@pytest.mark.parametrize("flags", ["absent", "row 0", "none set"])
+def test_no_start_inside_the_window_changes_nothing(pixels, flags):
+    """is_init absent, True at row 0 only (every sampled slice), or all False: the same loss,
+    latents and random draws, bit for bit."""
+    wm = _pixel_model() if pixels else _state_model()
+    loss_fn = WorldModelLoss(wm)
+    batch = _batch(2, 5, pixels=pixels)
+    reference = batch.clone()
+    if flags != "absent":
+        is_init = torch.zeros(2, 5, 1, dtype=torch.bool)
+        is_init[:, 0] = flags == "row 0"
+        batch["is_init"] = is_init
+    torch.manual_seed(3)
+    ref = loss_fn(reference)
+    ref_after = torch.rand(1)
+    torch.manual_seed(3)
+    out = loss_fn(batch)
+    assert torch.rand(1) == ref_after  # the same number of random draws
+    for key in ref.keys():
+        assert torch.equal(out[key], ref[key]), key
+    for key in ("state", "belief"):
+        assert torch.equal(batch["next", key], reference["next", key])
+
+
+def test_restart_encodes_only_the_restarting_rows():
+    wm = _state_model()
+    rows = []
+    wm.encoder.register_forward_hook(lambda mod, args, out: rows.append(args[0].shape[0]))
+    loss_fn = WorldModelLoss(wm)
+    loss_fn(_batch(3, 6))
+    assert rows == [3 * 7]  # o_0 .. o_L of every window, in one call
+    rows.clear()
+    batch = _episodes_batch(3, [2, 1, 3])  # starts at rows 2 and 3 of every window
+    loss_fn(batch)
+    assert sorted(rows) == [3 * 2, 3 * 7]  # plus the first observations of 6 new episodes
+    assert loss_fn.tensor_keys.is_init == "is_init"
+
+
+def test_restarts_reach_gradients_of_the_new_episode_observation():
+    """The new episode's first observation (the root ``observation`` of its first row)
+    conditions the restart, so it gets a gradient; the loss reads no other root but row 0's."""
+    wm = _state_model()
+    loss_fn = WorldModelLoss(wm)
+    batch = _episodes_batch(2, [3, 3])
+    obs = batch["observation"].clone().requires_grad_(True)
+    batch["observation"] = obs
+    out = loss_fn(batch)
+    (out["loss_model_reco"] + out["loss_model_reward"] + out["loss_model_kl"]).backward()
+    grad = obs.grad.abs().sum(-1)
+    assert (grad[:, 0] > 0).all()  # the window's o_0
+    assert (grad[:, 3] > 0).all()  # row 3: the new episode's o_0, read by the restart
+    # The other rows' own observations are the previous rows' ("next", observation): the
+    # loss reads those, not the root copies.
+    assert (grad[:, [1, 2, 4, 5]] == 0).all()
+
+
+def test_observe_restart_arguments_are_checked():
+    wm = _state_model()
+    emb, action = torch.randn(2, 5, wm.embedding_dim), torch.rand(2, 4, ACT_DIM)
+    starts = torch.tensor([[False, False, True, False]] * 2)
+    with pytest.raises(ValueError, match="init_embedding.*required"):
+        wm.observe(emb, action, is_init=starts)
+    with pytest.raises(ValueError, match=r"is_init must have shape \[\*batch, L\] = \[2, 4\]"):
+        wm.observe(emb, action, is_init=starts[:, :3])
+    with pytest.raises(ValueError, match="init_embedding must have shape"):
+        wm.observe(emb, action, is_init=starts, init_embedding=torch.randn(2, 4, 3))
+    # Starts at row 0 only need no init_embedding (the window starts there anyway).
+    first = torch.zeros(2, 4, 1, dtype=torch.bool)
+    first[:, 0] = True
+    assert wm.observe(emb, action, is_init=first).state.shape == (2, 4, wm.state_dim)
+    batch = _episodes_batch(2, [2, 2])
+    batch["is_init"] = torch.ones(2, 4, 2, dtype=torch.bool)
+    with pytest.raises(ValueError, match=r"'is_init' must have shape \[\*batch, L\]"):
+        WorldModelLoss(wm)(batch)

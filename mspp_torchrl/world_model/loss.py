@@ -32,11 +32,22 @@ def gaussian_kl(
 class WorldModelLoss(LossModule):
     """Negative ELBO of the RSSM (paper Eq. 1): reconstruction + reward NLL + clipped KL.
 
-    Input: a ``[*batch, L]`` tensordict of consecutive transitions of one episode (as a
-    `SliceSampler` gives): the observation ``o_t``, ``action`` ``a_t``,
-    ``("next", observation)`` ``o_{t+1}`` and ``("next", "reward")`` ``r_{t+1}``. The model
-    filters from ``o_0`` (zero belief, like the acting policy at an episode start) through the
-    L actions (see [`RSSMWorldModel.observe`][mspp_torchrl.world_model.RSSMWorldModel.observe]).
+    Input: a ``[*batch, L]`` tensordict of consecutive transitions (as a `SliceSampler`
+    gives): the observation ``o_t``, ``action`` ``a_t``, ``("next", observation)`` ``o_{t+1}``
+    and ``("next", "reward")`` ``r_{t+1}``. The model filters from ``o_0`` (zero belief, like
+    the acting policy at an episode start) through the L actions (see
+    [`RSSMWorldModel.observe`][mspp_torchrl.world_model.RSSMWorldModel.observe]).
+
+    Sequences that run over episode ends (``make_sequence_replay(..., cross_episodes=True)``)
+    carry ``is_init``: at a row t >= 1 where it is ``True`` a new episode starts, and the
+    latent restarts as the acting policy's does, from the zero belief and the posterior of
+    that row's own observation (not the ``("next", observation)`` of row t - 1, the last
+    observation of the episode before). The loss terms stay on every row's ``"next"``
+    entries, all of them real transitions: row t - 1's is the ending episode's last one (a
+    terminal observation and reward included), row t's the new episode's first one. The jump
+    from one episode into the next is in no term. Only the observations of those rows are
+    encoded in addition; without ``is_init``, or with it ``True`` at row 0 only, the loss is
+    exactly that of a single-episode batch.
 
     Each term is averaged over batch and time and summed over its own dims only, so its value
     does not depend on the batch size (TorchRL's ``DreamerModelLoss`` also sums a state
@@ -78,6 +89,23 @@ class WorldModelLoss(LossModule):
         True
         >>> batch["next", "belief"].shape
         torch.Size([3, 10, 8])
+
+        ``is_init`` at row 0 only (as every sampled slice has it) leaves the loss as it is
+        without the flag; an episode start inside the sequences (row 6) changes it:
+
+        >>> def reco(is_init):
+        ...     torch.manual_seed(0)
+        ...     return loss_fn(batch.clone().set("is_init", is_init))["loss_model_reco"]
+        >>> first = torch.zeros(3, 10, 1, dtype=torch.bool)
+        >>> first[:, 0] = True
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <...>
+        >>> bool(loss_fn(batch)["loss_model_reco"] == reco(first))
+        True
+        >>> later = first.clone()
+        >>> later[:, 6] = True
+        >>> bool(reco(first) == reco(later))
+        False
     """
 
     @dataclass
@@ -91,6 +119,7 @@ class WorldModelLoss(LossModule):
             reward: reward entry under ``"next"``.
             state: where the posterior state is written under ``"next"``.
             belief: where the posterior belief is written under ``"next"``.
+            is_init: the episode-start flag (TorchRL's ``InitTracker``), read when present.
         """
 
         observation: NestedKey | None = None
@@ -98,6 +127,7 @@ class WorldModelLoss(LossModule):
         reward: NestedKey = "reward"
         state: NestedKey = "state"
         belief: NestedKey = "belief"
+        is_init: NestedKey = "is_init"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -127,6 +157,34 @@ class WorldModelLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
+    def _episode_starts(
+        self, tensordict: TensorDictBase
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The rows t >= 1 where an episode starts, ``[*batch, L]``, and the embeddings of
+        their own observations ``[*batch, L, E]`` (zeros elsewhere); ``(None, None)`` when
+        there are none, so the usual path runs unchanged (no extra encoding, no extra draws).
+        """
+        is_init = tensordict.get(self.tensor_keys.is_init, None)
+        if is_init is None:
+            return None, None
+        if is_init.ndim == tensordict.ndim + 1 and is_init.shape[-1] == 1:
+            is_init = is_init.squeeze(-1)
+        if is_init.shape != tensordict.batch_size:
+            raise ValueError(
+                f"{self.tensor_keys.is_init!r} must have shape [*batch, L] (or with a "
+                f"trailing 1) = {list(tensordict.batch_size)}, got {list(is_init.shape)}"
+            )
+        starts = is_init.bool().clone()
+        starts[..., 0] = False  # row 0 starts from the zero belief anyway
+        if not bool(starts.any()):
+            return None, None
+        wm = self.world_model
+        # Only the restarting rows' observations: K frames, not another [*batch, L] pass.
+        frames = wm.preprocess(tensordict[self.tensor_keys.observation][starts])
+        embedding = wm.embed(frames)
+        dense = embedding.new_zeros(*starts.shape, wm.embedding_dim)
+        return starts, dense.index_put((starts,), embedding)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         keys = self.tensor_keys
         wm = self.world_model
@@ -145,7 +203,10 @@ class WorldModelLoss(LossModule):
         # Preprocess o_0 .. o_L once: the encoder sees the same (dequantised) frames that are
         # the reconstruction targets, and the encoder runs in one batched call.
         frames = wm.preprocess(torch.cat([obs0, next_obs], dim=time_dim))
-        post = wm.observe(wm.embed(frames), action)
+        starts, init_embedding = self._episode_starts(tensordict)
+        # Restart arguments only when needed: single-episode batches call observe as before.
+        restarts = {} if starts is None else {"is_init": starts, "init_embedding": init_embedding}
+        post = wm.observe(wm.embed(frames), action, **restarts)
 
         # Reconstruction: NLL of o_{t+1} under N(decoder(s, h), I), summed over obs dims only.
         target = frames.narrow(time_dim, 1, frames.shape[time_dim] - 1)

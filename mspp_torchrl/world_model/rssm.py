@@ -278,6 +278,8 @@ class RSSMWorldModel(nn.Module):
         *,
         state: torch.Tensor | None = None,
         belief: torch.Tensor | None = None,
+        is_init: torch.Tensor | None = None,
+        init_embedding: torch.Tensor | None = None,
     ) -> Posterior:
         """Filters a sequence: posterior latents for steps 1..L.
 
@@ -286,16 +288,56 @@ class RSSMWorldModel(nn.Module):
         in which case ``embedding`` holds only ``e(o_1..o_L)``. Then for t = 0..L-1:
         ``h_{t+1}, p(s_{t+1}) = prior(s_t, h_t, a_t)`` and ``s_{t+1} ~ q(h_{t+1}, e(o_{t+1}))``.
 
+        Episode starts inside the sequence (a replay slice that runs over an episode end):
+        where ``is_init[..., t]`` is ``True`` for a ``t >= 1``, action ``a_t`` is taken in a
+        new episode whose first observation is ``o'_t``; ``o_t`` (the one ``embedding``
+        holds) is the last observation of the episode before. The latent restarts there as
+        the acting policy restarts it: ``h_t = 0`` and ``s_t ~ q(0, e(o'_t))`` with
+        ``e(o'_t) = init_embedding[..., t, :]``; the prior step with ``a_t`` then goes on
+        from it. The posterior of step t returned is still the one of ``o_t`` (a real
+        observation of the ending episode); nothing from before t reaches steps t + 1
+        onwards. ``is_init[..., 0]`` is ignored (step 0 starts from ``state``/``belief`` or
+        from ``e(o_0)`` anyway). With no start at a ``t >= 1`` the computation, random draws
+        included, is the one without ``is_init``.
+
         Args:
             embedding: ``[*batch, L + 1, E]`` (or ``[*batch, L, E]`` with ``state``/``belief``).
             action: ``[*batch, L, A]``.
             state: optional start state ``[*batch, state_dim]``.
             belief: optional start belief ``[*batch, belief_dim]``.
+            is_init: optional episode-start flags ``[*batch, L]`` (or ``[*batch, L, 1]``).
+            init_embedding: ``[*batch, L, E]`` embeddings of the first observations of the
+                episodes that start at the ``is_init`` steps; read only there (other
+                entries may be anything, e.g. zeros). Needed when ``is_init`` has a start
+                at ``t >= 1``.
 
         Returns:
             A [`Posterior`][mspp_torchrl.world_model.Posterior] of ``[*batch, L, dim]`` tensors.
+
+        Raises:
+            ValueError: an embedding or ``is_init`` of the wrong length or shape, or a start
+                inside the sequence without ``init_embedding``.
+
+        Examples:
+            Four actions; a new episode starts at step 2. What came before it (here
+            ``e(o_0..o_2)`` and ``a_0, a_1``) does not reach the latents of steps 3 and 4.
+
+            >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4, belief_dim=8,
+            ...                     hidden_dim=16, embedding_dim=16)
+            >>> init_emb = torch.randn(1, 4, 16)  # only init_emb[:, 2] = e(o'_2) is read
+            >>> is_init = torch.tensor([[False, False, True, False]])
+            >>> def run(emb, action):
+            ...     torch.manual_seed(0)
+            ...     return wm.observe(emb, action, is_init=is_init, init_embedding=init_emb)
+            >>> emb, action = torch.randn(1, 5, 16), torch.rand(1, 4, 1)
+            >>> q = run(emb, action)
+            >>> emb[:, :3], action[:, :2] = torch.randn(1, 3, 16), torch.rand(1, 2, 1)
+            >>> r = run(emb, action)
+            >>> torch.equal(q.belief[:, 2:], r.belief[:, 2:]), torch.equal(q.belief, r.belief)
+            (True, False)
         """
         seq_len = action.shape[-2]
+        restarts = self._restarts(is_init, init_embedding, action)
         if state is None or belief is None:
             if embedding.shape[-2] != seq_len + 1:
                 raise ValueError(
@@ -318,9 +360,66 @@ class RSSMWorldModel(nn.Module):
         embedded = F.linear(embedding, first.weight[:, self.belief_dim :], first.bias)
         rest = self.posterior.obs_rnn_to_post_projector[1:]
         out: list[tuple[torch.Tensor, ...]] = []
-        for act_t, emb_t in zip(action.unbind(-2), embedded.unbind(-2)):
+        for t, (act_t, emb_t) in enumerate(zip(action.unbind(-2), embedded.unbind(-2))):
+            if t in restarts:
+                # A new episode starts at t: h_t = 0, s_t ~ q(0, e(o'_t)). The noise is drawn
+                # for the whole batch (as the first step's is), used where it restarts.
+                where, r_mean, r_std = restarts[t]
+                fresh = r_mean + torch.randn_like(r_std) * r_std
+                state = torch.where(where, fresh, state)
+                belief = torch.where(where, torch.zeros_like(belief), belief)
             p_mean, p_std, _, belief = self.prior_step(state, belief, act_t)
             q_mean, q_std = rest(emb_t + F.linear(belief, w_belief))
             state = q_mean + torch.randn_like(q_std) * q_std
             out.append((state, belief, p_mean, p_std, q_mean, q_std))
         return Posterior(*(torch.stack(x, dim=-2) for x in zip(*out)))
+
+    def _restarts(
+        self,
+        is_init: torch.Tensor | None,
+        init_embedding: torch.Tensor | None,
+        action: torch.Tensor,
+    ) -> dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """``{t: (where [*batch, 1], mean, std [*batch, state_dim])}`` of the posteriors
+        ``q(0, e(o'_t))`` at the steps ``t >= 1`` where some sequence starts an episode.
+
+        They depend on the embeddings only (zero belief), so all of them are computed in
+        one call before the loop, on the restarting sequences' rows only.
+        """
+        if is_init is None:
+            return {}
+        batch, seq_len = action.shape[:-2], action.shape[-2]
+        if is_init.ndim == len(batch) + 2 and is_init.shape[-1] == 1:
+            is_init = is_init.squeeze(-1)
+        if is_init.shape != (*batch, seq_len):
+            raise ValueError(
+                f"is_init must have shape [*batch, L] = {[*batch, seq_len]} (or with a "
+                f"trailing 1), got {list(is_init.shape)}"
+            )
+        starts = is_init.bool().clone()
+        starts[..., 0] = False
+        steps = starts.reshape(-1, seq_len).any(0).nonzero().flatten().tolist()  # one sync
+        if not steps:
+            return {}
+        if init_embedding is None:
+            raise ValueError(
+                "is_init marks episode starts inside the sequence (at steps "
+                f"{steps[:5]}{'...' if len(steps) > 5 else ''}): init_embedding, the "
+                "embeddings of those episodes' first observations, is required"
+            )
+        if init_embedding.shape != (*batch, seq_len, self.embedding_dim):
+            raise ValueError(
+                f"init_embedding must have shape [*batch, L, E] = "
+                f"{[*batch, seq_len, self.embedding_dim]}, got {list(init_embedding.shape)}"
+            )
+        zero = init_embedding.new_zeros(1, self.belief_dim)
+        emb = init_embedding[starts]  # [K, E]: the restarting rows only
+        mean, std = self.posterior.obs_rnn_to_post_projector(
+            torch.cat([zero.expand(emb.shape[0], -1), emb], dim=-1)
+        )
+        shape = (*batch, seq_len, self.state_dim)
+        dense_mean = mean.new_zeros(shape).index_put((starts,), mean)
+        dense_std = std.new_ones(shape).index_put((starts,), std)
+        return {
+            t: (starts[..., t, None], dense_mean[..., t, :], dense_std[..., t, :]) for t in steps
+        }

@@ -1,0 +1,186 @@
+"""Tasks whose episodes end early (issue 14): Gymnasium's Hopper, Walker2d and Ant.
+
+Random Hopper episodes at the debug preset's frame skip 8 last 1-7 agent steps, fewer than its
+``seq_len`` of 10: a per-episode replay has nothing to sample. A ``cross_episodes=True`` replay
+samples [B, L] windows of one env stream over episode ends, and the world-model loss restarts
+its latent at every episode start inside a window. These tests build training as ``train()``
+does from its pieces (collection, replay rows, replay, loss, Adam); the last one runs
+``train()`` itself and waits for the pipeline to be wired.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mspp_torchrl.collect import (
+    STREAM_KEY,
+    TRAJ_KEY,
+    ReplayWriter,
+    collect_sync_episode,
+    episode_to_replay,
+)
+from mspp_torchrl.config import episode_limit, make_config
+from mspp_torchrl.envs import make_env
+from mspp_torchrl.replay import make_sequence_replay, sample_sequences
+from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss
+
+#: The entries train() keeps in the replay (its observation key is "observation" here).
+KEEP = ["observation", "action", "is_init",
+        *[("next", k) for k in ("observation", "reward", "done", "terminated", "truncated")]]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _check_windows(batch, batch_size: int, seq_len: int) -> None:
+    """Invariants of a [B, L] batch of one env stream, read from the data alone."""
+    assert batch.batch_size == (batch_size, seq_len)
+    init = batch["is_init"].squeeze(-1)
+    ids = batch[TRAJ_KEY]
+    assert bool(init[:, 0].all())
+    # Consecutive episodes of the stream: the episode id steps by one where is_init is set.
+    assert torch.equal(ids.diff(dim=1), init[:, 1:].long())
+    # The row before every episode start is its episode's last one, ended by the env.
+    assert torch.equal(batch["next", "done"].squeeze(-1)[:, :-1], init[:, 1:])
+    # Inside an episode o_{t+1} is the next row's o_t; across an episode end it is not (the
+    # terminal observation, then the new episode's first one).
+    same = (batch["next", "observation"][:, :-1] == batch["observation"][:, 1:]).all(-1)
+    assert torch.equal(same, ~init[:, 1:])
+
+
+def test_hopper_debug_preset_world_model_trains_over_episode_ends():
+    cfg = make_config("debug", env="gym:Hopper-v5")
+    env = make_env(cfg.env, frame_skip=cfg.frame_skip, seed=cfg.seed)
+    try:
+        limit = episode_limit(env)
+        episodes = []
+        while sum(ep.shape[0] for ep in episodes) < 6 * cfg.seq_len:
+            episodes.append(collect_sync_episode(env, None, limit))  # random actions
+    finally:
+        env.close()
+    lengths = [ep.shape[0] for ep in episodes]
+    assert max(lengths) < cfg.seq_len, lengths  # the issue: no episode is long enough
+    assert all(bool(ep["next", "terminated"][-1]) for ep in episodes)  # Hopper fell over
+
+    # Today's per-episode replay: the issue's error.
+    per_episode = make_sequence_replay(
+        cfg.replay_capacity, slice_len=cfg.seq_len, batch_size=cfg.batch_size
+    )
+    for i, ep in enumerate(episodes):
+        per_episode.extend(episode_to_replay(ep, i, keys=KEEP))
+    with pytest.raises(RuntimeError, match="no stored episode has 10 steps"):
+        sample_sequences(per_episode)
+
+    # Written as train() writes sync episodes, plus the stream id (one env: one stream).
+    replay = make_sequence_replay(
+        cfg.replay_capacity, slice_len=cfg.seq_len, batch_size=cfg.batch_size,
+        cross_episodes=True,
+    )
+    for i, ep in enumerate(episodes):
+        replay.extend(episode_to_replay(ep, i, keys=KEEP, stream_id=0))
+    assert len(replay) == sum(lengths)
+
+    torch.manual_seed(0)
+    obs_dim = episodes[0]["observation"].shape[-1]
+    action_dim = episodes[0]["action"].shape[-1]
+    world_model = RSSMWorldModel(
+        obs_shape=(obs_dim,), action_dim=action_dim, state_dim=cfg.state_dim,
+        belief_dim=cfg.belief_dim, hidden_dim=cfg.hidden_dim, embedding_dim=cfg.embedding_dim,
+    )
+    loss_fn = WorldModelLoss(world_model, free_nats=cfg.free_nats)
+    opt = torch.optim.Adam(world_model.parameters(), lr=cfg.model_lr, eps=cfg.adam_eps)
+    held_out = sample_sequences(replay)
+    _check_windows(held_out, cfg.batch_size, cfg.seq_len)
+    assert bool(held_out["is_init"][:, 1:].any())  # windows that cross episode ends
+
+    def fit() -> float:
+        """Reconstruction + reward loss on the held-out batch, fixed noise (the KL term is
+        clipped at free nats and stays flat)."""
+        torch.manual_seed(123)
+        with torch.no_grad():
+            out = loss_fn(held_out.clone())
+        return float(out["loss_model_reco"] + out["loss_model_reward"])
+
+    before = fit()
+    restarts = 0
+    for _ in range(150):
+        batch = sample_sequences(replay)
+        _check_windows(batch, cfg.batch_size, cfg.seq_len)
+        restarts += int(batch["is_init"][:, 1:].sum())
+        out = loss_fn(batch)
+        loss = out["loss_model_reco"] + out["loss_model_reward"] + out["loss_model_kl"]
+        assert math.isfinite(float(loss))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(world_model.parameters(), cfg.grad_clip)
+        opt.step()
+        # The imagination start states: one posterior latent per row's next step.
+        assert batch["next", "state"].shape == (cfg.batch_size, cfg.seq_len, cfg.state_dim)
+        assert batch["next", "belief"].shape == (cfg.batch_size, cfg.seq_len, cfg.belief_dim)
+    after = fit()
+    # Seeded run: 3.5 episode starts inside each window on average; the held-out loss
+    # (reconstruction of Hopper's 11-dim state + reward) 66.2 -> 11.1.
+    assert restarts > 150 * cfg.batch_size
+    assert after < 0.5 * before, (before, after)
+
+
+@pytest.mark.parametrize("task", ["gym:Hopper-v5", "gym:Walker2d-v5", "gym:Ant-v5"])
+def test_collector_batches_of_early_ending_tasks_sample_over_episode_ends(task):
+    """A TorchRL Collector's batches (as each multi/ray worker produces them: auto-reset,
+    episodes across batch ends) through the ReplayWriter with a stream id, then the loss."""
+    from torchrl.collectors import Collector
+
+    cfg = make_config("debug", env=task)
+    env = make_env(task, frame_skip=cfg.frame_skip, seed=1)
+    collector = Collector(env, None, frames_per_batch=40, total_frames=160)
+    writer = ReplayWriter(KEEP, first_stream_id=7)
+    replay = make_sequence_replay(
+        1000, slice_len=cfg.seq_len, batch_size=cfg.batch_size, cross_episodes=True
+    )
+    next_id = 0
+    try:
+        for batch in collector:
+            rows, next_id = writer.write(batch, next_id)
+            if rows.numel():
+                replay.extend(rows)
+    finally:
+        collector.shutdown()
+        env.close()
+    assert len(replay) + writer.pending_frames == 160
+    assert bool((replay[:][STREAM_KEY] == 7).all())
+    batch = sample_sequences(replay)
+    _check_windows(batch, cfg.batch_size, cfg.seq_len)
+    obs_dim = batch["observation"].shape[-1]
+    world_model = RSSMWorldModel(
+        obs_shape=(obs_dim,), action_dim=batch["action"].shape[-1], state_dim=cfg.state_dim,
+        belief_dim=cfg.belief_dim, hidden_dim=cfg.hidden_dim, embedding_dim=cfg.embedding_dim,
+    )
+    out = WorldModelLoss(world_model)(batch)
+    assert all(math.isfinite(float(out[k])) for k in out.keys())
+    assert batch["next", "state"].shape == (cfg.batch_size, cfg.seq_len, cfg.state_dim)
+
+
+@pytest.mark.slow
+@pytest.mark.skip(reason="train() does not write stream ids nor build a cross_episodes replay "
+                         "yet (issue 14; mspp_torchrl/pipeline.py is being refactored)")
+def test_train_debug_preset_on_hopper(tmp_path):
+    """``mspp-train preset=debug env=gym:Hopper-v5``, shortened: today it stops with
+    "cannot sample sequences of slice_len=10: no stored episode has 10 steps yet"."""
+    from mspp_torchrl.pipeline import train
+
+    cfg = make_config("debug", env="gym:Hopper-v5", runs_root=str(tmp_path),
+                      total_env_steps=120, video=False, progress=False)
+    summary = train(cfg)
+    assert summary["status"] == "finished"
+    assert summary["env_steps"] >= 120
+    assert summary["updates"] > 0
+    assert summary["episodes"] > cfg.seed_episodes
+    assert math.isfinite(summary["final_eval"]["return_mean"])
