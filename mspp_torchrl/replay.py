@@ -88,16 +88,21 @@ class _StreamSliceSampler(SliceSampler):
     would mis-slice instead of falling back.
 
     Without the stream key in the storage, TorchRL's ``SliceSampler`` falls back to its
-    ``end_key`` for good, so later samples would cut the data where it should not (or never
-    sample again) even after stream ids are written. Without a stored ``is_init`` a slice that
-    runs over an episode end could not be told apart from one that does not, and a model
-    would learn the jump from one episode's last observation to the next one's first as a
-    transition. Both raise a ``KeyError`` naming the missing entry instead.
+    ``end_key`` for good (also when only asked ``rb.can_sample()``), so later samples would
+    cut the data where it should not, or never sample again, even once stream ids are
+    written. Without a stored ``is_init`` a slice that runs over an episode end could not be
+    told apart from one that does not, and a model would learn the jump from one episode's
+    last observation to the next one's first as a transition. Both raise a ``KeyError``
+    naming the missing entry instead (``rb.can_sample()`` is ``False`` without stream ids).
     """
 
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
         self._has_stream_key = False
+
+    def _get_stop_and_length(self, storage, fallback=True):
+        # Never the end-key fall-back: a missing stream key stays a KeyError.
+        return super()._get_stop_and_length(storage, fallback=False)
 
     def sample(self, storage, batch_size: int):
         if not self._has_stream_key and len(storage):

@@ -403,12 +403,21 @@ def test_cross_episode_restored_full_replay_keeps_the_cursor_boundary():
 
 
 def test_cross_episode_replay_needs_stream_ids_and_is_init():
-    rb = make_sequence_replay(100, slice_len=3, batch_size=2, cross_episodes=True)
+    rb = make_sequence_replay(100, slice_len=3, batch_size=8, cross_episodes=True)
     rb.extend(_stream(0, [4, 4]).exclude(STREAM))
+    assert not rb.can_sample()
     with pytest.raises(KeyError, match=r"stream id \('collector', 'stream_ids'\)"):
         sample_sequences(rb)
     with pytest.raises(KeyError, match="stream id"):
-        rb.sample()  # TorchRL's entry point too: no silent fall-back to the done flags
+        rb.sample()  # TorchRL's entry point too
+    # No fall-back to other boundaries was kept: once the data has stream ids, it samples
+    # them (TorchRL's own fall-back would now cut at the stream ids' values as end flags).
+    rb.empty()
+    rb.extend(_stream(0, [1, 2, 1]))
+    rb.extend(_stream(1, [3, 2]))
+    assert rb.can_sample()
+    for _ in range(10):
+        _check_stream_batch(sample_sequences(rb), 3)
 
     rb = make_sequence_replay(100, slice_len=3, batch_size=2, cross_episodes=True)
     rb.extend(_stream(0, [4, 4]).exclude("is_init"))
