@@ -98,8 +98,7 @@ class WorldModelLoss(LossModule):
         ...     return loss_fn(batch.clone().set("is_init", is_init))["loss_model_reco"]
         >>> first = torch.zeros(3, 10, 1, dtype=torch.bool)
         >>> first[:, 0] = True
-        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
-        <...>
+        >>> _ = torch.manual_seed(0)
         >>> bool(loss_fn(batch)["loss_model_reco"] == reco(first))
         True
         >>> later = first.clone()
