@@ -55,8 +55,8 @@ bench-study: $(STAMP)
 	mkdir -p $(BENCH_OUT)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python benchmarks/sample_efficiency.py \
 		--results-dir $(BENCH_OUT)
-	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python benchmarks/act_ablation.py \
-		$(BENCH_OUT)/cartpole-balance/runs/mspp_seed0 --json $(BENCH_OUT)/act_ablation.json
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python benchmarks/diagnose.py run \
+		$(BENCH_OUT)/cartpole-balance/runs/mspp_seed0 --json $(BENCH_OUT)/diagnose.json
 
 clean-venv:
 	rm -rf $(VENV)

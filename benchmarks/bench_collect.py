@@ -42,30 +42,8 @@ import time
 import torch
 
 from mspp_torchrl.collect import ParallelCollector, collect_sync_episode, make_env_factories
-from mspp_torchrl.config import PRESETS, episode_limit, make_config
-from mspp_torchrl.envs import make_env
-from mspp_torchrl.objectives import PruningActorsLoss
-from mspp_torchrl.planners import MSPPPlanner
-from mspp_torchrl.policy import make_real_world_policy
-from mspp_torchrl.world_model import RSSMWorldModel
-
-
-def build_policy(cfg, env):
-    """The ``train`` acting policy for ``cfg`` (untrained)."""
-    obs_key = env.base_env.obs_key
-    wm = RSSMWorldModel(
-        obs_shape=tuple(env.observation_spec[obs_key].shape),
-        action_dim=int(env.action_spec.shape[-1]), state_dim=cfg.state_dim,
-        belief_dim=cfg.belief_dim, hidden_dim=cfg.hidden_dim, embedding_dim=cfg.embedding_dim,
-    )
-    agents = PruningActorsLoss(wm, repeats=tuple(cfg.repeats), horizon=cfg.imagination_horizon,
-                               actor_hidden=cfg.actor_hidden, value_hidden=cfg.actor_hidden)
-    planner = MSPPPlanner(
-        world_model=wm, agents=agents, mode="mspp", planning_horizon=cfg.planning_horizon,
-        optim_steps=cfg.optim_steps, num_candidates=cfg.num_candidates, top_k=cfg.top_k,
-        exploration_noise=cfg.exploration_noise,
-    )
-    return make_real_world_policy(wm, planner, observation_key=obs_key)
+from mspp_torchrl.config import PRESETS, make_config
+from mspp_torchrl.runs import build_run
 
 
 class SyncEngine:
@@ -75,10 +53,8 @@ class SyncEngine:
 
     def __init__(self, cfg):
         t0 = time.perf_counter()
-        self.env = make_env(cfg.env, frame_skip=cfg.frame_skip, seed=cfg.seed)
-        self.policy = build_policy(cfg, self.env)
-        self.env.append_transform(self.policy.make_tensordict_primer())
-        self.limit = episode_limit(self.env)
+        self.run = build_run(cfg)  # untrained, with its training env, as train builds it
+        self.env, self.policy, self.limit = self.run.env, self.run.policy, self.run.episode_limit
         self.startup_s = time.perf_counter() - t0
 
     def collect(self) -> int:
@@ -88,7 +64,7 @@ class SyncEngine:
         return [os.getpid()]
 
     def close(self) -> None:
-        self.env.close()
+        self.run.close()
 
 
 class ParallelEngine:
@@ -96,10 +72,8 @@ class ParallelEngine:
 
     def __init__(self, cfg, engine: str, workers: int, envs_per_worker: int):
         self.name = f"{engine}({workers}x{envs_per_worker})"
-        env = make_env(cfg.env, frame_skip=cfg.frame_skip, seed=cfg.seed)
-        self.policy = build_policy(cfg, env)
-        limit = episode_limit(env)
-        env.close()
+        run = build_run(cfg, envs=False)
+        self.policy, limit = run.policy, run.episode_limit
         factories = make_env_factories(
             cfg.env, num_workers=workers, envs_per_worker=envs_per_worker, seed=cfg.seed,
             primer=self.policy.make_tensordict_primer(), frame_skip=cfg.frame_skip,

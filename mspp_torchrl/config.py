@@ -118,6 +118,12 @@ class TrainConfig:
     batch_size: int = _help("B: sequences per update batch.", 50)
     seq_len: int = _help("L: steps per sequence (at most the episode length).", 50)
     replay_capacity: int = _help("Transitions kept in the replay (oldest dropped).", 1_000_000)
+    cross_episodes: bool | None = _help(
+        "Replay windows may run over episode ends (the world model restarts at is_init), "
+        "needed where episodes end before seq_len steps; null: on for 'gym:' tasks, off "
+        "for 'dmc:' tasks (fixed-length episodes, sampled as the reference code does).",
+        None,
+    )
     # -- world model ---------------------------------------------------------------------
     state_dim: int = _help("Size of the stochastic RSSM state s_t.", 30)
     belief_dim: int = _help("Size of the deterministic RSSM belief h_t.", 200)
@@ -471,6 +477,7 @@ def _resume_config(explicit: dict[str, Any]) -> TrainConfig:
             f"cannot be changed when resuming (allowed: {', '.join(RESUMABLE_OVERRIDES)})",
         )
     saved["stop_after_episodes"] = None  # a debugging stop applies to one session only
+    saved.setdefault("cross_episodes", False)  # older runs: replays without stream ids
     saved.update({k: v for k, v in explicit.items() if k != "resume"})
     saved["resume"] = str(run_dir)
     return config_from_dict(saved)

@@ -98,6 +98,8 @@ class LoopState:
         random_episodes: of which collected with random actions (the seed episodes).
         phases: collection phases (``sync``: episodes).
         next_traj_id: first unused replay trajectory id.
+        next_stream_id: first unused replay env-stream id (``cross_episodes``; ``multi`` and
+            ``ray`` take a new range per session, ``sync``'s one env is stream 0).
         updates: update steps done (world model + G actor-critic updates each).
         phase_updates: update steps done in the current collect interval.
         phase_sums: running sums of the logged losses of the current interval.
@@ -121,6 +123,7 @@ class LoopState:
     random_episodes: int = 0
     phases: int = 0
     next_traj_id: int = 0
+    next_stream_id: int = 0
     updates: int = 0
     phase_updates: int = 0
     phase_sums: dict[str, float] = field(default_factory=dict)
@@ -296,22 +299,22 @@ def _replay_keys(obs_key: str) -> list:
     return [obs_key, *_REPLAY_KEYS, *[("next", k) for k in (obs_key, *_NEXT_KEYS)]]
 
 
-def collect_episode(run: Run, replay, state: LoopState, *, random_actions: bool) -> Phase:
+def collect_episode(run: Run, replay, state: LoopState, *, random_actions: bool,
+                    stream_id: int | None = None) -> Phase:
     """``sync`` collection: one whole episode in this process, written to the replay.
 
     Random actions for the seed episodes, else the run's policy with exploration noise (a
     fresh TorchRL ``Collector`` per episode; see
     [`collect_sync_episode`][mspp_torchrl.collect.collect_sync_episode]). The episode gets the
-    next trajectory id of ``state``.
+    next trajectory id of ``state`` (and ``stream_id``, for a ``cross_episodes`` replay).
     """
-    from mspp_torchrl.collect import TRAJ_KEY, collect_sync_episode
+    from mspp_torchrl.collect import collect_sync_episode, episode_to_replay
 
     batch = collect_sync_episode(run.env, None if random_actions else run.policy,
                                  run.episode_limit)
-    data = batch.select(*_replay_keys(run.obs_key))
     # Episode ids unique across collectors (each new collector restarts at 0).
-    data.set(TRAJ_KEY, torch.full((data.shape[0],), state.next_traj_id, dtype=torch.int64,
-                                  device=data.device))
+    data = episode_to_replay(batch, state.next_traj_id, keys=_replay_keys(run.obs_key),
+                             stream_id=stream_id)
     state.next_traj_id += 1
     replay.extend(data)
     ret, length = float(batch.get(("next", "reward")).sum()), int(batch.shape[0])
@@ -682,9 +685,11 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     _seed_everything(cfg, resolve_device(cfg.device))
     run = build_run(cfg)  # after seeding: the initial weights depend on cfg.seed only
     optimizers = make_optimizers(run)
+    cross = cfg.cross_episodes if cfg.cross_episodes is not None else cfg.env.startswith("gym:")
     replay = make_sequence_replay(
         cfg.replay_capacity, slice_len=cfg.seq_len, batch_size=cfg.batch_size,
         pixel_obs=cfg.from_pixels, scratch_dir=run_dir / "replay", device=run.device,
+        cross_episodes=cross,
     )
     if resuming:
         state = _restore(run, ckpt.load_checkpoint(run_dir / CHECKPOINT_NAME), optimizers,
@@ -698,17 +703,28 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     sync = cfg.collector == "sync"
     n_envs = cfg.num_workers * cfg.envs_per_worker
     seed_frames = -(-cfg.seed_episodes // n_envs) * n_envs * run.episode_limit
-    collection, writer = None, ReplayWriter(_replay_keys(run.obs_key))
+    # Stream ids (cross_episodes): sync's one env is one stream over sessions (its episodes
+    # follow each other in the replay); multi/ray envs get a new range every session.
+    stream = None
+    if cross and not sync:
+        stream, state.next_stream_id = state.next_stream_id, state.next_stream_id + n_envs
+    elif cross:
+        stream = 0
+    collection = None
+    writer = ReplayWriter(_replay_keys(run.obs_key), first_stream_id=None if sync else stream)
 
     def collect(random_actions: bool) -> Phase:
         if sync:
-            return collect_episode(run, replay, state, random_actions=random_actions)
+            return collect_episode(run, replay, state, random_actions=random_actions,
+                                   stream_id=stream)
         if not random_actions:
             collection.push_weights(run.policy)  # the new weights to the workers first
         return collect_phase(run, collection, writer, replay, state,
                              random_actions=random_actions)
 
     def seeding() -> bool:
+        if cross and not replay.can_sample():  # tasks that end early: until seq_len steps
+            return True
         return state.episodes < cfg.seed_episodes if sync else state.env_steps < seed_frames
 
     from tqdm.auto import tqdm

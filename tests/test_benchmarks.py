@@ -3,8 +3,8 @@
 Timings are not checked (no wall-clock thresholds): what is checked is that every script runs,
 that its JSON (or printed) report has every field with sane values (each side of a ratio
 present and positive, the ratio equal to their quotient, counts as configured), and that the
-prototypes in the benchmarks compute what the library computes. ``act_ablation.py`` and the
-full ``sample_efficiency.py`` study have their own tests (tests/test_act_ablation.py,
+prototypes in the benchmarks compute what the library computes. ``diagnose.py`` and the
+full ``sample_efficiency.py`` study have their own tests (tests/test_diagnose.py,
 tests/test_sample_efficiency.py).
 """
 
@@ -21,8 +21,8 @@ import pytest
 import torch
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-SCRIPTS = ["act_ablation", "bench_actors", "bench_collect", "bench_planner",
-           "bench_world_model", "sample_efficiency"]
+SCRIPTS = ["bench_actors", "bench_collect", "bench_planner", "bench_world_model", "diagnose",
+           "sample_efficiency"]
 
 
 def _load(name: str):

@@ -73,7 +73,7 @@ def test_oracle_reward_equals_the_tasks_own_reward(env):
 
     oracle = OracleModel(env)
     base = env.base_env._env
-    physics, task = base.physics, base.task
+    physics = base.physics
     rng = np.random.default_rng(0)
     states = []
     env.reset()

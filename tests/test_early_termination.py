@@ -22,8 +22,8 @@ from mspp_torchrl.collect import (
     collect_sync_episode,
     episode_to_replay,
 )
-from mspp_torchrl.config import episode_limit, make_config
-from mspp_torchrl.envs import make_env
+from mspp_torchrl.config import make_config
+from mspp_torchrl.envs import episode_limit, make_env
 from mspp_torchrl.replay import make_sequence_replay, sample_sequences
 from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss
 
@@ -169,11 +169,9 @@ def test_collector_batches_of_early_ending_tasks_sample_over_episode_ends(task):
 
 
 @pytest.mark.slow
-@pytest.mark.skip(reason="train() does not write stream ids nor build a cross_episodes replay "
-                         "yet (issue 14; mspp_torchrl/pipeline.py is being refactored)")
 def test_train_debug_preset_on_hopper(tmp_path):
-    """``mspp-train preset=debug env=gym:Hopper-v5``, shortened: today it stops with
-    "cannot sample sequences of slice_len=10: no stored episode has 10 steps yet"."""
+    """``mspp-train preset=debug env=gym:Hopper-v5``, shortened (it used to stop with
+    "cannot sample sequences of slice_len=10: no stored episode has 10 steps yet")."""
     from mspp_torchrl.pipeline import train
 
     cfg = make_config("debug", env="gym:Hopper-v5", runs_root=str(tmp_path),
@@ -184,3 +182,14 @@ def test_train_debug_preset_on_hopper(tmp_path):
     assert summary["updates"] > 0
     assert summary["episodes"] > cfg.seed_episodes
     assert math.isfinite(summary["final_eval"]["return_mean"])
+    # Seeding went on past S = 2 episodes until one window of seq_len steps existed.
+    assert summary["config"]["cross_episodes"] is None
+    # The run resumes: stop_after_episodes then resume= reach the same final evaluation.
+    stopped = train(make_config("debug", env="gym:Hopper-v5", runs_root=str(tmp_path),
+                                name="again", total_env_steps=120, video=False,
+                                progress=False, stop_after_episodes=summary["episodes"] - 2))
+    assert stopped["status"] == "stopped"
+    from mspp_torchrl.config import parse_overrides
+
+    resumed = train(parse_overrides([f"resume={stopped['run_dir']}"]))
+    assert resumed["final_eval"] == summary["final_eval"]

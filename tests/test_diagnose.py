@@ -1,0 +1,130 @@
+"""benchmarks/diagnose.py and mspp-eval on a trained debug run: the same episodes everywhere."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from mspp_torchrl.config import make_config
+from mspp_torchrl.evaluate import main as eval_main
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "diagnose.py"
+
+
+@pytest.fixture(scope="module")
+def diagnose():
+    spec = importlib.util.spec_from_file_location("diagnose", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def dreamer_run(tmp_path_factory) -> tuple[Path, dict]:
+    from mspp_torchrl.pipeline import train
+
+    root = tmp_path_factory.mktemp("runs")
+    cfg = make_config("debug", algo="dreamer", eval_every=1000, eval_episodes=2, video=False,
+                      progress=False, runs_root=str(root), name="run")
+    summary = train(cfg)
+    assert summary["status"] == "finished"
+    return root / "run", summary
+
+
+@pytest.mark.slow
+def test_run_ablation_reproduces_the_runs_final_evaluation(diagnose, dreamer_run, tmp_path):
+    run_dir, summary = dreamer_run
+    out = tmp_path / "diag.json"
+    assert diagnose.main(["run", str(run_dir), "--episodes", "2", "--contrast-episodes", "1",
+                          "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    acting = result["acting"]
+    assert set(acting) == {"as trained", "planner, agents' terminal value",
+                           "planner, no terminal value", "actor i=1 alone"}
+    # The run's policy on its fixed evaluation episodes: exactly its own final evaluation.
+    assert acting["as trained"]["returns"] == summary["final_eval"]["returns"]
+    assert acting["actor i=1 alone"]["returns"] == summary["final_eval"]["returns"]  # dreamer
+    assert set(result["references"]) == {"zero", "random", "scripted"}
+    assert result["references"]["scripted"]["mean"] > result["references"]["random"]["mean"]
+    check = result["contrast"]
+    assert check["replay_error"] < 1e-4 and check["sequences"] == 9
+    assert -1 <= check["rank_correlation"] <= 1 and check["spread_ratio"] >= 0
+
+
+@pytest.mark.slow
+def test_mspp_eval_matches_the_run_and_prints_the_references(dreamer_run, tmp_path, capsys):
+    run_dir, summary = dreamer_run
+    out = tmp_path / "eval.json"
+    assert eval_main([str(run_dir), "--episodes", "2", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "planner" in printed and "zero" in printed and "(reference)" in printed
+    result = json.loads(out.read_text())
+    assert result["results"]["planner"]["returns"] == summary["final_eval"]["returns"]
+    assert result["seed"] == 1_000_003 and result["episodes"] == 2
+    # Deterministic: a second call prints the same returns; an existing --json is kept.
+    assert eval_main([str(run_dir), "--episodes", "2", "--no-reference"]) == 0
+    again = capsys.readouterr().out
+    mean = f"{result['results']['planner']['mean']:8.1f}"
+    assert mean in again
+    with pytest.raises(SystemExit) as info:
+        eval_main([str(run_dir), "--json", str(out)])
+    assert info.value.code == 2 and "already exists" in capsys.readouterr().err
+
+
+def test_mspp_eval_refuses_what_is_not_a_run(tmp_path, capsys):
+    assert eval_main([str(tmp_path)]) == 2
+    assert f"run_dir={str(tmp_path)!r}: no config.json there" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        eval_main([str(tmp_path), "--episodes", "0"])
+    assert info.value.code == 2 and "--episodes=0: must be >= 1" in capsys.readouterr().err
+    (tmp_path / "config.json").write_text(json.dumps({"preset": "debug"}))
+    assert eval_main([str(tmp_path)]) == 2
+    assert "no checkpoint.pt there" in capsys.readouterr().err
+
+
+def test_references_subcommand(diagnose, tmp_path):
+    out = tmp_path / "ref.json"
+    assert diagnose.main(["references", "--episodes", "1", "--frame-skip", "8", "--json",
+                          str(out)]) == 0
+    refs = json.loads(out.read_text())["references"]
+    assert set(refs) == {"zero", "random", "scripted"}
+    assert refs["scripted"]["mean"] > refs["zero"]["mean"] > refs["random"]["mean"]
+
+
+def test_oracle_subcommand_is_deterministic(diagnose, tmp_path):
+    args = ["oracle", "--episodes", "1", "--frame-skip", "8", "--candidates", "32", "--top-k",
+            "4", "--optim-steps", "2", "--horizon", "4", "--limit", "20"]
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    assert diagnose.main([*args, "--json", str(a)]) == 0
+    assert diagnose.main([*args, "--json", str(b)]) == 0
+    ra, rb = json.loads(a.read_text())["oracle"], json.loads(b.read_text())["oracle"]
+    assert list(ra) == ["J32/K4/U2/H4 value=none"]
+    assert ra[next(iter(ra))]["returns"] == rb[next(iter(rb))]["returns"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["oracle", "--top-k", "500"], "--top-k 500: must lie in [2, --candidates (100)]"),
+        (["oracle", "--env", "gym:Hopper-v5"], "--env gym:Hopper-v5: the oracle supports DMC"),
+        (["references", "--seed", "-1"], "--seed -1: must lie in [0, 2**32)"),
+        (["run", "nowhere"], "run_dir nowhere: no checkpoint.pt there"),
+        (["oracle", "--episodes", "0"], "--episodes must be >= 1, got 0"),
+    ],
+)
+def test_bad_arguments_exit_2_naming_the_flag(diagnose, capsys, args, message):
+    with pytest.raises(SystemExit) as info:
+        diagnose.main(args)
+    assert info.value.code == 2
+    assert message in capsys.readouterr().err
