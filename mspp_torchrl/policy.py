@@ -15,7 +15,8 @@ reads                     ``observation`` o_t, ``is_init``, ``belief`` h_t (carr
                           ``step_mdp`` carries it to step t + 1
 ========================  =============================================================
 
-The env must carry ``belief`` from step to step: append
+The env must carry ``belief`` from step to step (the policy raises a ``KeyError`` on an env
+step without it): append
 [`make_tensordict_primer`][mspp_torchrl.policy.RealWorldPolicy.make_tensordict_primer]'s
 primer to it (as for TorchRL's ``LSTMModule``), and an ``InitTracker`` so that the policy sees
 episode starts.
@@ -65,12 +66,12 @@ class RealWorldPolicy(TensorDictModuleBase):
         >>> planner = MSPPPlanner(world_model=wm, mode="planet", planning_horizon=3,
         ...                       optim_steps=2, num_candidates=16, top_k=4)
         >>> policy = RealWorldPolicy(wm, planner)
-        >>> td = TensorDict({"observation": torch.randn(2, 5),
+        >>> td = TensorDict({"observation": torch.randn(2, 5), "belief": torch.randn(2, 8),
         ...                  "is_init": torch.ones(2, 1, dtype=torch.bool)}, [2])
         >>> td = policy(td)
         >>> td["action"].shape, td["state"].shape, td["next", "belief"].shape
         (torch.Size([2, 1]), torch.Size([2, 4]), torch.Size([2, 8]))
-        >>> bool((td["belief"] == 0).all())
+        >>> bool((td["belief"] == 0).all())  # episode starts use the zero belief
         True
     """
 
@@ -132,10 +133,15 @@ class RealWorldPolicy(TensorDictModuleBase):
         belief = tensordict.get(self.belief_key, None)
         is_init = tensordict.get(self.is_init_key, None)
         if belief is None:
-            if is_init is not None and not bool(is_init.all()):
+            if is_init is not None:
+                # An env step (InitTracker's flag is there) without the carried belief: the
+                # env has no primer, and TorchRL would silently keep this step's (zero)
+                # belief at every later step instead of the prior's update.
                 raise KeyError(
-                    f"{self.belief_key!r} is missing at a step that is not an episode start: "
-                    "append policy.make_tensordict_primer() to the env so that it is carried"
+                    f"{self.belief_key!r} is missing from the env's tensordict: append "
+                    "policy.make_tensordict_primer() to the env (e.g. "
+                    "env.append_transform(policy.make_tensordict_primer())) so that every "
+                    "reset allocates the belief and every step carries it"
                 )
             return torch.zeros(*batch, int(self.world_model.belief_dim), device=device)
         if is_init is not None:

@@ -74,7 +74,7 @@ def test_exploring_samples_the_posterior_and_restores_modes():
     policy = _policy()
     wm = policy.world_model
     wm.train()
-    td = TensorDict({"observation": torch.randn(64, OBS),
+    td = TensorDict({"observation": torch.randn(64, OBS), "belief": torch.randn(64, BELIEF),
                      "is_init": torch.ones(64, 1, dtype=torch.bool)}, [64])
     with set_exploration_type(ExplorationType.RANDOM):
         out = policy(td.clone())
@@ -85,12 +85,30 @@ def test_exploring_samples_the_posterior_and_restores_modes():
     assert wm.training and policy.planner.world_model.training
 
 
-def test_missing_belief_after_the_first_step_is_an_error():
+def test_missing_belief_in_an_env_step_is_an_error():
     policy = _policy(mode="planet")
-    td = TensorDict({"observation": torch.randn(2, OBS),
-                     "is_init": torch.tensor([[True], [False]])}, [2])
+    for flags in ([[True], [False]], [[True], [True]]):  # also at an episode start
+        td = TensorDict({"observation": torch.randn(2, OBS),
+                         "is_init": torch.tensor(flags)}, [2])
+        with pytest.raises(KeyError, match="make_tensordict_primer"):
+            policy(td)
+
+
+def test_rollout_and_collector_without_the_primer_raise():
+    """Without the primer TorchRL would keep the first (zero) belief at every step."""
+    from torchrl.collectors import Collector
+
+    policy = _policy(mode="planet")
+    env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
     with pytest.raises(KeyError, match="make_tensordict_primer"):
-        policy(td)
+        env.rollout(3, policy)
+    collector = None
+    with pytest.raises(KeyError, match="make_tensordict_primer"):
+        collector = Collector(env, policy, frames_per_batch=4, total_frames=4)
+        next(iter(collector))
+    if collector is not None:
+        collector.shutdown()
+    env.close()
 
 
 def test_pixel_observations():

@@ -264,3 +264,32 @@ def test_actor_subset_equals_the_full_stacked_call():
     loc, scale = actors(s[idx], h[idx], agent_dim=True, agents=idx)
     torch.testing.assert_close(loc, loc_all[idx])
     torch.testing.assert_close(scale, scale_all[idx])
+
+
+def test_in_keys_follow_set_keys_and_missing_or_wrong_inputs_are_named(loss_fn):
+    assert loss_fn.in_keys == ["state", "belief"]
+    assert "loss_actor_1" in loss_fn.out_keys and "action_saturated_3" in loss_fn.out_keys
+    loss_fn.set_keys(state=("post", "s"))
+    assert loss_fn.in_keys == [("post", "s"), "belief"]
+    td = TensorDict({"belief": torch.zeros(4, 6)}, [4])
+    with pytest.raises(KeyError, match=r"no state entry \('post', 's'\).*set_keys\(state="):
+        loss_fn(td)
+    td.set(("post", "s"), torch.zeros(4, 5))  # state_dim is 3
+    with pytest.raises(ValueError, match=r"state \('post', 's'\) must end in .*state_dim=3"):
+        loss_fn(td)
+    mismatched = TensorDict({}, [])
+    mismatched.set(("post", "s"), torch.zeros(2, 3))
+    mismatched.set("belief", torch.zeros(5, 6))
+    with pytest.raises(ValueError, match="share their batch shape"):
+        loss_fn(mismatched)
+
+
+def test_value_estimator_is_td_lambda_and_says_so(loss_fn):
+    from torchrl.objectives.utils import ValueEstimators
+
+    assert loss_fn.make_value_estimator(ValueEstimators.TDLambda, gamma=0.9, lmbda=0.5) is loss_fn
+    assert (loss_fn.gamma, loss_fn.lmbda) == (0.9, 0.5)
+    with pytest.raises(ValueError, match="always TD\\(lambda\\)"):
+        loss_fn.make_value_estimator(ValueEstimators.TD0)
+    with pytest.raises(ValueError, match="value_network=None: only gamma and lmbda"):
+        loss_fn.make_value_estimator(value_network=None)

@@ -266,7 +266,61 @@ class PruningActorsLoss(LossModule):
         return len(self.repeats)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+        self._set_in_keys()
+
+    def _set_in_keys(self) -> None:
+        self._in_keys = [self.tensor_keys.state, self.tensor_keys.belief]
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The entries read: the start ``state`` and ``belief`` (see ``set_keys``)."""
+        return [self.tensor_keys.state, self.tensor_keys.belief]
+
+    @property
+    def out_keys(self) -> list[str]:
+        """The entries of the output tensordict (losses first, then the metrics)."""
+        names = ["loss_actor", "loss_value", "imagined_return", "entropy", *HEALTH_METRICS]
+        return [f"{name}_{r}" for name in names for r in self.repeats]
+
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        """The value estimator is fixed: TD(lambda) over the imagined horizon (Eq. 17-18).
+
+        The targets are computed by [`lambda_return`][mspp_torchrl.functional.lambda_return]
+        on the whole ``[n_agents, N, H]`` imagination at once, with the mean rewards and the
+        agents' own values; TorchRL's estimators (e.g. ``DreamerActorLoss``'s, which takes the
+        feature dim for time) are not used. ``gamma`` and ``lmbda`` may be changed here; any
+        other estimator type or hyperparameter is refused.
+
+        Raises:
+            ValueError: a ``value_type`` other than ``None`` / ``ValueEstimators.TDLambda``,
+                or a hyperparameter other than ``gamma`` / ``lmbda``.
+
+        Examples:
+            >>> from mspp_torchrl.world_model import RSSMWorldModel
+            >>> wm = RSSMWorldModel(obs_shape=(3,), action_dim=1, state_dim=2, belief_dim=4,
+            ...                     hidden_dim=8, embedding_dim=8)
+            >>> loss = PruningActorsLoss(wm, repeats=(1,), horizon=3, actor_hidden=8,
+            ...                          value_hidden=8)
+            >>> loss.make_value_estimator(gamma=0.9).gamma
+            0.9
+        """
+        from torchrl.objectives.utils import ValueEstimators
+
+        if value_type not in (None, ValueEstimators.TDLambda):
+            raise ValueError(
+                f"value_type={value_type!r}: PruningActorsLoss's targets are always TD(lambda) "
+                "over the imagined horizon (Eq. 17-18, computed by lambda_return on the "
+                "batched imagination); only gamma and lmbda can be changed"
+            )
+        unknown = sorted(set(hyperparams) - {"gamma", "lmbda"})
+        if unknown:
+            raise ValueError(f"{unknown[0]}={hyperparams[unknown[0]]!r}: only gamma and lmbda "
+                             "can be changed (TD(lambda) targets)")
+        for name, value in hyperparams.items():
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {value!r}")
+            setattr(self, name, float(value))
+        return self
 
     # ----------------------------------------------------------------------------------------
     def imagine(
@@ -377,9 +431,37 @@ class PruningActorsLoss(LossModule):
         return TensorDict(out, batch_size=[])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        state = tensordict.get(self.tensor_keys.state)
-        belief = tensordict.get(self.tensor_keys.belief)
-        return self.losses(self.imagine(state, belief))
+        """The losses of every agent, from the start latents of ``tensordict``.
+
+        Raises:
+            KeyError: the ``state`` or ``belief`` entry is missing (the message names the key
+                and how to rename it).
+            ValueError: their last dims are not the world model's ``state_dim`` /
+                ``belief_dim``, or their batch shapes differ.
+        """
+        wm = self.world_model
+        latents = {}
+        for name, size in (("state", wm.state_dim), ("belief", wm.belief_dim)):
+            key = getattr(self.tensor_keys, name)
+            value = tensordict.get(key, None)
+            if value is None:
+                raise KeyError(
+                    f"PruningActorsLoss: no {name} entry {key!r} in the input (keys: "
+                    f"{sorted(map(str, tensordict.keys(True, True)))}); rename it with "
+                    f"set_keys({name}=...)"
+                )
+            if value.shape[-1:] != (size,):
+                raise ValueError(
+                    f"{name} {key!r} must end in the world model's {name}_dim={size}, got "
+                    f"shape {tuple(value.shape)}"
+                )
+            latents[name] = value
+        if latents["state"].shape[:-1] != latents["belief"].shape[:-1]:
+            raise ValueError(
+                f"state and belief must share their batch shape, got "
+                f"{tuple(latents['state'].shape)} and {tuple(latents['belief'].shape)}"
+            )
+        return self.losses(self.imagine(latents["state"], latents["belief"]))
 
     # ----------------------------------------------------------------------------------------
     def actor_parameters(self):
