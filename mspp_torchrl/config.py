@@ -48,6 +48,7 @@ __all__ = [
     "RESUMABLE_OVERRIDES",
     "config_from_dict",
     "default_run_name",
+    "fields_markdown",
     "help_text",
     "config_to_dict",
     "make_config",
@@ -130,6 +131,11 @@ class TrainConfig:
     hidden_dim: int = _help("Width of the RSSM and head MLPs.", 200)
     embedding_dim: int = _help("Size of the observation embedding.", 1024)
     free_nats: float = _help("Lower clip of the per-step KL.", 3.0)
+    kl_balance: float | None = _help(
+        "KL balancing alpha in (0, 1) (DreamerV2: 0.8; the prior learns faster than the "
+        "posterior is pulled to it); null: the plain KL of Eq. 1.",
+        None,
+    )
     model_lr: float = _help("Adam learning rate of the world model.", 1e-3)
     # -- pruning agents (actor-critic in imagination) -------------------------------------
     repeats: list[int] = _help("I: the repeat i of each pruning agent (algo=mspp).", [1, 2, 3, 4])
@@ -655,6 +661,10 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
     if cfg.actor_min_std >= cfg.actor_init_std:
         raise _fail("actor_min_std", cfg.actor_min_std,
                     f"must be < actor_init_std ({cfg.actor_init_std})")
+    if cfg.kl_balance is not None and not (
+        isinstance(cfg.kl_balance, numbers.Real) and 0.0 < cfg.kl_balance < 1.0
+    ):
+        raise _fail("kl_balance", cfg.kl_balance, "must be null or lie in (0, 1)")
     for name in ("planning_discount", "cem_smoothing"):
         value = getattr(cfg, name)
         if not (isinstance(value, numbers.Real) and 0.0 < value <= 1.0):
@@ -782,6 +792,39 @@ def default_run_name(cfg: TrainConfig, now: str) -> str:
     """
     env = cfg.env.replace(":", "-").replace(os.sep, "-")
     return f"{env}_{cfg.algo}_seed{cfg.seed}_{now}"
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return "`None`"
+    if isinstance(value, list):
+        return "`[" + ",".join(str(v) for v in value) + "]`"
+    return f"`{value}`"
+
+
+def fields_markdown() -> str:
+    """The "Every field" table of ``docs/guides/presets.md`` (a test keeps the page equal).
+
+    Columns: the field, its dataclass default (the ``paper`` preset), the values the ``cpu``
+    and ``debug`` presets set (empty: the default applies) and the help text.
+
+    Examples:
+        >>> fields_markdown().splitlines()[0]
+        '| field | default / `paper` | `cpu` | `debug` | meaning |'
+    """
+    import html
+
+    lines = ["| field | default / `paper` | `cpu` | `debug` | meaning |",
+             "| --- | --- | --- | --- | --- |"]
+    for f in dataclasses.fields(TrainConfig):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else (
+            f.default
+        )
+        cells = [_cell(PRESETS[p][f.name]) if f.name in PRESETS[p] else ""
+                 for p in ("cpu", "debug")]
+        meaning = html.escape(f.metadata["help"], quote=False).replace("|", "\\|")
+        lines.append(f"| `{f.name}` | {_cell(default)} | {cells[0]} | {cells[1]} | {meaning} |")
+    return "\n".join(lines)
 
 
 def help_text() -> str:

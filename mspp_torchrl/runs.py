@@ -212,7 +212,8 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
         obs_shape=specs.obs_shape, action_dim=specs.action_dim, state_dim=cfg.state_dim,
         belief_dim=cfg.belief_dim, hidden_dim=cfg.hidden_dim, embedding_dim=cfg.embedding_dim,
     ).to(dev)
-    world_model_loss = WorldModelLoss(world_model, free_nats=cfg.free_nats)
+    world_model_loss = WorldModelLoss(world_model, free_nats=cfg.free_nats,
+                                      kl_balance=cfg.kl_balance)
     agents = None
     if cfg.algo != "planet":
         agents = PruningActorsLoss(

@@ -31,6 +31,10 @@ def test_every_field_is_documented():
     page = (ROOT / "docs" / "guides" / "presets.md").read_text()
     missing = [f.name for f in fields if f"`{f.name}`" not in page]
     assert not missing, f"fields missing from docs/guides/presets.md: {missing}"
+    # The table is generated: defaults and preset values on the page are the code's.
+    from mspp_torchrl.config import fields_markdown
+
+    assert fields_markdown() in page, "regenerate the table with config.fields_markdown()"
 
 
 def test_paper_preset_is_the_dataclass_defaults():

@@ -68,6 +68,10 @@ class WorldModelLoss(LossModule):
         world_model: the [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel].
         free_nats: lower clip of the per-step KL (3 in the paper's code).
         kl_scale: weight of the KL term.
+        kl_balance: ``None`` (the paper's plain KL) or alpha in (0, 1): the KL term becomes
+            ``2 (alpha KL(sg(q) || p) + (1 - alpha) KL(q || sg(p)))`` (DreamerV2's KL
+            balancing, scaled so that alpha = 0.5 has the plain KL's gradient), so the prior
+            learns to predict the posterior faster than the posterior is pulled to the prior.
         reward_scale: weight of the reward term.
         reco_scale: weight of the reconstruction term.
         observation_key: observation entry; ``"pixels"`` for pixel models and
@@ -137,6 +141,7 @@ class WorldModelLoss(LossModule):
         *,
         free_nats: float = 3.0,
         kl_scale: float = 1.0,
+        kl_balance: float | None = None,
         reward_scale: float = 1.0,
         reco_scale: float = 1.0,
         observation_key: NestedKey | None = None,
@@ -147,6 +152,9 @@ class WorldModelLoss(LossModule):
         self.world_model = world_model
         self.free_nats = float(free_nats)
         self.kl_scale = kl_scale
+        if kl_balance is not None and not 0.0 < kl_balance < 1.0:
+            raise ValueError(f"kl_balance must be None or lie in (0, 1), got {kl_balance!r}")
+        self.kl_balance = None if kl_balance is None else float(kl_balance)
         self.reward_scale = reward_scale
         self.reco_scale = reco_scale
         if observation_key is None:
@@ -215,7 +223,20 @@ class WorldModelLoss(LossModule):
         reward_nll = 0.5 * (wm.reward(post.state, post.belief) - reward).pow(2).sum(-1)
         # KL(q || p) summed over state dims, clipped per step at free nats, then averaged.
         kl = gaussian_kl(post.posterior_mean, post.posterior_std, post.prior_mean, post.prior_std)
-        kl_clipped = kl.clamp_min(self.free_nats)
+        if self.kl_balance is None:
+            kl_clipped = kl.clamp_min(self.free_nats)
+        else:
+            # KL balancing (DreamerV2): the prior moves towards the posterior with weight
+            # alpha, the posterior towards the prior with 1 - alpha; same value as the KL.
+            # Each term is clipped per step at free nats like the plain KL.
+            sg = lambda x: x.detach()  # noqa: E731
+            to_prior = gaussian_kl(sg(post.posterior_mean), sg(post.posterior_std),
+                                   post.prior_mean, post.prior_std)
+            to_post = gaussian_kl(post.posterior_mean, post.posterior_std,
+                                  sg(post.prior_mean), sg(post.prior_std))
+            a = self.kl_balance
+            kl_clipped = 2 * (a * to_prior.clamp_min(self.free_nats)
+                              + (1 - a) * to_post.clamp_min(self.free_nats))
 
         tensordict.set(("next", keys.state), post.state.detach())
         tensordict.set(("next", keys.belief), post.belief.detach())
