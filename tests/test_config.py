@@ -121,6 +121,8 @@ WRONG_TYPE = {
     str: ("[1,2]", [1, 2], "expected a string"),
     str | None: ("[1,2]", [1, 2], "expected a string or null"),
     int | None: ("abc", "abc", "expected an integer or null"),
+    float | None: ("abc", "abc", "expected a number or null"),
+    bool | None: ("maybe", "maybe", "expected true or false or null"),
     list[int]: ("[1,x]", [1, "x"], "expected a list of integers, e.g. [1,2]"),
 }
 FIELD_TYPES = typing.get_type_hints(TrainConfig)
