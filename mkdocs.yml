@@ -36,6 +36,7 @@ nav:
       - Parallel and distributed collection: guides/distributed.md
       - Pruning policy theory (tabular): guides/tabular.md
       - MSPP in your TorchRL pipeline: guides/compose.md
+      - "Diagnostics: take learning apart": guides/diagnostics.md
       - How the paper maps to the code: guides/paper_map.md
       - Examples: guides/examples.md
   - "Results: MSPP vs Dreamer vs PlaNet": results.md
@@ -50,6 +51,8 @@ nav:
       - mspp_torchrl.planners: api/planners.md
       - mspp_torchrl.policy: api/policy.md
       - mspp_torchrl.pipeline: api/pipeline.md
+      - mspp_torchrl.runs: api/runs.md
+      - mspp_torchrl.diagnostics: api/diagnostics.md
       - mspp_torchrl.collect: api/collect.md
       - mspp_torchrl.tabular: api/tabular.md
       - mspp_torchrl.reporting: api/reporting.md
