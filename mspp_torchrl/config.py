@@ -131,6 +131,11 @@ class TrainConfig:
     hidden_dim: int = _help("Width of the RSSM and head MLPs.", 200)
     embedding_dim: int = _help("Size of the observation embedding.", 1024)
     free_nats: float = _help("Lower clip of the per-step KL.", 3.0)
+    reco_scale: float = _help(
+        "Weight of the reconstruction term: 1 is Eq. 1's unit-variance Gaussian decoder; "
+        "s is a decoder std of 1/sqrt(s) (state observations need precision far below 1).",
+        1.0,
+    )
     kl_balance: float | None = _help(
         "KL balancing alpha in (0, 1) (DreamerV2: 0.8; the prior learns faster than the "
         "posterior is pulled to it); null: the plain KL of Eq. 1.",
@@ -653,7 +658,7 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
         raise _fail("seq_len", cfg.seq_len, f"must be <= replay_capacity ({cfg.replay_capacity})")
     for name in ("model_lr", "actor_lr", "value_lr", "adam_eps", "grad_clip"):
         _positive_float(cfg, name)
-    for name in ("actor_init_std", "actor_mean_scale"):
+    for name in ("actor_init_std", "actor_mean_scale", "reco_scale"):
         _positive_float(cfg, name)
     for name in ("free_nats", "exploration_noise", "actor_min_std", "actor_entropy",
                  "cem_min_std"):

@@ -813,3 +813,18 @@ def test_observe_restart_arguments_are_checked():
     batch["is_init"] = torch.ones(2, 4, 2, dtype=torch.bool)
     with pytest.raises(ValueError, match=r"'is_init' must have shape \[\*batch, L\]"):
         WorldModelLoss(wm)(batch)
+
+
+def test_api_pages_list_every_settable_key_with_its_default():
+    """TorchRL-style: each loss's API page lists its _AcceptedKeys and their defaults."""
+    import dataclasses
+    from pathlib import Path
+
+    from mspp_torchrl.objectives import PruningActorsLoss
+
+    docs = Path(__file__).resolve().parents[1] / "docs" / "api"
+    for loss, page in ((WorldModelLoss, "world_model.md"), (PruningActorsLoss, "objectives.md")):
+        text = (docs / page).read_text()
+        for f in dataclasses.fields(loss._AcceptedKeys):
+            default = f"`{f.default!r}`".replace("'", '"') if f.default is not None else "`None`"
+            assert f"| `{f.name}` | {default}" in text, (page, f.name)
