@@ -316,6 +316,7 @@ def aggregate_runs(
     *,
     name: str = EVAL_MEAN,
     grid: int | Sequence[float] | np.ndarray | None = None,
+    labels: Sequence[str] | None = None,
 ) -> dict[str, pd.DataFrame]:
     """Mean and standard deviation of one scalar across seeds, per algorithm (and env).
 
@@ -336,11 +337,13 @@ def aggregate_runs(
             ``k`` evenly spaced steps from the group's first to its last logged step; or the
             steps themselves (sorted and deduplicated). Grid points that no run covers are
             dropped.
+        labels: one group label per run directory (e.g. an ablation's variant names) instead
+            of the algo; runs with the same label are aggregated together.
 
     Returns:
         ``{key: DataFrame(step, mean, std, n)}`` in sorted key order, where ``key`` is the algo
-        (one env) or ``"<algo> [<env>]"`` (several envs); ``step`` is float64, ``n`` int64.
-        Empty if no run has the scalar.
+        (one env) or ``"<algo> [<env>]"`` (several envs), or the given label; ``step`` is
+        float64, ``n`` int64. Empty if no run has the scalar.
 
     Examples:
         >>> import tempfile
@@ -359,8 +362,12 @@ def aggregate_runs(
         >>> curve.values.tolist()
         [[0.0, 1.0, 1.0, 2.0], [50.0, 2.0, 1.0, 2.0], [100.0, 3.0, 1.0, 2.0]]
     """
+    run_dirs = list(run_dirs)
+    if labels is not None and len(labels) != len(run_dirs):
+        raise ValueError(f"labels must have one entry per run directory ({len(run_dirs)}), "
+                         f"got {len(labels)}")
     runs = []
-    for run_dir in run_dirs:
+    for k, run_dir in enumerate(run_dirs):
         series = read_scalars(run_dir).get(name)
         if series is None:
             continue
@@ -368,7 +375,9 @@ def aggregate_runs(
         if steps.size == 0:
             continue
         info = run_info(run_dir)
-        runs.append((info["algo"], info["env"], steps, values))
+        algo = info["algo"] if labels is None else labels[k]
+        env = info["env"] if labels is None else ""
+        runs.append((algo, env, steps, values))
     single_env = len({env for _, env, _, _ in runs}) <= 1
     groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for algo, env, steps, values in runs:
@@ -526,8 +535,9 @@ def plot_learning_curve(run_dir: PathLike, path: PathLike | None = None) -> Path
     return _save_figure(fig, path)
 
 
-def _aggregate_or_raise(run_dirs: Sequence[PathLike], name: str, grid: Any) -> dict:
-    curves = aggregate_runs(run_dirs, name=name, grid=grid)
+def _aggregate_or_raise(run_dirs: Sequence[PathLike], name: str, grid: Any,
+                        labels: Sequence[str] | None = None) -> dict:
+    curves = aggregate_runs(run_dirs, name=name, grid=grid, labels=labels)
     if not curves:
         available = sorted({k for d in run_dirs for k in read_scalars(d)})
         raise ValueError(
@@ -544,6 +554,8 @@ def plot_runs(
     name: str = EVAL_MEAN,
     title: str | None = None,
     grid: int | Sequence[float] | np.ndarray | None = None,
+    labels: Sequence[str] | None = None,
+    references: dict[str, float] | None = None,
 ) -> Path:
     """Plots several runs as in the paper's Fig. 4: one line per algorithm, mean +- std band.
 
@@ -558,6 +570,9 @@ def plot_runs(
         title: the figure title; default: the env name when all runs share one env, else
             ``name``.
         grid: passed to ``aggregate_runs``.
+        labels: passed to ``aggregate_runs`` (one line per label instead of per algo).
+        references: reference policies' returns on the same evaluation episodes (e.g.
+            ``{"zero action": 750.0}``), drawn as dashed horizontal lines.
 
     Returns:
         ``path``.
@@ -584,7 +599,7 @@ def plot_runs(
     run_dirs = list(run_dirs)
     if not run_dirs:
         raise ValueError("run_dirs is empty")
-    curves = _aggregate_or_raise(run_dirs, name, grid)
+    curves = _aggregate_or_raise(run_dirs, name, grid, labels)
     envs = sorted({run_info(d)["env"] for d in run_dirs if name in read_scalars(d)})
     fig, (ax,) = _new_figure()
     for key, curve in curves.items():
@@ -593,6 +608,9 @@ def plot_runs(
                           label=f"{key} (n={int(curve['n'].max())})")
         ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2,
                         linewidth=0)
+    for k, (ref, value) in enumerate((references or {}).items()):
+        ax.axhline(value, color="0.35", linewidth=1.0, linestyle=("--", ":", "-.")[k % 3],
+                   label=f"{ref}: {value:.0f}")
     _style_axes(ax, name)
     ax.set_title(title if title is not None else (envs[0] if len(envs) == 1 else name))
     ax.legend(loc="best", fontsize="small")

@@ -507,3 +507,21 @@ def test_module_all_is_documented_on_the_api_page():
         doc = inspect.getdoc(func)
         assert "Args:" in doc and "Examples:" in doc and ">>> " in doc, name
         assert all(f"{arg}:" in doc for arg in params), (name, "an argument is not documented")
+
+
+def test_aggregate_by_labels_and_plot_with_references(tmp_path):
+    # Two variants of the same algo (an ablation): labels split what the algo would merge.
+    runs = [_make_run(tmp_path, f"cartpole_mspp_seed{s}_{v}", {
+        "eval/return_mean": [(0, base + s), (100, base + 2 + s)]})
+        for v, base in (("a", 10.0), ("b", 20.0)) for s in (0, 1)]
+    merged = aggregate_runs(runs)
+    assert list(merged) == ["mspp"] and merged["mspp"]["n"].tolist() == [4, 4]
+    split = aggregate_runs(runs, labels=["plain", "plain", "tuned", "tuned"])
+    assert list(split) == ["plain", "tuned"]
+    assert split["plain"]["mean"].tolist() == [10.5, 12.5]
+    assert split["tuned"]["mean"].tolist() == [20.5, 22.5]
+    with pytest.raises(ValueError, match="one entry per run directory"):
+        aggregate_runs(runs, labels=["x"])
+    path = reporting.plot_runs(runs, tmp_path / "fig.png", labels=["p", "p", "t", "t"],
+                               references={"zero action": 15.0, "random": 5.0})
+    _assert_png(path)
