@@ -136,6 +136,11 @@ class TrainConfig:
         "s is a decoder std of 1/sqrt(s) (state observations need precision far below 1).",
         1.0,
     )
+    reward_scale: float = _help(
+        "Weight of the reward term: 1 is Eq. 1's unit-variance reward head; s is a reward std "
+        "of 1/sqrt(s).",
+        1.0,
+    )
     kl_balance: float | None = _help(
         "KL balancing alpha in (0, 1) (DreamerV2: 0.8; the prior learns faster than the "
         "posterior is pulled to it); null: the plain KL of Eq. 1.",
@@ -146,6 +151,11 @@ class TrainConfig:
     repeats: list[int] = _help("I: the repeat i of each pruning agent (algo=mspp).", [1, 2, 3, 4])
     training_repeats: int = _help("G: actor-critic updates per update step.", 5)
     imagination_horizon: int = _help("H: imagined steps per actor-critic update.", 15)
+    imagination_starts: int | None = _help(
+        "Start states of each imagination: a random subset of the batch's B x L posterior "
+        "latents (null: all of them, as Dreamer-v1 and the paper's code).",
+        None,
+    )
     gamma: float = _help("Discount of the lambda-returns.", 0.99)
     lmbda: float = _help("TD(lambda) parameter.", 0.95)
     actor_hidden: int = _help("Hidden width of the actor and value MLPs.", 200)
@@ -642,6 +652,8 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
     ):
         _positive_int(cfg, name)
     _positive_int(cfg, "pretrain_updates", 0)
+    if cfg.imagination_starts is not None:
+        _positive_int(cfg, "imagination_starts")
     _positive_int(cfg, "top_k", 2)
     _positive_int(cfg, "image_size", 16)
     _positive_int(cfg, "num_threads", 0)
@@ -658,7 +670,7 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
         raise _fail("seq_len", cfg.seq_len, f"must be <= replay_capacity ({cfg.replay_capacity})")
     for name in ("model_lr", "actor_lr", "value_lr", "adam_eps", "grad_clip"):
         _positive_float(cfg, name)
-    for name in ("actor_init_std", "actor_mean_scale", "reco_scale"):
+    for name in ("actor_init_std", "actor_mean_scale", "reco_scale", "reward_scale"):
         _positive_float(cfg, name)
     for name in ("free_nats", "exploration_noise", "actor_min_std", "actor_entropy",
                  "cem_min_std"):

@@ -190,8 +190,8 @@ def update_step(run: Run, optimizers: dict[str, torch.optim.Optimizer], batch: T
 
     World model: the negative ELBO (Eq. 1), Adam, gradient-norm clip. Agents (if any): G =
     ``training_repeats`` updates of every agent from the batch's posterior latents (written by
-    the world-model loss, detached), world model frozen; each agent's gradient is clipped on
-    its own. Nothing is applied when a loss or gradient norm is not finite.
+    the world-model loss, detached; ``imagination_starts`` of them at random when set), world
+    model frozen; each agent's gradient is clipped on its own. Nothing is applied when a loss or gradient norm is not finite.
 
     Args:
         run: the run (its ``cfg`` gives the clip and G).
@@ -225,7 +225,11 @@ def update_step(run: Run, optimizers: dict[str, torch.optim.Optimizer], batch: T
     if agents is None:
         return out
     # Imagine + actor-critic: G updates of every agent from the posterior latents.
-    start = batch.get("next").select("state", "belief")
+    start = batch.get("next").select("state", "belief").reshape(-1)
+    if cfg.imagination_starts is not None and cfg.imagination_starts < start.numel():
+        # A random subset of the start states (the cost of imagination is linear in them).
+        start = start[torch.randperm(start.numel(), device=start.device)[
+            : cfg.imagination_starts]]
     repeats = agents.repeats
     sums: dict[str, float] = defaultdict(float)
     for _ in range(cfg.training_repeats):

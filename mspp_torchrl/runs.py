@@ -213,7 +213,8 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
         belief_dim=cfg.belief_dim, hidden_dim=cfg.hidden_dim, embedding_dim=cfg.embedding_dim,
     ).to(dev)
     world_model_loss = WorldModelLoss(world_model, free_nats=cfg.free_nats,
-                                      kl_balance=cfg.kl_balance, reco_scale=cfg.reco_scale)
+                                      kl_balance=cfg.kl_balance, reco_scale=cfg.reco_scale,
+                                      reward_scale=cfg.reward_scale)
     agents = None
     if cfg.algo != "planet":
         agents = PruningActorsLoss(
