@@ -184,14 +184,21 @@ def _check_finite(values: dict[str, torch.Tensor], what: str, step: int, episode
         )
 
 
-def update_step(run: Run, optimizers: dict[str, torch.optim.Optimizer], batch: TensorDictBase,
-                *, step: int = 1, episodes: int = 0) -> dict[str, float]:
+def update_step(
+    run: Run,
+    optimizers: dict[str, torch.optim.Optimizer],
+    batch: TensorDictBase,
+    *,
+    step: int = 1,
+    episodes: int = 0,
+) -> dict[str, float]:
     """One update step on a ``[B, L]`` batch: the world model, then G actor-critic updates.
 
     World model: the negative ELBO (Eq. 1), Adam, gradient-norm clip. Agents (if any): G =
     ``training_repeats`` updates of every agent from the batch's posterior latents (written by
     the world-model loss, detached; ``imagination_starts`` of them at random when set), world
-    model frozen; each agent's gradient is clipped on its own. Nothing is applied when a loss or gradient norm is not finite.
+    model frozen; each agent's gradient is clipped on its own. Nothing is applied when a loss
+    or gradient norm is not finite.
 
     Args:
         run: the run (its ``cfg`` gives the clip and G).
