@@ -233,12 +233,9 @@ def _numpy_from_plain(obj: Any) -> Any:
 
 
 def env_rng_state(env: EnvBase) -> dict[str, Any]:
-    """The env's own random state (its initial-state sampler), for envs of ``make_env``.
-
-    DMC: the task's ``np.random.RandomState`` (``env.base_env._env.task._random``);
-    Gymnasium: the unwrapped env's ``np_random`` generator state and the pending reset seed.
-    The numpy states are stored as plain python values (no numpy arrays), so the result loads
-    with ``torch.load(..., weights_only=True)``.
+    """The env's own random state ([`env_rng_state`][mspp_torchrl.envs.env_rng_state] of
+    ``envs``) with its numpy states stored as plain python values (no numpy arrays), so that
+    the result loads with ``torch.load(..., weights_only=True)``.
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
@@ -250,18 +247,12 @@ def env_rng_state(env: EnvBase) -> dict[str, Any]:
         True
         >>> env.close()
     """
-    base = getattr(env, "base_env", env)
-    inner = base._env
-    task = getattr(inner, "task", None)
-    if task is not None and isinstance(getattr(task, "_random", None), np.random.RandomState):
-        return {"kind": "dmc", "state": _numpy_to_plain(task._random.get_state())}
-    unwrapped = getattr(inner, "unwrapped", inner)
-    gen = getattr(unwrapped, "_np_random", None)
-    return {
-        "kind": "gym",
-        "pending_seed": getattr(base, "_pending_seed", None),
-        "state": None if gen is None else _numpy_to_plain(gen.bit_generator.state),
-    }
+    from mspp_torchrl import envs
+
+    state = dict(envs.env_rng_state(env))
+    if state["state"] is not None:
+        state["state"] = _numpy_to_plain(state["state"])
+    return state
 
 
 def set_env_rng_state(env: EnvBase, state: dict[str, Any]) -> None:
@@ -272,19 +263,12 @@ def set_env_rng_state(env: EnvBase, state: dict[str, Any]) -> None:
         env: an env of ``make_env`` of the same kind (DMC or Gymnasium) as the saved one.
         state: the saved state, as returned or as loaded from a checkpoint.
     """
-    base = getattr(env, "base_env", env)
-    inner = base._env
-    if state["kind"] == "dmc":
-        inner.task._random.set_state(_numpy_from_plain(state["state"]))
-        return
-    base._pending_seed = state["pending_seed"]
-    if state["state"] is not None:
-        import gymnasium as gym
+    from mspp_torchrl import envs
 
-        unwrapped = inner.unwrapped
-        gen, _ = gym.utils.seeding.np_random(0)
-        gen.bit_generator.state = _numpy_from_plain(state["state"])
-        unwrapped._np_random = gen
+    state = dict(state)
+    if state["state"] is not None:
+        state["state"] = _numpy_from_plain(state["state"])
+    envs.set_env_rng_state(env, state)
 
 
 def rng_state(envs: dict[str, EnvBase] | None = None) -> dict[str, Any]:

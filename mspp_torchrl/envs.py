@@ -57,9 +57,12 @@ from torchrl.envs import (  # noqa: E402
 __all__ = [
     "MIN_IMAGE_SIZE",
     "EnvSpecs",
+    "dm_control_env",
+    "env_rng_state",
     "env_specs",
     "episode_limit",
     "make_env",
+    "set_env_rng_state",
     "video_fps",
 ]
 
@@ -340,6 +343,14 @@ class _DMCEnv(_FrameSkipEnv):
         self._env.task._random = np.random.RandomState(seed)
         self._needs_reset = True
 
+    def get_rng_state(self) -> dict[str, Any]:
+        """The task's initial-state sampler state (numpy's ``RandomState.get_state()``)."""
+        return {"kind": "dmc", "state": self._env.task._random.get_state()}
+
+    def set_rng_state(self, state: dict[str, Any]) -> None:
+        """Restores [`get_rng_state`][mspp_torchrl.envs._DMCEnv.get_rng_state] output."""
+        self._env.task._random.set_state(state["state"])
+
     def _sim_reset(self) -> None:
         self._last_obs = self._env.reset().observation
 
@@ -465,6 +476,22 @@ class _GymEnv(_FrameSkipEnv):
         # Applied by the next reset (gymnasium seeds through reset(seed=...)).
         self._pending_seed = seed
         self._needs_reset = True
+
+    def get_rng_state(self) -> dict[str, Any]:
+        """The pending reset seed and the unwrapped env's generator state (or ``None``)."""
+        gen = getattr(self._env.unwrapped, "_np_random", None)
+        return {"kind": "gym", "pending_seed": self._pending_seed,
+                "state": None if gen is None else gen.bit_generator.state}
+
+    def set_rng_state(self, state: dict[str, Any]) -> None:
+        """Restores [`get_rng_state`][mspp_torchrl.envs._GymEnv.get_rng_state] output."""
+        import gymnasium as gym
+
+        self._pending_seed = state["pending_seed"]
+        if state["state"] is not None:
+            gen, _ = gym.utils.seeding.np_random(0)
+            gen.bit_generator.state = state["state"]
+            self._env.unwrapped._np_random = gen
 
     def _sim_reset(self) -> None:
         seed, self._pending_seed = self._pending_seed, None
@@ -682,6 +709,57 @@ def _base(env: Any) -> _FrameSkipEnv:
             return base
         base = getattr(base, "base_env", None)
     raise TypeError(f"env must be made by mspp_torchrl.envs.make_env, got {type(env).__name__}")
+
+
+def env_rng_state(env: Any) -> dict[str, Any]:
+    """The env's own random state (its initial-state sampler), numpy types included.
+
+    DMC: the task's ``np.random.RandomState`` state; Gymnasium: the pending reset seed and
+    the unwrapped env's generator state. Restore it with
+    [`set_env_rng_state`][mspp_torchrl.envs.set_env_rng_state];
+    [`mspp_torchrl.checkpoint`][mspp_torchrl.checkpoint] stores it as plain python values.
+
+    Examples:
+        >>> env = make_env("dmc:cartpole-balance", seed=0)
+        >>> state = env_rng_state(env)
+        >>> first = env.reset()["observation"]
+        >>> set_env_rng_state(env, state)
+        >>> bool((env.reset()["observation"] == first).all())
+        True
+        >>> env.close()
+    """
+    return _base(env).get_rng_state()
+
+
+def set_env_rng_state(env: Any, state: dict[str, Any]) -> None:
+    """Restores [`env_rng_state`][mspp_torchrl.envs.env_rng_state] output (the next reset draws
+    what it would have); the env must be of the same kind (DMC or Gymnasium)."""
+    base = _base(env)
+    kind = "dmc" if isinstance(base, _DMCEnv) else "gym"
+    if state.get("kind") != kind:
+        raise ValueError(f"state is of a {state.get('kind')!r} env, env is a {kind!r} env")
+    base.set_rng_state(state)
+
+
+def dm_control_env(env: Any) -> Any:
+    """The dm_control ``Environment`` inside a ``dmc:`` env of
+    [`make_env`][mspp_torchrl.envs.make_env] (its ``physics`` and ``task``).
+
+    Raises:
+        ValueError: ``env`` is not a DMC env.
+
+    Examples:
+        >>> env = make_env("dmc:cartpole-balance", seed=0)
+        >>> type(dm_control_env(env).task).__name__
+        'Balance'
+        >>> env.close()
+    """
+    base = _base(env)
+    if not isinstance(base, _DMCEnv):
+        raise ValueError(
+            f"env must be a DMC env of make_env ('dmc:<domain>-<task>'), got {type(base).__name__}"
+        )
+    return base._env
 
 
 def episode_limit(env: Any) -> int:

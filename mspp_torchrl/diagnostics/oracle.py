@@ -37,14 +37,10 @@ __all__ = ["OracleModel", "OraclePolicy", "rollout_value_fn"]
 
 
 def _dmc_parts(env: Any):
-    from mspp_torchrl.envs import _base, _DMCEnv
+    from mspp_torchrl.envs import _base, dm_control_env
 
-    base = _base(env)
-    if not isinstance(base, _DMCEnv):
-        raise ValueError(
-            f"env must be a DMC env of make_env ('dmc:<domain>-<task>'), got {type(base).__name__}"
-        )
-    return base, base._env
+    dm_env = dm_control_env(env)
+    return _base(env), dm_env
 
 
 def _cartpole_reward(task: Any) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:

@@ -122,12 +122,14 @@ class CartpoleController(_ActionPolicy):
 
 
 def _is_dmc_cartpole(env: Any) -> bool:
-    from mspp_torchrl.envs import _base
+    from mspp_torchrl.envs import dm_control_env
 
-    base = _base(env)
-    inner = getattr(base, "_env", None)
-    task = type(getattr(inner, "task", None)).__module__
-    return task.endswith("suite.cartpole") and base.obs_key == "observation" and (
+    try:
+        inner = dm_control_env(env)
+    except ValueError:
+        return False
+    task = type(inner.task).__module__
+    return task.endswith("suite.cartpole") and env.base_env.obs_key == "observation" and (
         inner.physics.model.nq == 2  # one pole
     )
 
