@@ -65,6 +65,7 @@ STUDIES: dict[str, dict] = {
     "cartpole-swingup": {
         "env": "dmc:cartpole-swingup", "preset": "cpu", "total_env_steps": 50_000,
         "report_steps": [10_000, 25_000, 50_000], "overrides": [],
+        "variants": {"mspp": ["algo=mspp"], "dreamer": ["algo=dreamer"]},
     },
     "hopper-hop": {
         "env": "dmc:hopper-hop", "preset": "cpu", "total_env_steps": 100_000,
@@ -78,16 +79,28 @@ STUDIES: dict[str, dict] = {
 }
 DEFAULT_STUDY = "cartpole-balance"
 ALGOS = ("mspp", "dreamer", "planet")
+#: A study's variants (each a label and its overrides) when it names none: the three algos.
+DEFAULT_VARIANTS = {algo: [f"algo={algo}"] for algo in ALGOS}
 #: Overrides of every study run: no per-evaluation video (rendering costs about 17 s per
 #: 500-step episode on a CPU) and no progress bar (the logs are files).
 COMMON_OVERRIDES = ["video=false", "progress=false"]
 
 
+def study_variants(spec: dict) -> dict[str, list[str]]:
+    """The study's variants, ``{label: overrides}`` (default: one per algo).
+
+    Examples:
+        >>> list(study_variants(STUDIES["cartpole-balance"]))
+        ['mspp', 'dreamer', 'planet']
+    """
+    return dict(spec.get("variants", DEFAULT_VARIANTS))
+
+
 @dataclass
 class Run:
-    """One (algo, seed) run of a study."""
+    """One (variant, seed) run of a study (a variant is an algo and its overrides)."""
 
-    algo: str
+    variant: str
     seed: int
     run_dir: Path
     log: Path
@@ -99,7 +112,13 @@ class Run:
 
     @property
     def label(self) -> str:
-        return f"{self.algo}_seed{self.seed}"
+        return f"{self.variant}_seed{self.seed}"
+
+    @property
+    def algo(self) -> str:
+        """The run's ``algo`` (the last ``algo=`` override; ``mspp`` by default)."""
+        algos = [o.split("=", 1)[1] for o in self.overrides if o.startswith("algo=")]
+        return algos[-1] if algos else "mspp"
 
 
 def display_path(path: Path | str) -> str:
@@ -147,7 +166,9 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--study", default=DEFAULT_STUDY, choices=sorted(STUDIES),
                         help="prepared study (default: %(default)s)")
-    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
+    parser.add_argument("--variants", "--algos", nargs="+", default=None, dest="variants",
+                        help="the study's variants to run (default: all; the default studies' "
+                             "variants are the algos mspp, dreamer, planet)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--workers", type=int, default=2,
                         help="runs at once, one process and one torch thread each "
@@ -169,7 +190,7 @@ def _order(runs: list[Run]) -> list[Run]:
     """Longest first (MSPP plans with several agents, PlaNet plans, Dreamer only acts),
     seeds interleaved, so that the pool finishes together and every algo gets seeds early."""
     cost = {"mspp": 0, "planet": 1, "dreamer": 2}
-    return sorted(runs, key=lambda r: (r.seed // 2, cost[r.algo], r.seed))
+    return sorted(runs, key=lambda r: (r.seed // 2, cost.get(r.algo, 0), r.seed))
 
 
 def _status(run: Run) -> str:
@@ -301,6 +322,44 @@ def _machine() -> str:
     return f"{model}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
 
 
+def reference_returns(out_dir: Path, config: dict, seeds: list[int]) -> dict[str, dict]:
+    """Mean return of every reference policy on each seed's evaluation episodes.
+
+    The episodes are those the runs evaluate on (the env seeded with the run's evaluation
+    seed, ``eval_episodes`` of them), so the numbers compare like with like. Cached in
+    ``<out_dir>/references.json`` (recomputed when the task, frame skip, episodes or seeds
+    differ).
+
+    Returns:
+        ``{policy: {seed: mean return}}``.
+    """
+    from mspp_torchrl.diagnostics import reference_policies
+    from mspp_torchrl.envs import make_env
+    from mspp_torchrl.evaluate import evaluate_policy
+    from mspp_torchrl.runs import eval_seed
+
+    key = {"env": config["env"], "frame_skip": config["frame_skip"],
+           "eval_episodes": config["eval_episodes"], "seeds": seeds}
+    cache = out_dir / "references.json"
+    if cache.is_file():
+        saved = json.loads(cache.read_text())
+        if saved.get("key") == key:
+            return {k: {int(s): v for s, v in d.items()} for k, d in saved["returns"].items()}
+    out: dict[str, dict] = {}
+    env = make_env(config["env"], frame_skip=config["frame_skip"], seed=0)
+    try:
+        for seed in seeds:
+            for name, policy in reference_policies(env).items():
+                result = evaluate_policy(env, policy, config["eval_episodes"],
+                                         seed=eval_seed(seed))
+                out.setdefault(name, {})[seed] = result["mean"]
+    finally:
+        env.close()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps({"key": key, "returns": out}, indent=2) + "\n")
+    return out
+
+
 def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command: str) -> Path:
     """Writes table.md, the plots and curves.csv from the runs' directories."""
     present = [r for r in runs if (r.run_dir / "metrics").is_dir()]
@@ -325,10 +384,11 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     per_seed_lines = []
     diagnostics = []
-    curves = reporting.aggregate_runs([r.run_dir for r in with_eval], grid=steps) \
+    curves = reporting.aggregate_runs([r.run_dir for r in with_eval], grid=steps,
+                                      labels=[r.variant for r in with_eval]) \
         if with_eval else {}
-    for algo in dict.fromkeys(r.algo for r in runs):
-        mine = [r for r in with_eval if r.algo == algo]
+    for algo in dict.fromkeys(r.variant for r in runs):
+        mine = [r for r in with_eval if r.variant == algo]
         summaries = {r.seed: summary_of[r.label] for r in mine}
         finished = [r for r in mine if summaries[r.seed].get("status") == "finished"]
         finals = [summaries[r.seed]["final_eval"]["return_mean"] for r in finished]
@@ -345,7 +405,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                           + ("" if n == len(mine) else f" (n={n})"))
         final = _fmt(float(np.mean(finals)), float(np.std(finals))) if finals else "–"
         wall = _fmt(float(np.mean(walls))) if walls else "–"
-        total = len([r for r in runs if r.algo == algo])
+        total = len([r for r in runs if r.variant == algo])
         lines.append(f"| {algo} | {len(finished)}/{total} | {final} | " + " | ".join(at)
                      + f" | {wall} |")
         for r in mine:
@@ -367,15 +427,19 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                 f" | {_fmt(_tail_mean(scalars, 'plan/predicted_return'), None, 1)}"
                 f" | {_fmt(_tail_mean(scalars, 'train/episode_return'), None, 1)}"
                 f" | {shares or '–'} |")
-    # Reference: the random-action seed episodes of every run (the same env and seeds).
-    seed_episodes = int(config.get("seed_episodes", 0))
-    random_returns = [float(v) for r in present
-                      for v in scalars_of[r.label].get(
-                          "train/episode_return", {"value": []})["value"][:seed_episodes]]
-    if random_returns:
-        lines += ["", f"Random actions (the first {seed_episodes} episodes of every run, "
-                      f"{len(random_returns)} episodes): return "
-                      f"{_fmt(float(np.mean(random_returns)), float(np.std(random_returns)))}."]
+    # Reference policies on the same evaluation episodes as the runs (every seed's own).
+    refs = reference_returns(out_dir, config, sorted({r.seed for r in runs})) if config else {}
+    for ref, per_seed in refs.items():
+        values = list(per_seed.values())
+        value = _fmt(float(np.mean(values)), float(np.std(values)))
+        lines.append(f"| {ref} (reference) | – | {value}" + " | –" * len(steps) + " | – |")
+    if refs:
+        best = max(refs, key=lambda k: np.mean(list(refs[k].values())))
+        lines += ["", "Reference policies: evaluated on each seed's evaluation episodes (the "
+                      "same initial states as the runs' evaluations, "
+                      f"{config.get('eval_episodes')} per seed). Best: **{best}** "
+                      f"({np.mean(list(refs[best].values())):.1f}); a learned policy is "
+                      "judged against it."]
     lines += ["", "## Per seed", "",
               "| algo | seed | status | last eval step | last eval return | best eval return |",
               "| --- | --- | --- | --- | --- | --- |", *per_seed_lines]
@@ -403,16 +467,20 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     table.write_text("\n".join(lines) + "\n")
     if with_eval:
         reporting.plot_runs([r.run_dir for r in with_eval], out_dir / "sample_efficiency.png",
-                            title=f"{spec['env']} ({spec['preset']} preset)")
-        rows = ["algo,seed,step,eval_return_mean,eval_return_std"]
+                            title=f"{spec['env']} ({spec['preset']} preset)",
+                            labels=[r.variant for r in with_eval],
+                            references={k: float(np.mean(list(v.values())))
+                                        for k, v in refs.items()})
+        rows = ["variant,seed,step,eval_return_mean,eval_return_std"]
         for r in with_eval:
             scalars = scalars_of[r.label]
             mean, std = scalars[reporting.EVAL_MEAN], scalars.get(reporting.EVAL_STD)
             stds = dict(zip(std["step"], std["value"])) if std is not None else {}
-            rows += [f"{r.algo},{r.seed},{int(s)},{v:.3f},{stds.get(s, float('nan')):.3f}"
+            rows += [f"{r.variant},{r.seed},{int(s)},{v:.3f},{stds.get(s, float('nan')):.3f}"
                      for s, v in zip(mean["step"], mean["value"])]
         (out_dir / "curves.csv").write_text("\n".join(rows) + "\n")
-        mspp = [r.run_dir for r in with_eval if r.algo == "mspp"]
+        mspp = [r.run_dir for r in with_eval if r.algo == "mspp"
+                and r.variant == next(v.variant for v in with_eval if v.algo == "mspp")]
         if mspp:
             try:
                 reporting.plot_topk_shares(mspp, out_dir / "topk_shares.png")
@@ -444,15 +512,23 @@ def main(argv: list[str] | None = None) -> int:
     name = args.name or (args.study if not args.env else
                          f"{args.study}_{args.env.replace(':', '-')}")
     out_dir = args.results_dir / name
+    variants = study_variants(spec)
+    chosen = args.variants or list(variants)
+    unknown = [v for v in chosen if v not in variants]
+    if unknown:
+        print(f"--variants {unknown[0]}: not a variant of study {args.study!r} (choose from "
+              f"{', '.join(variants)})", file=sys.stderr)
+        return 2
     runs = [
-        Run(algo, seed, out_dir / "runs" / f"{algo}_seed{seed}",
-            out_dir / "logs" / f"{algo}_seed{seed}.log",
-            _merge([f"env={spec['env']}", f"algo={algo}", f"seed={seed}",
-                    f"preset={spec['preset']}", f"total_env_steps={spec['total_env_steps']}",
+        Run(variant, seed, out_dir / "runs" / f"{variant}_seed{seed}",
+            out_dir / "logs" / f"{variant}_seed{seed}.log",
+            _merge([f"env={spec['env']}", f"seed={seed}", f"preset={spec['preset']}",
+                    f"total_env_steps={spec['total_env_steps']}",
                     *([] if spec["preset"] == "paper" else ["num_threads=1"]),
-                    *COMMON_OVERRIDES, *spec["overrides"], *args.overrides,
-                    f"runs_root={(out_dir / 'runs').resolve()}", f"name={algo}_seed{seed}"]))
-        for algo in args.algos for seed in args.seeds
+                    *COMMON_OVERRIDES, *spec["overrides"], *variants[variant],
+                    *args.overrides, f"runs_root={(out_dir / 'runs').resolve()}",
+                    f"name={variant}_seed{seed}"]))
+        for variant in chosen for seed in args.seeds
     ]
     command = display_command(list(argv if argv is not None else sys.argv[1:]))
     if args.dry_run:

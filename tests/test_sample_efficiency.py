@@ -106,12 +106,19 @@ def test_report_numbers_are_hand_computable(study, tmp_path):
     # Dreamer: 10k interpolated 50 + 100 * 2500/17500; 50k not reached yet.
     assert rows["dreamer"].startswith("| dreamer | 0/1 | – | 64.3 ± 0.0 | 150.0 ± 0.0 | – |")
     assert "0.75 / 0.25" in table  # top-K shares of the MSPP runs
+    # The reference policies on the seeds' own evaluation episodes (2 each, frame skip 2).
+    refs = json.loads((tmp_path / "out" / "references.json").read_text())["returns"]
+    assert set(refs) == {"zero", "random", "scripted"} and set(refs["zero"]) == {"0", "1"}
+    zero = sum(refs["zero"].values()) / 2
+    assert 650 < zero < 850 and min(refs["scripted"].values()) > 990
+    assert f"| zero (reference) | – | {zero:.1f} ± " in table
+    assert "Best: **scripted**" in table
     assert "Command: `python x.py`" in table
     out = tmp_path / "out"
     assert (out / "sample_efficiency.png").stat().st_size > 0
     assert (out / "topk_shares.png").stat().st_size > 0
     curves = (out / "curves.csv").read_text().splitlines()
-    assert curves[0] == "algo,seed,step,eval_return_mean,eval_return_std"
+    assert curves[0] == "variant,seed,step,eval_return_mean,eval_return_std"
     assert "mspp,1,12500,400.000,1.000" in curves and len(curves) == 1 + 4 + 4 + 2
 
 
