@@ -171,6 +171,11 @@ class TrainConfig:
         "paper).",
         0.0,
     )
+    return_norm: bool = _help(
+        "Divide the actor objective by max(1, S), S a moving 5-95 percentile range of the "
+        "lambda-returns (DreamerV3), so actor_entropy is relative to the return scale.",
+        False,
+    )
     pretrain_updates: int = _help(
         "Extra update steps right after the seed episodes, before the first trained episode "
         "(0: none, Algorithm 2).",

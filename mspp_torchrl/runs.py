@@ -223,6 +223,7 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
             actor_hidden=cfg.actor_hidden, value_hidden=cfg.actor_hidden,
             init_std=cfg.actor_init_std, min_std=cfg.actor_min_std,
             mean_scale=cfg.actor_mean_scale, entropy_coef=cfg.actor_entropy,
+            return_norm=cfg.return_norm,
         ).to(dev)
     value_fn = None
     if cfg.planner_value != "none":

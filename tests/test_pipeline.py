@@ -282,3 +282,61 @@ LEARNING_OVERRIDES = (
     "hidden_dim=64", "belief_dim=64", "embedding_dim=64", "state_dim=16", "eval_every=100",
     "eval_episodes=3",
 )
+
+
+def test_update_step_imagines_from_a_subset_of_start_states(monkeypatch):
+    """imagination_starts: a random subset of the B x L posterior latents (without repeats)."""
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.objectives import PruningActorsLoss
+    from mspp_torchrl.pipeline import make_optimizers, update_step
+    from mspp_torchrl.runs import build_run
+
+    seen = []
+    original = PruningActorsLoss.imagine
+
+    def spy(self, state, belief, **kwargs):
+        seen.append((state.shape, state.clone()))
+        return original(self, state, belief, **kwargs)
+
+    monkeypatch.setattr(PruningActorsLoss, "imagine", spy)
+    torch.manual_seed(0)
+    for starts, expected in ((None, 80), (12, 12), (500, 80)):
+        run = build_run(make_config("debug", imagination_starts=starts), envs=False)
+        batch = _random_batch(run)
+        update_step(run, make_optimizers(run), batch)
+        shape, state = seen[-1]
+        assert shape == (expected, run.cfg.state_dim)
+        posterior = batch["next", "state"].reshape(-1, run.cfg.state_dim)
+        # Every start state is one of the batch's posterior states, none twice.
+        match = (state[:, None] == posterior[None]).all(-1)
+        assert bool(match.any(1).all()) and len({int(i) for i in match.float().argmax(1)}) == (
+            expected)
+
+
+def _random_batch(run):
+    from tensordict import TensorDict
+
+    b, length = run.cfg.batch_size, run.cfg.seq_len
+    return TensorDict({
+        "observation": torch.randn(b, length, 5), "action": torch.rand(b, length, 1) * 2 - 1,
+        "next": {"observation": torch.randn(b, length, 5), "reward": torch.rand(b, length, 1)},
+    }, [b, length])
+
+
+def test_pretrain_updates_come_before_the_first_trained_episode(tmp_path):
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.pipeline import train
+
+    threads = torch.get_num_threads()
+    try:
+        summary = train(make_config("debug", algo="planet", pretrain_updates=7, video=False,
+                                    progress=False, runs_root=str(tmp_path), name="p"))
+    finally:
+        torch.set_num_threads(threads)
+    cfg = summary["config"]
+    trained = summary["episodes"] - cfg["seed_episodes"]
+    assert summary["updates"] == 7 + cfg["collect_interval"] * trained
+    # The first update phase (logged at the first trained episode) averaged 7 + C updates:
+    # its world-model losses exist from that episode on, not before.
+    reco = (tmp_path / "p" / SCALARS / "train" / "loss_model_reco.csv").read_text().split()
+    assert [int(line.split(",")[0]) for line in reco][0] == 125 * (cfg["seed_episodes"] + 1)

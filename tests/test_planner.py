@@ -349,3 +349,47 @@ def test_fast_elu_matches_elu():
     x = torch.cat([torch.randn(10_000) * 5, torch.tensor([0.0, -1e-8, 1e-8, -80.0, 80.0])])
     torch.testing.assert_close(_fast_elu(x.clone()), torch.nn.functional.elu(x),
                                atol=1e-7, rtol=1e-6)
+
+
+def test_smoothing_blends_the_refit_with_the_previous_distribution():
+    """Eq. 29: mu_u = alpha mu_elite + (1 - alpha) mu_{u-1}, from iteration 0's candidates."""
+    from mspp_torchrl.planners.mspp import MSPPPlanner as Planner
+
+    torch.manual_seed(0)
+    plain = _planner(mode="planet", planning_horizon=2, optim_steps=1, num_candidates=64,
+                     top_k=8, smoothing=1.0)
+    smooth = _planner(mode="planet", planning_horizon=2, optim_steps=1, num_candidates=64,
+                      top_k=8, smoothing=0.25)
+    s0, h0 = torch.zeros(1, 2), GOAL.view(1, 2)
+    torch.manual_seed(3)
+    a_plain, _ = plain.plan(s0, h0)
+    torch.manual_seed(3)
+    candidates, _ = Planner._initial_candidates(smooth, s0, h0)  # the same first draw
+    torch.manual_seed(3)
+    a_smooth, _ = smooth.plan(s0, h0)
+    # One iteration: the output is the blend of the elite mean (the plain planner's output)
+    # and the mean of all 64 candidates, at weight 0.25.
+    expected = 0.25 * a_plain + 0.75 * candidates[0, :, :].mean(1)
+    assert torch.allclose(a_smooth, expected, atol=1e-6)
+    # Still converges to the optimum with more iterations.
+    slow = _planner(mode="planet", optim_steps=15, smoothing=0.5)
+    assert (slow(_latents())["action"] - A_STAR).abs().max() < 0.05
+    with pytest.raises(ValueError, match="smoothing must lie in"):
+        _planner(mode="planet", smoothing=0.0)
+
+
+def test_agents_value_fn_reduces_over_agents():
+    from mspp_torchrl.objectives import PruningValues
+    from mspp_torchrl.planners import agents_value_fn
+
+    torch.manual_seed(0)
+    values = PruningValues(3, state_dim=2, belief_dim=2, hidden=8)
+    s, h = torch.randn(4, 2), torch.randn(4, 2)
+    all_v = values(s, h)  # [3, 4, 1]
+    assert torch.allclose(agents_value_fn(values)(s, h), all_v.mean(0))
+    assert torch.allclose(agents_value_fn(values, "max")(s, h), all_v.amax(0))
+    assert torch.allclose(agents_value_fn(values, "min")(s, h), all_v.amin(0))
+    with pytest.raises(ValueError, match="reduce must be one of"):
+        agents_value_fn(values, "median")
+    with pytest.raises(ValueError, match="PruningValues"):
+        agents_value_fn(nn.Linear(2, 2))

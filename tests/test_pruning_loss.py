@@ -293,3 +293,76 @@ def test_value_estimator_is_td_lambda_and_says_so(loss_fn):
         loss_fn.make_value_estimator(ValueEstimators.TD0)
     with pytest.raises(ValueError, match="value_network=None: only gamma and lmbda"):
         loss_fn.make_value_estimator(value_network=None)
+
+
+def test_squashed_entropy_matches_a_monte_carlo_estimate():
+    from mspp_torchrl.objectives import squashed_entropy
+
+    torch.manual_seed(0)
+    loc, scale = torch.tensor([0.3, -1.0]), torch.tensor([0.5, 1.5])
+    eps = torch.randn(200_000, 2)
+    u = loc + scale * eps
+    a = torch.tanh(u)
+    # log q(a) = log N(u) - log(1 - tanh(u)^2); the entropy is -E[log q(a)].
+    normal = torch.distributions.Normal(loc, scale)
+    log_q = normal.log_prob(u) - torch.log1p(-a.pow(2) + 1e-12)
+    expected = -log_q.sum(-1).mean()
+    got = squashed_entropy(loc.expand_as(u), scale.expand_as(u), u).mean()
+    assert float(got) == pytest.approx(float(expected), abs=2e-2)
+
+
+def test_entropy_bonus_and_health_metrics(world_model):
+    torch.manual_seed(0)
+    plain = PruningActorsLoss(world_model, repeats=(1, 2), horizon=4, actor_hidden=16,
+                              value_hidden=16, init_std=1.0)
+    bonus = PruningActorsLoss(world_model, repeats=(1, 2), horizon=4, actor_hidden=16,
+                              value_hidden=16, init_std=1.0, entropy_coef=0.5)
+    bonus.load_state_dict(plain.state_dict())
+    td = start_td(6)
+    noise = dict(action_noise=torch.randn(2, 6, 4, 2), prior_noise=torch.randn(2, 6, 4, 3))
+    im_plain = plain.imagine(td["state"], td["belief"], **noise)
+    im_bonus = bonus.imagine(td["state"], td["belief"], **noise)
+    a, b = plain.losses(im_plain), bonus.losses(im_bonus)
+    for r in (1, 2):
+        # The bonus subtracts entropy_coef * entropy from the actor loss, nothing else.
+        assert float(b[f"loss_actor_{r}"]) == pytest.approx(
+            float(a[f"loss_actor_{r}"]) - 0.5 * float(a[f"entropy_{r}"]), abs=1e-5)
+        assert float(b[f"loss_value_{r}"]) == pytest.approx(float(a[f"loss_value_{r}"]))
+    # The entropy's gradient reaches the actors only with the bonus.
+    assert im_bonus.entropy.requires_grad and not im_plain.entropy.requires_grad
+    # Health: at decision steps, pre-tanh loc/std means, |a| and the saturated share.
+    loc, scale = plain.actors(td["state"], td["belief"])
+    u = loc + scale * noise["action_noise"][:, :, 0]
+    assert float(a["actor_std_1"]) > 0 and 0 <= float(a["action_saturated_2"]) <= 1
+    first = im_plain.health[:, 0]  # agent i = 1 decides at every step; step 0 is from td
+    assert first.shape == (4,)
+    # Agent i = 2 decides at steps 0 and 2 only: its |a| mean is over those two steps.
+    steps = [0, 2]
+    expected = torch.stack([im_plain.action[1, :, t].abs().mean() for t in steps]).mean()
+    assert float(a["action_abs_2"]) == pytest.approx(float(expected), rel=1e-5)
+    assert float(torch.tanh(u[0]).abs().mean()) == pytest.approx(
+        float(im_plain.action[0, :, 0].abs().mean()), rel=1e-5)
+
+
+def test_return_normalisation_divides_by_the_percentile_range(world_model):
+    torch.manual_seed(0)
+    loss = PruningActorsLoss(world_model, repeats=(1,), horizon=3, actor_hidden=8,
+                             value_hidden=8, return_norm=True, return_decay=0.5)
+    td = start_td(5)
+    im = loss.imagine(td["state"], td["belief"])
+    target = lambda_return(im.reward, im.next_value, gamma=loss.gamma, lmbda=loss.lmbda)
+    flat = target.detach().reshape(-1)
+    spread = float(flat.quantile(0.95) - flat.quantile(0.05))
+    out = loss.losses(im)
+    # First call: S is the spread itself; the objective is divided by max(1, S).
+    assert float(loss.return_scale[0]) == pytest.approx(spread, rel=1e-5)
+    assert float(out["loss_actor_1"]) == pytest.approx(
+        -float(target.mean()) / max(1.0, spread), rel=1e-5)
+    # Second call: S <- 0.5 S + 0.5 spread (an EMA); in eval mode S is not updated.
+    loss.losses(im)
+    assert float(loss.return_scale[0]) == pytest.approx(spread, rel=1e-5)
+    loss.eval()
+    loss.return_scale.fill_(2.0)
+    loss.losses(im)
+    assert float(loss.return_scale[0]) == 2.0
+    assert "return_scale" in loss.state_dict()  # resumed runs continue with it

@@ -172,6 +172,10 @@ class PruningActorsLoss(LossModule):
         mean_scale: bound of the pre-tanh mean (Dreamer: 5).
         entropy_coef: weight of the action-entropy bonus in the actor loss
             (``-mean(V_lambda) - entropy_coef * entropy``; 0, the paper's Eq. 20, disables it).
+        return_norm: divide ``-mean(V_lambda)`` by ``max(1, S)``, S an exponential moving
+            average of the 5-95 percentile range of each agent's targets (DreamerV3), so that
+            ``entropy_coef`` is relative to the return scale.
+        return_decay: decay of that moving average.
 
     Raises:
         ValueError: for invalid repeats, a horizon < 1, or gamma / lmbda outside [0, 1].
@@ -223,6 +227,8 @@ class PruningActorsLoss(LossModule):
         min_std: float = 1e-4,
         mean_scale: float = 5.0,
         entropy_coef: float = 0.0,
+        return_norm: bool = False,
+        return_decay: float = 0.99,
     ):
         super().__init__()
         self.repeats = validate_repeats(repeats)
@@ -240,6 +246,14 @@ class PruningActorsLoss(LossModule):
         if not entropy_coef >= 0:
             raise ValueError(f"entropy_coef must be >= 0, got {entropy_coef!r}")
         self.entropy_coef = float(entropy_coef)
+        if not 0.0 <= return_decay < 1.0:
+            raise ValueError(f"return_decay must lie in [0, 1), got {return_decay!r}")
+        self.return_norm = bool(return_norm)
+        self.return_decay = float(return_decay)
+        # S of the return normalisation, one per agent (kept in the state dict: it is part of
+        # what a resumed run continues with).
+        self.register_buffer("return_scale", torch.ones(len(self.repeats)))
+        self.register_buffer("return_scale_init", torch.zeros((), dtype=torch.bool))
         # The world model is shared with its own loss and the planner: keep it out of this
         # module's parameters (and state_dict) so optimisers over loss.parameters() never
         # touch it.
@@ -414,6 +428,20 @@ class PruningActorsLoss(LossModule):
             imagination.reward, imagination.next_value, gamma=self.gamma, lmbda=self.lmbda
         )
         actor_loss = -target.mean(dim=(1, 2, 3))  # Eq. 20, one entry per agent
+        if self.return_norm:
+            # Deviation (DreamerV3): divide the objective by max(1, S), S an EMA of the 5-95
+            # percentile range of the targets, so the entropy weight does not depend on the
+            # task's reward scale. Adam makes the rescaling itself invisible.
+            with torch.no_grad():
+                flat = target.detach().reshape(self.n_agents, -1).float()
+                spread = flat.quantile(0.95, dim=1) - flat.quantile(0.05, dim=1)
+                if self.training:
+                    if bool(self.return_scale_init):
+                        self.return_scale.lerp_(spread, 1.0 - self.return_decay)
+                    else:
+                        self.return_scale.copy_(spread)
+                        self.return_scale_init.fill_(True)
+            actor_loss = actor_loss / self.return_scale.clamp_min(1.0)
         if self.entropy_coef > 0:  # deviation: entropy bonus (docs/deviations.md)
             actor_loss = actor_loss - self.entropy_coef * imagination.entropy
         value = imagination.value
