@@ -87,6 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     oracle.add_argument("--discount", type=float, default=0.99,
                         help="per-step discount of the score (with a value; 1 without)")
     oracle.add_argument("--smoothing", type=float, default=1.0, help="Eq. 29's alpha")
+    oracle.add_argument("--min-std", type=float, default=0.0, help="lower bound of the CEM std")
     oracle.add_argument("--limit", type=_positive("--limit"), default=None,
                         help="steps per episode (default: the whole episode)")
     run = sub.add_parser("run", parents=[common], formatter_class=fmt,
@@ -142,11 +143,12 @@ def oracle_settings(args) -> dict[str, Any]:
             planner = MSPPPlanner(
                 RSSMWorldModelEnv(oracle), mode="planet", planning_horizon=horizon,
                 optim_steps=args.optim_steps, num_candidates=args.candidates,
-                top_k=args.top_k, smoothing=args.smoothing, value_fn=value_fn,
+                top_k=args.top_k, smoothing=args.smoothing, min_std=args.min_std,
+                value_fn=value_fn,
                 discount=args.discount if value_fn is not None else 1.0,
             )
             name = (f"J{args.candidates}/K{args.top_k}/U{args.optim_steps}/H{horizon}"
-                    f" value={value}")
+                    f" value={value}" + (f" min_std={args.min_std}" if args.min_std else ""))
             t0 = time.time()
             result = evaluate_policy(env, OraclePolicy(env, planner), args.episodes,
                                      seed=args.seed, limit=args.limit)

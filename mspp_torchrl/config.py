@@ -201,6 +201,12 @@ class TrainConfig:
         1.0,
     )
     cem_min_std: float = _help("Lower bound of the CEM std (0: none, Algorithm 1).", 0.0)
+    planner_proposals: str = _help(
+        "Iteration 0 of the planner (algo=mspp): 'broadcast' (Algorithm 1: each agent's action "
+        "distribution at the current state, fresh noise per step) or 'rollout' (each agent's "
+        "policy rolled out in the world model, re-deciding every i steps).",
+        "broadcast",
+    )
     # -- evaluation, outputs, checkpoints ------------------------------------------------
     eval_every: int = _help("Evaluate every N training episodes (and at the end).", 10)
     eval_episodes: int = _help("Deterministic evaluation episodes per evaluation.", 5)
@@ -691,6 +697,9 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
         value = getattr(cfg, name)
         if not (isinstance(value, numbers.Real) and 0.0 < value <= 1.0):
             raise _fail(name, value, "must lie in (0, 1]")
+    if cfg.planner_proposals not in ("broadcast", "rollout"):
+        raise _fail("planner_proposals", cfg.planner_proposals,
+                    "choose one of broadcast, rollout")
     if cfg.planner_value not in PLANNER_VALUES:
         raise _fail("planner_value", cfg.planner_value,
                     f"choose one of {', '.join(PLANNER_VALUES)}")

@@ -87,6 +87,7 @@ def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
         num_candidates=cfg.num_candidates, top_k=cfg.top_k,
         exploration_noise=cfg.exploration_noise, min_std=cfg.cem_min_std,
         smoothing=cfg.cem_smoothing, discount=cfg.planning_discount,
+        proposals=cfg.planner_proposals,
     )
 
 

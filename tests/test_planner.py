@@ -393,3 +393,29 @@ def test_agents_value_fn_reduces_over_agents():
         agents_value_fn(values, "median")
     with pytest.raises(ValueError, match="PruningValues"):
         agents_value_fn(nn.Linear(2, 2))
+
+
+def test_rollout_proposals_follow_each_agents_repeat_schedule():
+    """proposals="rollout": agent k re-samples every repeats[k] steps; scores match _score."""
+    torch.manual_seed(0)
+    actors = FixedActors([[0.2, -0.3], [-0.5, 0.1]], scale=0.5, repeats=(1, 3))
+    planner = _planner(agents=actors, mode="mspp", planning_horizon=7, optim_steps=2,
+                       num_candidates=8, top_k=2, proposals="rollout", sample_prior=False)
+    s0, h0 = torch.zeros(1, 2), GOAL.view(1, 2)
+    actions, labels, returns = planner._rollout_candidates(s0, h0)  # [H, 1, 8, 2]
+    agent = planner.agent_of_candidate
+    for j in range(8):
+        seq = actions[:, 0, j]
+        changes = [t for t in range(1, 7) if not torch.equal(seq[t], seq[t - 1])]
+        if int(agent[j]) == 0:
+            assert changes == list(range(1, 7))  # repeat 1: a new sample every step
+        else:
+            assert changes == [3, 6]  # repeat 3: decisions at steps 0, 3, 6 only
+    assert torch.equal(labels[0].argmax(-1), agent)
+    # The returns computed on the way equal the planner's own scoring of those sequences.
+    assert torch.allclose(returns, planner._score(s0, h0, actions, sample=False), atol=1e-5)
+    # And a full plan still finds the analytic optimum from these proposals.
+    planner = _planner(agents=actors, mode="mspp", optim_steps=10, proposals="rollout")
+    assert (planner(_latents())["action"] - A_STAR).abs().max() < 0.05
+    with pytest.raises(ValueError, match="proposals must be one of"):
+        _planner(agents=actors, mode="mspp", proposals="sequence")

@@ -29,6 +29,7 @@ from torchrl.modules.planners.common import MPCPlannerBase
 
 __all__ = [
     "MODES",
+    "PROPOSALS",
     "FusedRSSM",
     "MSPPPlanner",
     "agents_value_fn",
@@ -38,6 +39,9 @@ __all__ = [
 
 #: The planner's modes: MSPP and the two baselines of the paper's Fig. 4.
 MODES = ("mspp", "planet", "dreamer")
+#: How iteration 0 draws from the agents (``mspp`` mode): Algorithm 1's distribution at the
+#: current state broadcast over the horizon, or each agent's policy rolled out in the model.
+PROPOSALS = ("broadcast", "rollout")
 
 ValueFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -326,7 +330,10 @@ class MSPPPlanner(MPCPlannerBase):
       possible across the agents; a candidate of agent k is ``a_tau = tanh(loc_k + scale_k *
       eps_tau)`` for every step tau of the horizon, where ``(loc_k, scale_k)`` is agent k's
       pre-tanh Gaussian at the *current* latent and ``eps_tau`` is fresh noise per step
-      (the agent's action distribution broadcast over the horizon, no policy rollout).
+      (the agent's action distribution broadcast over the horizon, no policy rollout);
+      with ``proposals="rollout"`` agent k's candidates instead follow its policy through
+      the world model, sampling ``tanh(loc + scale * eps)`` at the latent reached every
+      ``repeats[k]`` steps and repeating it in between (its pruning schedule, Eq. 19).
       ``mode="planet"``: N(0, I) clipped to the bounds (PlaNet's initial belief);
     * iterations u >= 1 (lines 11-13): N(mu, sigma^2) clipped to the bounds;
     * every candidate is rolled through the prior ``world_model.prior_step`` and scored by
@@ -391,6 +398,11 @@ class MSPPPlanner(MPCPlannerBase):
             Algorithm 1).
         smoothing: alpha of Eq. 29 in (0, 1]: weight of the elite refit against the previous
             sampling distribution (1: a plain refit, Algorithm 1).
+        proposals: iteration 0 in ``mspp`` mode: ``"broadcast"`` (Algorithm 1: agent k's
+            distribution at the current latent, fresh noise at every step of the horizon) or
+            ``"rollout"`` (agent k's policy rolled through the world model, sampling a new
+            action every ``repeats[k]`` steps and repeating it in between, Eq. 19: a
+            time-varying plan; a deviation, see ``docs/deviations.md``).
         value_fn: optional ``value_fn(state, belief) -> [..., 1]`` added at the horizon,
             e.g. ``lambda s, h: values(s, h).mean(0)`` for stacked ``PruningValues``.
         discount: per-step discount of the score (1: Algorithm 1's plain sum).
@@ -445,6 +457,7 @@ class MSPPPlanner(MPCPlannerBase):
         sample_prior: bool = True,
         keep_elites: bool = False,
         smoothing: float = 1.0,
+        proposals: str = "broadcast",
         value_fn: ValueFn | None = None,
         discount: float = 1.0,
         state_key: NestedKey = "state",
@@ -473,6 +486,8 @@ class MSPPPlanner(MPCPlannerBase):
         )
         if not 0 < smoothing <= 1:
             raise ValueError(f"smoothing must lie in (0, 1], got {smoothing!r}")
+        if proposals not in PROPOSALS:
+            raise ValueError(f"proposals must be one of {PROPOSALS}, got {proposals!r}")
         actors = _resolve_actors(agents)
         if mode in ("mspp", "dreamer") and actors is None:
             raise ValueError(f"agents must be given in mode {mode!r}, got None")
@@ -505,6 +520,7 @@ class MSPPPlanner(MPCPlannerBase):
         self.sample_prior = bool(sample_prior)
         self.keep_elites = bool(keep_elites)
         self.smoothing = float(smoothing)
+        self.proposals = proposals
         self.value_fn = value_fn
         self.discount = float(discount)
         self.state_key = unravel_key(state_key)
@@ -699,10 +715,47 @@ class MSPPPlanner(MPCPlannerBase):
             total = total + self.discount**horizon * value
         return total.view(n, cands)
 
+    def _rollout_candidates(self, s0, h0):
+        """Iteration 0 from policy rollouts (``proposals="rollout"``): agent k's candidates
+        follow its policy through the model, re-deciding every ``repeats[k]`` steps and
+        repeating its action in between (Eq. 19); they are scored on the way.
+
+        Returns actions ``[H, N, J, A]``, labels ``[N, J, n]`` and returns ``[N, J]``.
+        """
+        wm, n, cands = self.world_model, s0.shape[0], self.num_candidates
+        horizon, adim, rows = self.planning_horizon, self.low.shape[0], s0.shape[0] * cands
+        agent = self.agent_of_candidate.repeat(n)  # [rows]: row i * J + j uses agent[j]
+        repeats = torch.as_tensor(self.actors.repeats, device=s0.device)[agent]
+        state = s0.unsqueeze(1).expand(n, cands, s0.shape[-1]).reshape(rows, -1)
+        belief = h0.unsqueeze(1).expand(n, cands, h0.shape[-1]).reshape(rows, -1)
+        action = s0.new_zeros(rows, adim)
+        total, weight, actions = s0.new_zeros(rows), 1.0, []
+        pick = agent.view(1, rows, 1).expand(1, rows, adim)
+        for t in range(horizon):
+            decide = (t % repeats == 0).unsqueeze(-1)
+            loc, scale = self.actors(state, belief)  # every agent on every row: [n, rows, A]
+            loc, scale = loc.gather(0, pick)[0], scale.gather(0, pick)[0]
+            new = torch.tanh(loc + scale * torch.randn_like(loc))
+            action = self._clip(torch.where(decide, new, action))
+            actions.append(action)
+            noise = None if self.sample_prior else torch.zeros_like(state)
+            _, _, state, belief = wm.prior_step(state, belief, action, noise)
+            total.add_(wm.reward(state, belief).reshape(-1), alpha=weight)
+            weight *= self.discount
+        if self.value_fn is not None:
+            total = total + self.discount**horizon * self.value_fn(state, belief).reshape(-1)
+        labels = F.one_hot(self.agent_of_candidate, self.n_agents).to(s0.dtype).expand(
+            n, cands, self.n_agents)
+        return torch.stack(actions).view(horizon, n, cands, adim), labels, total.view(n, cands)
+
     def _cem(self, s0, h0, exploring: bool):
         n, k, horizon = s0.shape[0], self.top_k, self.planning_horizon
         adim = self.low.shape[0]
-        actions, labels = self._initial_candidates(s0, h0)
+        rollout = self.mode == "mspp" and self.proposals == "rollout"
+        if rollout:
+            actions, labels, first_returns = self._rollout_candidates(s0, h0)
+        else:
+            actions, labels = self._initial_candidates(s0, h0)
         share = share0 = None
         mean = std = elite = elite_returns = elite_labels = None
         for u in range(self.optim_steps):
@@ -712,7 +765,10 @@ class MSPPPlanner(MPCPlannerBase):
                 actions = self._clip(eps.mul_(std).add_(mean))
                 if share is not None:
                     labels = share.unsqueeze(1).expand(n, self.num_candidates, self.n_agents)
-            returns = self._score(s0, h0, actions, self.sample_prior)  # lines 6-7, 12-13
+            if u == 0 and rollout:
+                returns = first_returns  # scored while they were rolled out
+            else:
+                returns = self._score(s0, h0, actions, self.sample_prior)  # lines 6-7, 12-13
             if self.keep_elites and elite is not None:
                 actions = torch.cat([elite, actions], dim=2)
                 returns = torch.cat([elite_returns, returns], dim=1)
