@@ -42,11 +42,15 @@ def test_reference_policies_on_cartpole_balance_bracket_the_task(env):
         "zero"]
 
 
-def test_scripted_controller_swings_up():
-    env = make_env("dmc:cartpole-swingup", frame_skip=2, seed=0)
-    ret = evaluate_policy(env, CartpoleController(env.action_spec), 1, seed=0)["mean"]
-    env.close()
-    assert ret > 750  # zero action scores ~30 here
+@pytest.mark.parametrize(("frame_skip", "balance", "swingup"), [(2, 990, 750), (8, 990, 400)])
+def test_scripted_controller_balances_and_swings_up(frame_skip, balance, swingup):
+    for task, floor in (("balance", balance), ("swingup", swingup)):
+        env = make_env(f"dmc:cartpole-{task}", frame_skip=frame_skip, seed=0)
+        policy = reference_policies(env)["scripted"]
+        assert policy.frame_skip == frame_skip
+        ret = evaluate_policy(env, policy, 2, seed=0)["mean"]
+        env.close()
+        assert ret > floor, (task, frame_skip, ret)  # zero action: ~750 / ~0
 
 
 def test_scripted_controller_only_for_single_pole_cartpole():

@@ -10,7 +10,7 @@ uniform random actions score about 330 and a balancing controller about 1000.
   [`evaluate_policy`][mspp_torchrl.evaluate.evaluate_policy]);
 * [`CartpoleController`][mspp_torchrl.diagnostics.CartpoleController]: a scripted controller
   for the DMC cartpole tasks, from the state observation (a PD law on the pole angle and the
-  cart, plus an energy-pumping swing-up below ``cos(theta) = 0.8``).
+  cart near the top, an energy-pumping swing-up below).
 
 [`reference_policies`][mspp_torchrl.diagnostics.reference_policies] returns those that apply
 to an env. All three read only the observation and write ``"action"``, so they run in
@@ -86,16 +86,17 @@ class CartpoleController(_ActionPolicy):
 
     Reads the state observation ``[x, cos(theta), sin(theta), x_dot, theta_dot]`` (theta = 0
     upright). Near the top (``cos(theta) > switch``) a PD law
-    ``u = 10 sin(theta) + 3 theta_dot + x + x_dot`` balances the pole and centres the cart;
-    below it an energy pump ``u = 5 E theta_dot cos(theta) - 0.1 (x + x_dot / 2)`` with
-    ``E = 0.05 theta_dot^2 + cos(theta) - 1`` swings it up. Hand-tuned at frame skip 2: about
-    1000 on balance and 850 on swingup (see ``docs/results.md`` for the measured values on
-    the evaluation episodes).
+    ``u = 4 sin(theta) + theta_dot + 0.3 x + 0.6 x_dot`` balances the pole and centres the
+    cart; below it an energy pump ``u = a E theta_dot cos(theta) - k (x + x_dot / 2)`` with
+    ``E = j theta_dot^2 / 2 + cos(theta) - 1`` swings it up. The pump's constants depend on
+    how often the controller acts: ``(a, j, k, switch) = (5, 0.1, 0.1, 0.8)`` below frame skip
+    8, ``(2, 0.05, 0.1, 0.9)`` from 8 on (hand-tuned; the measured returns are in
+    ``docs/guides/diagnostics.md``).
 
     Args:
         action_spec: the env's action spec.
         observation_key: the state observation entry.
-        switch: ``cos(theta)`` above which the PD law acts.
+        frame_skip: simulator steps per agent step of the env it acts in.
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
@@ -107,16 +108,18 @@ class CartpoleController(_ActionPolicy):
     """
 
     def __init__(self, action_spec: Any, *, observation_key: str = "observation",
-                 switch: float = 0.8):
+                 frame_skip: int = 2):
         super().__init__(action_spec, observation_key=observation_key)
-        self.switch = float(switch)
+        self.frame_skip = int(frame_skip)
+        self.pump, self.inertia, self.centre, self.switch = (
+            (5.0, 0.1, 0.1, 0.8) if frame_skip < 8 else (2.0, 0.05, 0.1, 0.9))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.in_keys[0])
         x, c, s, xd, w = obs.unbind(-1)
-        pd = 10.0 * s + 3.0 * w + x + xd
-        energy = 0.05 * w * w + c - 1.0
-        pump = 5.0 * energy * w * c - 0.1 * (x + 0.5 * xd)
+        pd = 4.0 * s + w + 0.3 * x + 0.6 * xd
+        energy = 0.5 * self.inertia * w * w + c - 1.0
+        pump = self.pump * energy * w * c - self.centre * (x + 0.5 * xd)
         u = torch.where(c > self.switch, pd, pump).clamp(-1.0, 1.0)
         return tensordict.set("action", u.unsqueeze(-1).to(self.action_spec.dtype))
 
@@ -155,5 +158,6 @@ def reference_policies(env: Any) -> dict[str, TensorDictModuleBase]:
         "random": RandomPolicy(spec, observation_key=key),
     }
     if _is_dmc_cartpole(env):
-        policies["scripted"] = CartpoleController(spec, observation_key=key)
+        policies["scripted"] = CartpoleController(spec, observation_key=key,
+                                                  frame_skip=env.base_env.frame_skip)
     return policies
