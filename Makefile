@@ -1,5 +1,5 @@
-# `make demo` and `make test` (also: test-fast, lint, docs, bench, bench-study, clean-venv). Each
-# creates .venv if missing and installs the project (clean-venv removes it).
+# `make demo` and `make test` (also: test-fast, lint, docs, bench, bench-study, gpu-check,
+# clean-venv). Each creates .venv if missing and installs the project (clean-venv removes it).
 # CUDA users: make demo TORCH_SPEC="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
 PYTHON ?= python3
 VENV ?= .venv
@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 # Where `make bench` and `make bench-study` write their JSON (and the study its run folders).
 BENCH_OUT ?= bench-results
 
-.PHONY: demo test test-fast install lint docs bench bench-study clean-venv
+.PHONY: demo test test-fast install lint docs bench bench-study gpu-check clean-venv
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -46,8 +46,15 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_world_model.py --json $(BENCH_OUT)/bench_world_model.json
 	$(BIN)/python benchmarks/bench_planner.py --json $(BENCH_OUT)/bench_planner.json
 	$(BIN)/python benchmarks/bench_actors.py --json $(BENCH_OUT)/bench_actors.json
+	$(BIN)/python benchmarks/bench_phases.py --json $(BENCH_OUT)/bench_phases.json
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python benchmarks/bench_collect.py \
 		--json $(BENCH_OUT)/bench_collect.json
+
+# On a machine with a GPU: every benchmark on --device cuda plus a short paper-preset pixel run
+# (a few minutes), all figures in BENCH_OUT/gpu_check.json (install a CUDA torch: TORCH_SPEC).
+gpu-check: $(STAMP)
+	mkdir -p $(BENCH_OUT)
+	PYTHON=$(BIN)/python benchmarks/gpu_check.sh $(BENCH_OUT)/gpu_check.json
 
 # The sample-efficiency study at its default size (hours on a 2-core CPU; rerunning resumes),
 # then the acting ablation on its first MSPP run: runs and table under BENCH_OUT/cartpole-balance.

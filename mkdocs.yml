@@ -33,6 +33,7 @@ nav:
       - The MSPP planner: guides/planner.md
       - Presets and configuration: guides/presets.md
       - Run outputs, checkpoints and resume: guides/outputs.md
+      - Performance, precision and compile: guides/performance.md
       - Parallel and distributed collection: guides/distributed.md
       - Pruning policy theory (tabular): guides/tabular.md
       - MSPP in your TorchRL pipeline: guides/compose.md
@@ -48,6 +49,7 @@ nav:
       - mspp_torchrl.transforms: api/transforms.md
       - mspp_torchrl.objectives: api/objectives.md
       - mspp_torchrl.planners: api/planners.md
+      - mspp_torchrl.precision: api/precision.md
       - mspp_torchrl.policy: api/policy.md
       - mspp_torchrl.pipeline: api/pipeline.md
       - mspp_torchrl.collect: api/collect.md

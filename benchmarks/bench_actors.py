@@ -5,7 +5,8 @@ paper sizes (state 30, belief 200, hidden 200; actor and value MLPs 3 x 200, ELU
 
 - ``ours4``: [`PruningActorsLoss`][mspp_torchrl.objectives.PruningActorsLoss] with repeats (1, 2, 3,
   4): forward, one backward of the summed losses, per-agent grad clip (100), Adam steps
-  (lr 8e-5, eps 1e-7) for the stacked actors and the stacked values.
+  (lr 8e-5, eps 1e-7) for the stacked actors and the stacked values. Only the deciding
+  actors run at each imagined step (15 + 8 + 5 + 4 = 32 actor evaluations, not 60).
 - ``ours1``: the same with ``repeats=(1,)``.
 - ``torchrl1``: TorchRL's ``DreamerActorLoss`` + ``DreamerValueLoss`` for ONE actor, built as
   TorchRL's Dreamer example builds them (``DreamerEnv`` over a ``WorldModelWrapper`` of the
@@ -15,10 +16,11 @@ paper sizes (state 30, belief 200, hidden 200; actor and value MLPs 3 x 200, ELU
   forward/backward/clip/Adam). The env's prior *is* our world model's ``RSSMPrior`` and its
   reward module *is* our ``reward_head``, so both sides do the same dynamics work.
 
-Ratios (targets): (a) ``ours4 / torchrl1`` (<= 1.0x), (b) ``ours4 / ours1`` (<= 1.6x). Next to
-each, the ratio of GEMM work (multiply-accumulates of forward + backward, counted from the
-modules' weights, see `work_model`): four agents imagine four times as much, so at equal
-efficiency both ratios sit at that work ratio (4.0x; 3.59x if only deciding actors ran).
+Ratios (targets): (a) ``ours4 / torchrl1`` (<= 2.0x: each agent at half TorchRL's cost),
+(b) ``ours4 / ours1`` (<= 1.6x). Next to each, the ratio of GEMM work (multiply-accumulates of
+forward + backward, counted from the modules' weights, see `work_model`): four agents imagine
+four times as much, so at equal efficiency both ratios sit at that work ratio (3.59x with only
+the deciding actors; 4.0x when every actor runs at every step, ``ours4_all``).
 
 The variants are interleaved (ABCABC..., order rotated every round) so a change of load on a
 shared machine hits all of them alike; each figure is the median over the timed rounds
@@ -30,18 +32,21 @@ untimed calls per variant. Options:
   fixed-cost share 1.6x would need.
 - ``--profile``: ``torch.profiler`` tables of ours4 at the largest size (self CPU, by op and by
   op + input shape) and the phase split (imagine / losses / backward / clip + Adam).
-- ``--variants``: prototypes of changes, defined here (the package is not modified):
-  ``ours4_gather`` (only deciding actors run), ``ours4_stepwise`` (plus only the losses'
-  inputs kept: no ``Imagination``, no metrics), ``*_bf16`` (CPU bf16 autocast of the
-  forward, also for ours1 and torchrl1 so the ratios stay like for like).
+- ``--variants``: more variants: ``ours4_all`` (every actor at every step: the library before
+  only the deciding actors ran), ``ours4_stepwise`` (a prototype, defined here: only the
+  losses' inputs kept, no ``Imagination``, no metrics), the library's ``precision="bf16"``
+  (``ours4_bf16``, ``ours1_bf16``) and ``compile=True`` (``ours4_compile``,
+  ``ours4_bf16_compile``), and TorchRL's update under the same CPU bf16 autocast
+  (``torchrl1_bf16``, so the ratios can also be read like for like).
 - ``--malloc-no-mmap``: glibc ``mallopt`` so big tensors reuse heap pages (both sides).
+- ``--device``: the torch device (default ``cpu``; CUDA timings synchronise after each call).
 
 Usage::
 
     python benchmarks/bench_actors.py                      # 800 and 2500 start states
     python benchmarks/bench_actors.py --sizes 2500 --repeats 9 --json out.json
     python benchmarks/bench_actors.py --threads 1 --floor --profile \\
-        --variants ours4_gather ours4_stepwise
+        --variants ours4_all ours4_bf16 torchrl1_bf16
 """
 
 from __future__ import annotations
@@ -81,9 +86,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mspp_torchrl.functional import lambda_return  # noqa: E402
 from mspp_torchrl.objectives.pruning import (  # noqa: E402
-    _HALF_LOG_2PI_E,
+    SATURATION,
     Imagination,
     PruningActorsLoss,
+    squashed_entropy,
 )
 from mspp_torchrl.world_model.rssm import RSSMWorldModel  # noqa: E402
 
@@ -95,10 +101,10 @@ SEQ_LEN = 50  # L of a training batch; B = N / L
 
 # ----------------------------------------------------------------------------------------------
 # Shared inputs
-def make_world_model(action_dim: int, seed: int) -> RSSMWorldModel:
+def make_world_model(action_dim: int, seed: int, device: str = "cpu") -> RSSMWorldModel:
     """Paper-size RSSM (state 30, belief 200, hidden 200); only prior + reward head are used."""
     torch.manual_seed(seed)
-    return RSSMWorldModel(obs_shape=(5,), action_dim=action_dim)
+    return RSSMWorldModel(obs_shape=(5,), action_dim=action_dim).to(device)
 
 
 @torch.no_grad()
@@ -106,17 +112,24 @@ def make_start_states(wm: RSSMWorldModel, n: int, seed: int) -> TensorDict:
     """Posterior latents of a random [B, L] batch (flattened, first n) as imagination starts."""
     gen = torch.Generator().manual_seed(seed)
     batch = math.ceil(n / SEQ_LEN)
-    obs = torch.randn(batch, SEQ_LEN + 1, *wm.obs_shape, generator=gen)
-    action = torch.rand(batch, SEQ_LEN, wm.action_dim, generator=gen) * 2 - 1
+    device = next(wm.parameters()).device
+    obs = torch.randn(batch, SEQ_LEN + 1, *wm.obs_shape, generator=gen).to(device)
+    action = (torch.rand(batch, SEQ_LEN, wm.action_dim, generator=gen) * 2 - 1).to(device)
     post = wm.observe(wm.encode(obs), action)
     state = post.state.reshape(-1, wm.state_dim)[:n].contiguous()
     belief = post.belief.reshape(-1, wm.belief_dim)[:n].contiguous()
-    return TensorDict({"state": state, "belief": belief}, batch_size=[n])
+    return TensorDict({"state": state, "belief": belief}, batch_size=[n], device=device)
 
 
-def _autocast(bf16: bool):
-    """CPU bf16 autocast (AMX/AVX-512 bf16 GEMMs) when asked, else a no-op context."""
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
+def _autocast(bf16: bool, device: torch.device | str = "cpu"):
+    """bf16 autocast (CPU: AMX/AVX-512 bf16 GEMMs) when asked, else a no-op context."""
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16)
+
+
+def _sync(device: torch.device) -> None:
+    """Waits for the device's queued work (CUDA) so a timing covers it."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -127,11 +140,12 @@ class OursUpdate:
     def __init__(self, loss: PruningActorsLoss, *, bf16: bool = False):
         self.loss = loss
         self.bf16 = bf16
+        self.device = next(loss.parameters()).device
         self.actor_opt = torch.optim.Adam(loss.actor_parameters(), lr=LR, eps=EPS)
         self.value_opt = torch.optim.Adam(loss.value_parameters(), lr=LR, eps=EPS)
 
     def forward_losses(self, start: TensorDict) -> TensorDict:
-        with _autocast(self.bf16):
+        with _autocast(self.bf16, self.device):
             return self._forward_losses(start)
 
     def _forward_losses(self, start: TensorDict) -> TensorDict:
@@ -155,18 +169,17 @@ class OursUpdate:
             self.loss.clip_grad_norm_(CLIP)
             self.actor_opt.step()
             self.value_opt.step()
+        _sync(self.device)
 
 
-class GatherDecidersLoss(PruningActorsLoss):
-    """Prototype: at each imagined step run only the actors of the agents that decide.
+class AllActorsLoss(PruningActorsLoss):
+    """``PruningActorsLoss.imagine`` as it was before only the deciding actors ran.
 
-    ``PruningActorsLoss.imagine`` evaluates all n actors at every step and discards the
-    outputs of agents that repeat (60 actor evaluations for repeats 1-4, H = 15, of which 32
-    are used); their backward still runs (on zero gradients). This variant uses
-    ``PruningActors.forward(agents=...)`` on the deciding agents only and is otherwise
-    ``imagine`` step for step (reward and value heads per step, the same ``Imagination``
-    fields): same maths, same noise layout (entries at non-decision steps unused), so with the
-    same noise its losses equal the library's.
+    Every actor runs at every imagined step (60 actor evaluations for repeats 1-4, H = 15, of
+    which 32 are used) and the outputs of the agents that repeat are discarded with
+    ``torch.where`` (their backward still runs, on zero gradients). Same maths, same noise
+    layout: with the same noise its losses, metrics and gradients equal the library's (to
+    float rounding). Timed as ``ours4_all``: the "before" of the deciding-actors change.
     """
 
     def imagine(self, state, belief, *, action_noise=None, prior_noise=None) -> Imagination:
@@ -174,31 +187,31 @@ class GatherDecidersLoss(PruningActorsLoss):
         n, horizon = self.n_agents, self.horizon
         s = state.detach().reshape(1, -1, wm.state_dim).expand(n, -1, -1).contiguous()
         h = belief.detach().reshape(1, -1, wm.belief_dim).expand(n, -1, -1).contiguous()
-        num = s.shape[1]
+        num, dev = s.shape[1], s.device
         if action_noise is None:
-            action_noise = torch.randn(n, num, horizon, wm.action_dim)
+            action_noise = torch.randn(n, num, horizon, wm.action_dim, device=dev)
         if prior_noise is None:
-            prior_noise = torch.randn(n, num, horizon, wm.state_dim)
-        deciders = [torch.nonzero(self.decision[:, t]).flatten() for t in range(horizon)]
+            prior_noise = torch.randn(n, num, horizon, wm.state_dim, device=dev)
+        decision = self.decision.to(dev)
         states, beliefs, actions, rewards, next_values, values = [s], [h], [], [], [], []
-        entropy = torch.zeros(n)
+        entropy, health = torch.zeros(n, device=dev), torch.zeros(4, n, device=dev)
         action = s.new_zeros(n, num, wm.action_dim)
         with hold_out_net(wm):
             for tau in range(horizon):
-                idx = deciders[tau]
-                full = idx.numel() == n
-                agents = None if full else idx
-                s_in = s if full else s.index_select(0, idx)
-                h_in = h if full else h.index_select(0, idx)
-                loc, scale = self.actors(s_in, h_in, agent_dim=True, agents=agents)
-                noise = action_noise[:, :, tau] if full else action_noise[idx, :, tau]
-                new = torch.tanh(loc + scale * noise)
-                action = new if full else action.index_copy(0, idx, new)
+                loc, scale = self.actors(s, h, agent_dim=True)
+                u = loc + scale * action_noise[:, :, tau]
+                new = torch.tanh(u)
+                decide = decision[:, tau]
+                action = torch.where(decide.view(n, 1, 1), new, action)
+                with torch.set_grad_enabled(torch.is_grad_enabled() and self.entropy_coef > 0):
+                    ent = squashed_entropy(loc, scale, u).mean(-1)
+                entropy = entropy + torch.where(decide, ent, torch.zeros_like(ent))
                 with torch.no_grad():
-                    ent = (torch.log(scale) + _HALF_LOG_2PI_E).sum(-1) + torch.log1p(
-                        -new.pow(2) + 1e-6
-                    ).sum(-1)
-                    entropy.index_add_(0, idx, ent.mean(-1))
+                    step = torch.stack([
+                        loc.mean((1, 2)), scale.mean((1, 2)), new.abs().mean((1, 2)),
+                        (new.abs() > SATURATION).float().mean((1, 2)),
+                    ])
+                    health += torch.where(decide, step, torch.zeros_like(step))
                 values.append(self.values(s.detach(), h.detach(), agent_dim=True))
                 _, _, s, h = wm.prior_step(s, h, action, prior_noise[:, :, tau])
                 rewards.append(wm.reward(s, h))
@@ -207,7 +220,7 @@ class GatherDecidersLoss(PruningActorsLoss):
                 states.append(s)
                 beliefs.append(h)
                 actions.append(action)
-        entropy = entropy / self.decision.sum(-1).to(entropy.dtype)
+        count = self.decision.sum(-1).to(entropy.dtype)
         return Imagination(
             torch.stack(states, dim=-2),
             torch.stack(beliefs, dim=-2),
@@ -216,14 +229,15 @@ class GatherDecidersLoss(PruningActorsLoss):
             torch.stack(next_values, dim=-2),
             torch.stack(values, dim=-2),
             self.decision,
-            entropy,
+            entropy / count,
+            health / count,
         )
 
 
-class StepwiseHeadsLoss(GatherDecidersLoss):
-    """Prototype: gather deciders *and* keep only what the losses need (no ``Imagination``).
+class StepwiseHeadsLoss(PruningActorsLoss):
+    """Prototype: only the deciding actors *and* only what the losses need (no ``Imagination``).
 
-    ``PruningActorsLoss`` (like ``GatherDecidersLoss``) keeps s_0..s_H, the beliefs and the
+    ``PruningActorsLoss`` keeps s_0..s_H, the beliefs and the
     actions of every step, stacks them into the ``Imagination`` and computes the entropy and
     ``imagined_return`` metrics. Here only what the losses need is kept: per step the reward,
     the held-out value of the next latent and the value of the detached current latent, each
@@ -239,10 +253,11 @@ class StepwiseHeadsLoss(GatherDecidersLoss):
         h = belief.detach().reshape(1, -1, wm.belief_dim).expand(n, -1, -1).contiguous()
         num = s.shape[1]
         if action_noise is None:
-            action_noise = torch.randn(n, num, horizon, wm.action_dim)
+            action_noise = torch.randn(n, num, horizon, wm.action_dim, device=s.device)
         if prior_noise is None:
-            prior_noise = torch.randn(n, num, horizon, wm.state_dim)
-        deciders = [torch.nonzero(self.decision[:, t]).flatten() for t in range(horizon)]
+            prior_noise = torch.randn(n, num, horizon, wm.state_dim, device=s.device)
+        deciders = [torch.nonzero(self.decision[:, t]).flatten().to(s.device)
+                    for t in range(horizon)]
         action = s.new_zeros(n, num, wm.action_dim)
         rewards, next_values, values = [], [], []
         with hold_out_net(wm):
@@ -284,6 +299,7 @@ class TorchRLUpdate:
 
     def __init__(self, wm: RSSMWorldModel, seed: int, *, bf16: bool = False):
         self.bf16 = bf16
+        self.device = device = next(wm.parameters()).device
         a_dim = wm.action_dim
         transition = TensorDictSequential(
             TensorDictModule(
@@ -300,15 +316,18 @@ class TorchRLUpdate:
             world_model=WorldModelWrapper(transition, reward),
             prior_shape=torch.Size([wm.state_dim]),
             belief_shape=torch.Size([wm.belief_dim]),
+            device=device,
         )
-        env.action_spec = Bounded(-1.0, 1.0, shape=(a_dim,))
+        env.action_spec = Bounded(-1.0, 1.0, shape=(a_dim,), device=device)
         env.observation_spec = Composite(
-            state=Unbounded(shape=(wm.state_dim,)), belief=Unbounded(shape=(wm.belief_dim,))
+            state=Unbounded(shape=(wm.state_dim,), device=device),
+            belief=Unbounded(shape=(wm.belief_dim,), device=device), device=device,
         )
         env.state_spec = Composite(
-            state=Unbounded(shape=(wm.state_dim,)), belief=Unbounded(shape=(wm.belief_dim,))
+            state=Unbounded(shape=(wm.state_dim,), device=device),
+            belief=Unbounded(shape=(wm.belief_dim,), device=device), device=device,
         )
-        env.reward_spec = Unbounded(shape=(1,))
+        env.reward_spec = Unbounded(shape=(1,), device=device)
         self.env = env
 
         torch.manual_seed(seed)
@@ -325,17 +344,17 @@ class TorchRLUpdate:
                 distribution_class=TanhNormal,
                 distribution_kwargs={"tanh_loc": True},
             ),
-        )
+        ).to(device)
         # Value: the example's 3 x hidden ELU MLP; its mean (see the reward comment).
         self.value = TensorDictModule(
             MLP(out_features=1, depth=3, num_cells=wm.hidden_dim, activation_class=torch.nn.ELU),
             in_keys=["state", "belief"],
             out_keys=["state_value"],
-        )
+        ).to(device)
         with torch.no_grad():  # materialise lazy layers
             probe = TensorDict(
                 {"state": torch.zeros(2, wm.state_dim), "belief": torch.zeros(2, wm.belief_dim)},
-                [2],
+                [2], device=device,
             )
             self.actor(probe.clone())
             self.value(probe.clone())
@@ -349,44 +368,53 @@ class TorchRLUpdate:
 
     def __call__(self, start: TensorDict) -> None:
         with record_function("torchrl/actor"):
-            with _autocast(self.bf16):
+            with _autocast(self.bf16, self.device):
                 actor_td, fake_data = self.actor_loss(start)
             self.actor_opt.zero_grad(set_to_none=True)
             actor_td["loss_actor"].backward()
             clip_grad_norm_(self.actor.parameters(), CLIP)
             self.actor_opt.step()
         with record_function("torchrl/value"):
-            with _autocast(self.bf16):
+            with _autocast(self.bf16, self.device):
                 value_td, _ = self.value_loss(fake_data)
             self.value_opt.zero_grad(set_to_none=True)
             value_td["loss_value"].backward()
             clip_grad_norm_(self.value.parameters(), CLIP)
             self.value_opt.step()
+        _sync(self.device)
 
 
-def _ours(cls, repeats, bf16=False):
-    return lambda wm, seed: OursUpdate(cls(wm, repeats=repeats, horizon=HORIZON), bf16=bf16)
+def _ours(cls, repeats, bf16=False, **library):
+    """A builder of our update: ``cls`` with ``repeats``; ``library`` are its own keyword
+    arguments (``precision``, ``compile``); ``bf16`` wraps a prototype in CPU autocast."""
+    return lambda wm, seed: OursUpdate(
+        cls(wm, repeats=repeats, horizon=HORIZON, **library).to(next(wm.parameters()).device),
+        bf16=bf16)
 
 
 _ALL4 = (1, 2, 3, 4)
+_DECISIONS4 = sum(math.ceil(HORIZON / r) for r in _ALL4)  # 15 + 8 + 5 + 4 = 32
 # name -> (builder(world_model, seed), number of agents, actor evaluations per start state)
 VARIANTS: dict[str, tuple[Callable, int, int]] = {
-    "ours4": (_ours(PruningActorsLoss, _ALL4), 4, 4 * HORIZON),
+    "ours4": (_ours(PruningActorsLoss, _ALL4), 4, _DECISIONS4),
     "ours1": (_ours(PruningActorsLoss, (1,)), 1, HORIZON),
     "torchrl1": (lambda wm, seed: TorchRLUpdate(wm, seed), 1, HORIZON),
 }
-_DECISIONS4 = sum(math.ceil(HORIZON / r) for r in _ALL4)  # 15 + 8 + 5 + 4 = 32
 PROTOTYPES: dict[str, tuple[Callable, int, int]] = {
-    "ours4_gather": (_ours(GatherDecidersLoss, _ALL4), 4, _DECISIONS4),
+    "ours4_all": (_ours(AllActorsLoss, _ALL4), 4, 4 * HORIZON),
     "ours4_stepwise": (_ours(StepwiseHeadsLoss, _ALL4), 4, _DECISIONS4),
-    "ours4_bf16": (_ours(PruningActorsLoss, _ALL4, bf16=True), 4, 4 * HORIZON),
+    "ours4_bf16": (_ours(PruningActorsLoss, _ALL4, precision="bf16"), 4, _DECISIONS4),
+    "ours4_compile": (_ours(PruningActorsLoss, _ALL4, compile=True), 4, _DECISIONS4),
+    "ours4_bf16_compile": (_ours(PruningActorsLoss, _ALL4, precision="bf16", compile=True), 4,
+                           _DECISIONS4),
     "ours4_stepwise_bf16": (_ours(StepwiseHeadsLoss, _ALL4, bf16=True), 4, _DECISIONS4),
-    "ours1_bf16": (_ours(PruningActorsLoss, (1,), bf16=True), 1, HORIZON),
+    "ours1_bf16": (_ours(PruningActorsLoss, (1,), precision="bf16"), 1, HORIZON),
     "torchrl1_bf16": (lambda wm, seed: TorchRLUpdate(wm, seed, bf16=True), 1, HORIZON),
 }
-# Which fp32 variant each prototype is compared with besides torchrl1 / ours1.
+# Which variant each prototype is compared with besides torchrl1 / ours1.
 _BASELINE = {"ours4_bf16": "ours4", "ours4_stepwise_bf16": "ours4_stepwise",
-             "ours1_bf16": "ours1", "torchrl1_bf16": "torchrl1"}
+             "ours1_bf16": "ours1", "torchrl1_bf16": "torchrl1", "ours4_compile": "ours4",
+             "ours4_bf16_compile": "ours4_bf16", "ours4_all": "ours4"}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -534,7 +562,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--action-dim", type=int, default=6, help="action size (6: cheetah/walker)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variants", nargs="*", default=[], choices=sorted(PROTOTYPES),
-                   help="also time these prototypes (changes to PruningActorsLoss, bf16)")
+                   help="also time these variants (the all-actors path, a prototype, bf16, "
+                        "compile)")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:<n>)")
     p.add_argument("--floor", action="store_true",
                    help="also time ours1/ours4 on 8 start states (batch-independent overhead) "
                         "and report the ratio (b) that 4x the batch work implies")
@@ -559,6 +589,7 @@ def main(argv: list[str] | None = None) -> dict:
         "tensordict": tensordict.__version__,
         "python": platform.python_version(),
         "threads": torch.get_num_threads(),
+        "device": args.device,
         "interop_threads": torch.get_num_interop_threads(),
         "cpu_count": os.cpu_count(),
         "malloc_no_mmap": malloc_tuned,
@@ -578,7 +609,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"{tensordict.__version__}, threads {torch.get_num_threads()}, H = {HORIZON}, "
           f"malloc_no_mmap {malloc_tuned}, load {result['loadavg_start']}")
 
-    wm = make_world_model(args.action_dim, args.seed)
+    wm = make_world_model(args.action_dim, args.seed, args.device)
     specs = dict(VARIANTS)
     specs.update({name: PROTOTYPES[name] for name in args.variants})
     updates = {}
@@ -630,7 +661,7 @@ def main(argv: list[str] | None = None) -> dict:
                   f"{r['max_s']:.3f})  {r['gemm_gmacs']:6.1f} GMAC  "
                   f"{r['gflops_per_s']:5.1f} GFLOP/s")
         print(f"  (a) ours4 / torchrl1  {fmt_ratio(med['ours4'], med['torchrl1'])}"
-              f"   target <= 1.0x   (GEMM work ratio {ratios['work_a_ours4_over_torchrl1']:.2f}x)")
+              f"   target <= 2.0x   (GEMM work ratio {ratios['work_a_ours4_over_torchrl1']:.2f}x)")
         print(f"  (b) ours4 / ours1     {fmt_ratio(med['ours4'], med['ours1'])}"
               f"   target <= 1.6x   (GEMM work ratio {ratios['work_b_ours4_over_ours1']:.2f}x)")
         print(f"      torchrl1 / ours1  {fmt_ratio(med['torchrl1'], med['ours1'])}")

@@ -11,6 +11,9 @@ engine of [`mspp_torchrl.collect`][mspp_torchrl.collect] exactly as ``train`` do
 * ``ray``: a persistent ``RayCollector`` with ``--workers`` actors on a local Ray cluster of
   ``--workers`` CPUs (skipped when ``ray`` is not installed).
 
+The policy computes in the run's ``--precision`` (default ``auto``, as ``mspp-train``),
+optionally with a compiled planner step (``--compile``), on ``--device`` (default ``cpu``).
+
 All engines are started first (the start-up: spawning workers or actors, building their envs,
 the first weight push; Ray: also starting the cluster; reported separately), then timed
 round-robin: in each of ``--rounds`` rounds every engine collects one episode per env
@@ -43,6 +46,7 @@ import torch
 
 from mspp_torchrl.collect import ParallelCollector, collect_sync_episode, make_env_factories
 from mspp_torchrl.config import PRESETS, make_config
+from mspp_torchrl.precision import resolve_precision
 from mspp_torchrl.runs import build_run
 
 
@@ -129,6 +133,10 @@ def main(argv: list[str] | None = None) -> dict:
                    help="timed rounds; each collects one episode per env with every engine")
     p.add_argument("--engines", default="sync,multi,ray")
     p.add_argument("--threads", type=int, default=1, help="torch threads of this process")
+    p.add_argument("--device", default="cpu", help="torch device of the policy (cpu, cuda)")
+    p.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
+                   help="the run's precision (default, as mspp-train: %(default)s)")
+    p.add_argument("--compile", action="store_true", help="compile the planner's step")
     p.add_argument("--json", type=str, default=None, help="write every figure to this file")
     args = p.parse_args(argv)
     for name in ("workers", "envs_per_worker", "rounds", "threads"):
@@ -141,7 +149,8 @@ def main(argv: list[str] | None = None) -> dict:
                 "sync,multi,ray")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    cfg = make_config(args.preset, algo="mspp", env=args.env)
+    cfg = make_config(args.preset, algo="mspp", env=args.env, device=args.device,
+                      precision=args.precision, compile=args.compile)
     if "ray" in names and importlib.util.find_spec("ray") is None:
         print("ray is not installed (pip install mspp_torchrl[ray]): skipping ray")
         names.remove("ray")
@@ -151,7 +160,8 @@ def main(argv: list[str] | None = None) -> dict:
                                 "planner": {k: getattr(cfg, k) for k in (
                                     "num_candidates", "top_k", "optim_steps",
                                     "planning_horizon", "repeats", "hidden_dim",
-                                    "belief_dim", "state_dim", "frame_skip")}},
+                                    "belief_dim", "state_dim", "frame_skip")}
+                                | {"precision": resolve_precision(cfg.precision, args.device)}},
         "load_average_before": os.getloadavg(),
         "engines": {},
     }

@@ -15,10 +15,17 @@ the machine's fp32 matmul rate is measured in the same run on a 2048 x 2048 prod
 The configurations are timed round-robin (one call each per round) so that a change in the
 machine's load hits all of them alike; the median over the rounds is reported.
 
+``--variants`` adds the planner's reduced-precision and compiled rollouts in ``mspp`` mode:
+``mspp_mspp_bf16`` (``precision="bf16"``), ``mspp_mspp_compile`` (``compile=True``) and
+``mspp_mspp_bf16_compile``; their first call (the compile, for the compiled ones) is timed
+on its own (``first_call_s``). ``--device cuda`` runs everything on a GPU (each call is
+synchronised; the matmul peak is then the GPU's fp32 rate).
+
 Usage::
 
     python benchmarks/bench_planner.py                 # paper sizes, H 12, U 10, J 1000, K 100
     python benchmarks/bench_planner.py --json out.json
+    python benchmarks/bench_planner.py --threads 1 --variants mspp_mspp_bf16 mspp_mspp_compile
     python benchmarks/bench_planner.py --horizon 2 --iterations 1 --candidates 8 --top-k 2 \\
         --state-dim 4 --belief-dim 8 --hidden-dim 8 --matmul-size 64   # a smoke run
 """
@@ -41,6 +48,18 @@ from mspp_torchrl.objectives.networks import PruningActors
 from mspp_torchrl.planners import MSPPPlanner
 from mspp_torchrl.world_model import RSSMWorldModel, RSSMWorldModelEnv
 
+#: Extra mspp-mode planners: name -> MSPPPlanner keyword arguments.
+VARIANTS = {
+    "mspp_mspp_bf16": dict(precision="bf16"),
+    "mspp_mspp_compile": dict(compile=True),
+    "mspp_mspp_bf16_compile": dict(precision="bf16", compile=True),
+}
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
 
 def step_flops(wm: RSSMWorldModel) -> int:
     """Matmul FLOPs of one imagined step (prior + reward head) for one candidate."""
@@ -57,15 +76,19 @@ def step_flops(wm: RSSMWorldModel) -> int:
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 
 
-def matmul_gflops(n: int = 2048, repeats: int = 10, clock: str = "wall") -> float:
-    """Median fp32 GFLOP/s of an ``n x n`` matmul on this machine."""
+def matmul_gflops(n: int = 2048, repeats: int = 10, clock: str = "wall",
+                  device: str | torch.device = "cpu") -> float:
+    """Median fp32 GFLOP/s of an ``n x n`` matmul on this machine (or ``device``)."""
     now = CLOCKS[clock]
-    a, b = torch.randn(n, n), torch.randn(n, n)
+    device = torch.device(device)
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
     a @ b
+    _sync(device)
     times = []
     for _ in range(repeats):
         t0 = now()
         a @ b
+        _sync(device)
         times.append(now() - t0)
     return 2 * n**3 / statistics.median(times) / 1e9
 
@@ -106,6 +129,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
                    help="wall time (default) or this process's CPU time, which with "
                    "--threads 1 discounts the time other processes hold the cores")
+    p.add_argument("--variants", nargs="*", default=[], choices=sorted(VARIANTS),
+                   help="also time these mspp-mode planners (bf16, compiled)")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:<n>)")
+    p.add_argument("--profile", nargs="*", default=[], metavar="NAME",
+                   help="print a torch.profiler table (self CPU) of one call of each of these "
+                        "configurations (e.g. cem_no_grad mspp_mspp_bf16)")
+    p.add_argument("--rows", type=int, default=20, help="rows of the profiler tables")
     p.add_argument("--json", type=str, default=None, help="write every figure to this file")
     args = p.parse_args(argv)
     for name in ("horizon", "iterations", "candidates", "top_k", "state_dim", "belief_dim",
@@ -121,38 +151,61 @@ def main(argv: list[str] | None = None) -> dict:
     torch.manual_seed(0)
     load_before = os.getloadavg()
 
+    device = torch.device(args.device)
     wm = RSSMWorldModel(obs_shape=(5,), action_dim=args.action_dim, state_dim=args.state_dim,
-                        belief_dim=args.belief_dim, hidden_dim=args.hidden_dim).eval()
-    env = RSSMWorldModelEnv(wm)
+                        belief_dim=args.belief_dim, hidden_dim=args.hidden_dim).eval().to(device)
+    env = RSSMWorldModelEnv(wm, device=device)
     td = TensorDict({"state": torch.randn(args.state_dim),
-                     "belief": torch.randn(args.belief_dim)}, [])
+                     "belief": torch.randn(args.belief_dim)}, [], device=device)
     sizes = dict(planning_horizon=args.horizon, optim_steps=args.iterations,
                  num_candidates=args.candidates, top_k=args.top_k)
     cem = CEMPlanner(env, args.horizon, args.iterations, args.candidates, args.top_k)
     planet = MSPPPlanner(env, mode="planet", **sizes)
     planet_generic = MSPPPlanner(env, mode="planet", fused=False, **sizes)
     actors = PruningActors((1, 2, 3, 4), state_dim=args.state_dim,
-                           belief_dim=args.belief_dim, action_dim=args.action_dim)
+                           belief_dim=args.belief_dim, action_dim=args.action_dim).to(device)
     mspp = MSPPPlanner(env, agents=actors, **sizes)
+    extra = {name: MSPPPlanner(env, agents=actors, **sizes, **VARIANTS[name])
+             for name in args.variants}
 
-    def no_grad(fn):
-        def call():
-            with torch.no_grad():
-                return fn(td.clone())
-        return call
+    def call(fn, grad=True):
+        def run():
+            with torch.set_grad_enabled(grad):
+                out = fn(td.clone())
+            _sync(device)
+            return out
+        return run
 
     calls = {
-        "cem_no_grad": no_grad(cem),
-        "cem_grad": lambda: cem(td.clone()),
-        "mspp_planet_fused": lambda: planet(td.clone()),
-        "mspp_planet_generic": lambda: planet_generic(td.clone()),
-        "mspp_mspp_fused": lambda: mspp(td.clone()),
+        "cem_no_grad": call(cem, grad=False),
+        "cem_grad": call(cem),
+        "mspp_planet_fused": call(planet),
+        "mspp_planet_generic": call(planet_generic),
+        "mspp_mspp_fused": call(mspp),
     }
-    peak_of = dict(n=args.matmul_size, repeats=args.matmul_repeats, clock=args.clock)
+    calls.update({name: call(planner) for name, planner in extra.items()})
+    first_call = {}
+    for name in args.variants:  # the compile happens here, outside the timed rounds
+        t0 = CLOCKS[args.clock]()
+        calls[name]()
+        first_call[name] = CLOCKS[args.clock]() - t0
+    peak_of = dict(n=args.matmul_size, repeats=args.matmul_repeats, clock=args.clock,
+                   device=device)
     peak_before = matmul_gflops(**peak_of)
     medians, samples = round_robin(calls, args.warmup, args.repeats, args.clock)
     peak_after = matmul_gflops(**peak_of)
     peak = max(peak_before, peak_after)
+    profiles = {}
+    for name in args.profile:
+        if name not in calls:
+            p.error(f"--profile {name}: not a timed configuration ({', '.join(calls)})")
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            calls[name]()
+        profiles[name] = prof.key_averages().table(sort_by="self_cpu_time_total",
+                                                   row_limit=args.rows)
+        print(f"Profile of one {name} call (self CPU):\n{profiles[name]}")
 
     per_step = step_flops(wm)
     cand_steps = args.candidates * args.horizon * args.iterations
@@ -173,6 +226,8 @@ def main(argv: list[str] | None = None) -> dict:
                           "peak": peak},
         "step_matmul_flops_per_candidate": per_step,
         "planning_call_gflop": {k: v / 1e9 for k, v in flops.items()},
+        "first_call_s": first_call,
+        "profiles": profiles,
         "seconds_per_action_median": medians,
         "seconds_per_action_min": {k: min(v) for k, v in samples.items()},
         "seconds_per_action_samples": samples,
@@ -183,6 +238,9 @@ def main(argv: list[str] | None = None) -> dict:
         },
         "ratio_vs_cem_grad": {
             k: v / medians["cem_grad"] for k, v in medians.items() if k.startswith("mspp")
+        },
+        "ratio_vs_mspp_fused": {
+            k: medians[k] / medians["mspp_mspp_fused"] for k in args.variants
         },
     }
     _report(result)
@@ -210,6 +268,9 @@ def _report(r: dict) -> None:
     for name in med:
         print(f"  {name:22s} {med[name] * 1e3:8.1f} ms/action (min {best[name] * 1e3:.1f})  "
               f"{gf[name]:7.1f} GFLOP/s  ({100 * frac[name]:.0f}% of peak)")
+    for name, first in r["first_call_s"].items():
+        print(f"  {name:22s} first call (compile, if any) {first:.1f} s; / mspp_mspp_fused = "
+              f"{r['ratio_vs_mspp_fused'][name]:.2f}x")
     for name in r["ratio_vs_cem_no_grad"]:
         print(f"  {name:22s} / cem_no_grad = {med[name] * 1e3:.1f} / "
               f"{med['cem_no_grad'] * 1e3:.1f} ms = {r['ratio_vs_cem_no_grad'][name]:.2f}x;"

@@ -30,8 +30,13 @@ reported, with the min and the load average. Run::
 
     python benchmarks/bench_world_model.py --json bench_world_model.json
 
+``--bf16`` adds two columns: ``ours_bf16`` (``WorldModelLoss(precision="bf16")``: the
+networks under bfloat16 autocast, the KL and the loss terms in float32) and ``torchrl_bf16``
+(TorchRL's update under the same autocast, like for like).
+
 Options: ``--cases states pixels``, ``--repeats-states``, ``--repeats-pixels``, ``--warmup``,
-``--threads``, ``--no-prototype``, ``--profile`` (torch.profiler table of one update of ours).
+``--threads``, ``--no-prototype``, ``--bf16``, ``--device`` (default ``cpu``; CUDA timings
+synchronise after each update), ``--profile`` (torch.profiler table of one update of ours).
 """
 
 from __future__ import annotations
@@ -281,24 +286,30 @@ def _data(batch: int, seq_len: int, pixels: bool, seed: int = 0) -> dict[str, to
     }
 
 
-def _step_fn(loss_fn, params, batch_of: Callable[[], TensorDict], split_output: bool):
+def _step_fn(loss_fn, params, batch_of: Callable[[], TensorDict], split_output: bool,
+             bf16: bool = False):
+    """One update; ``bf16`` runs the loss's forward under bfloat16 autocast (TorchRL's side,
+    which has no precision setting of its own)."""
     opt = torch.optim.Adam(params, lr=LR, eps=EPS)
+    device = params[0].device
 
     def step() -> float:
-        out = loss_fn(batch_of())
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            out = loss_fn(batch_of())
         if split_output:
             out = out[0]
-        loss = out["loss_model_reco"] + out["loss_model_reward"] + out["loss_model_kl"]
+        loss = (out["loss_model_reco"] + out["loss_model_reward"] + out["loss_model_kl"]).float()
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
         torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP)
         opt.step()
-        return float(loss.detach().sum())
+        return float(loss.detach().sum())  # (a device sync)
 
     return step
 
 
-def ours_update(data, pixels: bool, *, prototype: str | None = None):
+def ours_update(data, pixels: bool, *, prototype: str | None = None, precision: str = "fp32",
+                device: str | torch.device = "cpu"):
     """Our update; returns ``(step, parameter count, world model)``."""
     torch.manual_seed(0)
     wm = RSSMWorldModel(
@@ -308,12 +319,13 @@ def ours_update(data, pixels: bool, *, prototype: str | None = None):
         belief_dim=BELIEF,
         hidden_dim=HIDDEN,
         embedding_dim=EMBED,
-    )
+    ).to(device)
     if prototype is not None:
         wm.observe = prototype_observe(wm, precompute=PROTOTYPES[prototype])
-    loss_fn = _loss_class(prototype)(wm, free_nats=3.0)
+    kwargs = {} if prototype is not None else {"precision": precision}
+    loss_fn = _loss_class(prototype)(wm, free_nats=3.0, **kwargs)
     params = list(loss_fn.parameters())
-    batch = _our_batch(data, loss_fn.tensor_keys.observation)
+    batch = _our_batch(data, loss_fn.tensor_keys.observation).to(device)
     return _step_fn(loss_fn, params, lambda: batch, False), sum(p.numel() for p in params), wm
 
 
@@ -329,10 +341,12 @@ def _our_batch(data, key) -> TensorDict:
     )
 
 
-def torchrl_update(data, pixels: bool):
+def torchrl_update(data, pixels: bool, *, bf16: bool = False,
+                   device: str | torch.device = "cpu"):
     """TorchRL's update; returns ``(step, parameter count)``."""
     torch.manual_seed(0)
     world_model, obs_key = torchrl_world_model(pixels)
+    world_model = world_model.to(device)
     loss_fn = DreamerModelLoss(world_model)
     if not pixels:
         loss_fn.set_keys(pixels=obs_key, reco_pixels=f"reco_{obs_key}")
@@ -347,10 +361,11 @@ def torchrl_update(data, pixels: bool):
             "next": {obs_key: next_obs.contiguous(), "reward": data["reward"]},
         },
         batch_size=[b, seq_len],
-    )
+    ).to(device)
     params = list(world_model.parameters())
     # The loss renames ("next", "reward") on a shallow copy; hand it a fresh shallow copy.
-    return _step_fn(loss_fn, params, lambda: batch.copy(), True), sum(p.numel() for p in params)
+    return (_step_fn(loss_fn, params, lambda: batch.copy(), True, bf16=bf16),
+            sum(p.numel() for p in params))
 
 
 def check_prototype(data, pixels: bool, prototype: str) -> float:
@@ -387,19 +402,26 @@ def check_prototype(data, pixels: bool, prototype: str) -> float:
 
 # ------------------------------------------------------------------------------------------
 def run_case(
-    name: str, pixels: bool, batch: int, seq_len: int, repeats: int, warmup: int, prototype: bool
+    name: str, pixels: bool, batch: int, seq_len: int, repeats: int, warmup: int, prototype: bool,
+    bf16: bool = False, device: str = "cpu",
 ) -> dict:
     data = _data(batch, seq_len, pixels)
     variants: dict[str, Callable[[], float]] = {}
     params, checks = {}, {}
-    variants["ours"], params["ours"], _ = ours_update(data, pixels)
-    variants["torchrl"], params["torchrl"] = torchrl_update(data, pixels)
+    variants["ours"], params["ours"], _ = ours_update(data, pixels, device=device)
+    variants["torchrl"], params["torchrl"] = torchrl_update(data, pixels, device=device)
+    if bf16:
+        variants["ours_bf16"], params["ours_bf16"], _ = ours_update(
+            data, pixels, precision="bf16", device=device)
+        variants["torchrl_bf16"], params["torchrl_bf16"] = torchrl_update(
+            data, pixels, bf16=True, device=device)
     if prototype:
         for key in PROTOTYPES:
             if key in PIXEL_ONLY and not pixels:
                 continue
             checks[key] = check_prototype(data, pixels, key)
-            variants[key], params[key], _ = ours_update(data, pixels, prototype=key)
+            variants[key], params[key], _ = ours_update(data, pixels, prototype=key,
+                                                        device=device)
     for _ in range(warmup):
         for step in variants.values():
             step()
@@ -429,10 +451,12 @@ def run_case(
     }
 
 
-def profile_ours(pixels: bool, batch: int, seq_len: int, rows: int = 25) -> str:
+def profile_ours(pixels: bool, batch: int, seq_len: int, rows: int = 25,
+                 precision: str = "fp32", device: str = "cpu") -> str:
     from torch.profiler import ProfilerActivity, profile
 
-    step = ours_update(_data(batch, seq_len, pixels), pixels)[0]
+    step = ours_update(_data(batch, seq_len, pixels), pixels, precision=precision,
+                       device=device)[0]
     step()
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         step()
@@ -451,6 +475,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--states-batch", type=int, nargs=2, default=[50, 50], metavar=("B", "L"))
     parser.add_argument("--pixels-batch", type=int, nargs=2, default=[16, 50], metavar=("B", "L"))
     parser.add_argument("--no-prototype", dest="prototype", action="store_false")
+    parser.add_argument("--bf16", action="store_true",
+                        help="also time ours and TorchRL's update in bfloat16")
+    parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:<n>)")
     parser.add_argument("--profile", action="store_true", help="print a profile of ours")
     parser.add_argument("--json", type=str, default=None, help="write every figure here")
     args = parser.parse_args(argv)
@@ -461,6 +488,7 @@ def main(argv: list[str] | None = None) -> dict:
         "torch": torch.__version__,
         "torchrl": torchrl.__version__,
         "threads": torch.get_num_threads(),
+        "device": args.device,
         "cpu_count": os.cpu_count(),
         "machine": platform.machine(),
         "processor": platform.processor() or platform.uname().processor,
@@ -477,21 +505,26 @@ def main(argv: list[str] | None = None) -> dict:
         pixels = case == "pixels"
         batch, seq_len = args.pixels_batch if pixels else args.states_batch
         repeats = args.repeats_pixels if pixels else args.repeats_states
-        res = run_case(case, pixels, batch, seq_len, repeats, args.warmup, args.prototype)
+        res = run_case(case, pixels, batch, seq_len, repeats, args.warmup, args.prototype,
+                       bf16=args.bf16, device=args.device)
         results.append(res)
         med = res["median_s"]
         line = (
             f"{case:>6} {batch}x{seq_len}: ours {med['ours']:.3f} s, "
             f"torchrl {med['torchrl']:.3f} s, ours/torchrl {res['ratio_ours_over_torchrl']:.2f}"
         )
-        for key in PROTOTYPES if args.prototype else ():
+        for key in [*(["ours_bf16", "torchrl_bf16"] if args.bf16 else []),
+                    *(PROTOTYPES if args.prototype else ())]:
             if key not in med:
                 continue
             line += f" | {key} {med[key]:.3f} s ({res['ratio_over_torchrl'][key]:.2f}x)"
         line += f"  [median of {repeats}; load {res['loadavg_1min_before_after'][0]:.1f}]"
         print(line, flush=True)
         if args.profile:
-            print(profile_ours(pixels, batch, seq_len))
+            for precision in ("fp32", "bf16") if args.bf16 else ("fp32",):
+                print(f"Profile of ours ({precision}), {case}:")
+                print(profile_ours(pixels, batch, seq_len, precision=precision,
+                                   device=args.device))
     report = {**info, "total_wall_s": time.perf_counter() - t_start, "results": results}
     if args.json:
         with open(args.json, "w") as f:

@@ -42,6 +42,7 @@ __all__ = [
     "COLLECTORS",
     "LOGGERS",
     "PLANNER_VALUES",
+    "PRECISION_CHOICES",
     "PRESETS",
     "ConfigError",
     "TrainConfig",
@@ -64,6 +65,9 @@ LOGGERS = ("csv", "tensorboard", "wandb")
 COLLECTORS = ("sync", "multi", "ray")
 #: Terminal values of the planner's score (``planner_value``).
 PLANNER_VALUES = ("none", "mean", "max", "min")
+#: Values of ``precision`` (``"auto"``: chosen per device, see
+#: [`resolve_precision`][mspp_torchrl.precision.resolve_precision]).
+PRECISION_CHOICES = ("auto", "fp32", "bf16")
 
 _CONFIG_NAME = "mspp_train"
 
@@ -203,6 +207,21 @@ class TrainConfig:
     device: str = _help("'auto' (CUDA when present), 'cpu', 'cuda' or 'cuda:<n>'.", "auto")
     num_threads: int = _help("torch CPU threads; 0 = all cores.", 0)
     deterministic: bool = _help("torch.use_deterministic_algorithms (warn-only on CUDA).", True)
+    precision: str = _help(
+        "'fp32', 'bf16' (bfloat16 matrix products in the world-model update, imagination "
+        "and the planner's rollouts; losses, KL, lambda-returns, latents, optimiser state "
+        "and CEM statistics stay float32) or 'auto': on a CPU with native bfloat16 (AMX / "
+        "AVX512-BF16) bf16 for the update and fp32 for the planner (measured faster at the "
+        "cpu preset), fp32 elsewhere, CUDA included (not measured yet). Resolved at the "
+        "start of each session; summary.json records it.",
+        "auto",
+    )
+    compile: bool = _help(
+        "torch.compile the steps of the hot loops (imagination step, fused planner step); "
+        "the first calls of each shape compile (about a minute on a 2-core CPU; needs a C++ "
+        "compiler on CPU).",
+        False,
+    )
     progress: bool = _help("Show a tqdm progress bar over environment steps.", True)
     # -- collection (scale-out; docs/guides/distributed.md) ------------------------------
     collector: str = _help(
@@ -226,7 +245,7 @@ class TrainConfig:
 #: The collection fields change how the data are collected, not the algorithm, so they may
 #: change too (a run that collects with ``multi``/``ray`` is not bit-exact on resume anyway).
 RESUMABLE_OVERRIDES = (
-    "total_env_steps", "stop_after_episodes", "progress", "num_threads",
+    "total_env_steps", "stop_after_episodes", "progress", "num_threads", "compile",
     "collector", "num_workers", "envs_per_worker", "ray_address",
 )
 
@@ -235,7 +254,8 @@ _PAPER = {f.name: (f.default_factory() if f.default_factory is not dataclasses.M
           for f in dataclasses.fields(TrainConfig)
           if f.name not in ("env", "algo", "preset", "seed", "logger", "runs_root", "name",
                             "resume", "stop_after_episodes", "device", "num_threads",
-                            "deterministic", "progress", "collector", "num_workers",
+                            "deterministic", "precision", "compile", "progress",
+                            "collector", "num_workers",
                             "envs_per_worker", "ray_address")}
 
 #: Presets as data: each maps field names to the defaults it sets. ``paper`` is the paper's
@@ -591,6 +611,7 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
     ``2 <= top_k <= num_candidates``, ``num_candidates >= len(repeats)`` for ``mspp``,
     ``seq_len`` at most the episode length and the replay capacity, learning rates and
     clips, ``gamma``/``lmbda`` in [0, 1], ``device`` (CUDA present when asked for),
+    ``precision`` (``auto``, ``fp32`` or ``bf16``; bf16 on CUDA only where supported),
     ``logger`` (its package installed), ``image_size`` 64 for pixels, ``collector``,
     ``num_workers`` and ``envs_per_worker`` (1 each for ``sync``), ``ray_address`` (only
     with ``collector=ray``; the ``ray`` package installed).
@@ -691,6 +712,7 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
             raise _fail("logger", cfg.logger, f"the {package!r} package is not installed "
                         f"(pip install mspp_torchrl[{package}])")
     _check_device(cfg.device)
+    _check_precision(cfg)
     _check_collector(cfg)
     if check_env:
         _check_env(cfg)
@@ -720,6 +742,19 @@ def _check_collector(cfg: TrainConfig) -> None:
         if importlib.util.find_spec("ray") is None:
             raise _fail("collector", cfg.collector, "the 'ray' package is not installed "
                         "(pip install mspp_torchrl[ray])")
+
+
+def _check_precision(cfg: TrainConfig) -> None:
+    if cfg.precision not in PRECISION_CHOICES:
+        raise _fail("precision", cfg.precision, f"choose one of {', '.join(PRECISION_CHOICES)}")
+    if not isinstance(cfg.compile, bool):
+        raise _fail("compile", cfg.compile, "expected true or false")
+    if cfg.precision == "bf16" and cfg.device not in ("auto", "cpu"):
+        import torch
+
+        if not torch.cuda.is_bf16_supported():
+            raise _fail("precision", cfg.precision,
+                        f"device {cfg.device!r} has no bfloat16 support; use fp32")
 
 
 def _check_device(device: str) -> None:

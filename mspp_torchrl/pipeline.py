@@ -607,6 +607,8 @@ class _Session:
             "device": str(device) if device.type == "cpu" else
             f"{device} ({torch.cuda.get_device_name(device)})",
             "num_threads": torch.get_num_threads(),
+            "precision": self.run.precision,
+            "compile": self.cfg.compile,
             "wall_time_s": state.wall_time,
             "session_wall_time_s": time.time() - self.t_start,
             "seconds": dict(state.seconds),

@@ -70,23 +70,28 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
+def planner_kwargs(cfg: TrainConfig, device: str | torch.device | None = None) -> dict[str, Any]:
     """The keyword arguments of the run's [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner].
 
     Everything but ``world_model``, ``agents`` and ``value_fn``, read from the config (the
-    planner's mode is the config's ``algo``).
+    planner's mode is the config's ``algo``; its precision is the config's, ``"auto"``
+    resolved for the planner on ``device``, default the config's device).
 
     Examples:
         >>> from mspp_torchrl.config import make_config
         >>> kw = planner_kwargs(make_config("debug"))
-        >>> kw["mode"], kw["num_candidates"], kw["top_k"]
-        ('mspp', 32, 4)
+        >>> kw["mode"], kw["num_candidates"], kw["top_k"], kw["precision"], kw["compile"]
+        ('mspp', 32, 4, 'fp32', False)
     """
+    from mspp_torchrl.precision import resolve_precision
+
+    dev = resolve_device(cfg.device) if device is None else torch.device(device)
     return dict(
         mode=cfg.algo, planning_horizon=cfg.planning_horizon, optim_steps=cfg.optim_steps,
         num_candidates=cfg.num_candidates, top_k=cfg.top_k,
         exploration_noise=cfg.exploration_noise, min_std=cfg.cem_min_std,
         smoothing=cfg.cem_smoothing, discount=cfg.planning_discount,
+        precision=resolve_precision(cfg.precision, dev, "planner"), compile=cfg.compile,
     )
 
 
@@ -107,6 +112,10 @@ class Run:
         eval_env: the evaluation env (seed ``eval_seed(cfg.seed)``), or ``None``.
         obs_key: ``"observation"`` or ``"pixels"``.
         episode_limit: agent steps of a full episode.
+        precision: the precision of each part, ``{"update": ..., "planner": ...}``, each
+            ``"fp32"`` or ``"bf16"`` (the config's ``precision``, ``"auto"`` resolved per
+            part for ``device``, see
+            [`resolve_precision`][mspp_torchrl.precision.resolve_precision]).
         run_dir: the run directory (set by [`load_run`][mspp_torchrl.runs.load_run]).
         checkpoint: the loaded checkpoint (by ``load_run``), else ``None``.
     """
@@ -122,6 +131,8 @@ class Run:
     eval_env: Any
     obs_key: str
     episode_limit: int
+    precision: dict[str, str] = field(
+        default_factory=lambda: {"update": "fp32", "planner": "fp32"})
     run_dir: Path | None = None
     checkpoint: dict[str, Any] | None = field(default=None, repr=False)
 
@@ -140,7 +151,7 @@ class Run:
         """
         from mspp_torchrl.planners import MSPPPlanner
 
-        kwargs = dict(planner_kwargs(self.cfg), value_fn=self.planner.value_fn)
+        kwargs = dict(planner_kwargs(self.cfg, self.device), value_fn=self.planner.value_fn)
         kwargs.update(overrides)
         agents = self.agents if kwargs["mode"] != "planet" else None
         return MSPPPlanner(world_model=self.world_model, agents=agents, **kwargs).to(self.device)
@@ -200,6 +211,7 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
     from mspp_torchrl.objectives import PruningActorsLoss
     from mspp_torchrl.planners import MSPPPlanner, agents_value_fn
     from mspp_torchrl.policy import make_real_world_policy
+    from mspp_torchrl.precision import resolve_precision
     from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss
 
     if not isinstance(cfg, TrainConfig):
@@ -212,8 +224,10 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
         obs_shape=specs.obs_shape, action_dim=specs.action_dim, state_dim=cfg.state_dim,
         belief_dim=cfg.belief_dim, hidden_dim=cfg.hidden_dim, embedding_dim=cfg.embedding_dim,
     ).to(dev)
+    precision = {part: resolve_precision(cfg.precision, dev, part)
+                 for part in ("update", "planner")}
     world_model_loss = WorldModelLoss(world_model, free_nats=cfg.free_nats,
-                                      kl_balance=cfg.kl_balance)
+                                      kl_balance=cfg.kl_balance, precision=precision["update"])
     agents = None
     if cfg.algo != "planet":
         agents = PruningActorsLoss(
@@ -222,12 +236,13 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
             actor_hidden=cfg.actor_hidden, value_hidden=cfg.actor_hidden,
             init_std=cfg.actor_init_std, min_std=cfg.actor_min_std,
             mean_scale=cfg.actor_mean_scale, entropy_coef=cfg.actor_entropy,
+            precision=precision["update"], compile=cfg.compile,
         ).to(dev)
     value_fn = None
     if cfg.planner_value != "none":
         value_fn = agents_value_fn(agents.values, reduce=cfg.planner_value)
     planner = MSPPPlanner(world_model=world_model, agents=agents, value_fn=value_fn,
-                          **planner_kwargs(cfg)).to(dev)
+                          **planner_kwargs(cfg, dev)).to(dev)
     policy = make_real_world_policy(world_model, planner, observation_key=specs.obs_key)
 
     env = eval_env = None
@@ -241,7 +256,7 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
         env, eval_env = build(cfg.seed), build(eval_seed(cfg.seed))
     return Run(cfg=cfg, device=dev, world_model=world_model, world_model_loss=world_model_loss,
                agents=agents, planner=planner, policy=policy, env=env, eval_env=eval_env,
-               obs_key=specs.obs_key, episode_limit=specs.episode_limit)
+               obs_key=specs.obs_key, episode_limit=specs.episode_limit, precision=precision)
 
 
 def read_run_config(run_dir: str | Path) -> TrainConfig:

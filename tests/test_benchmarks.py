@@ -21,8 +21,8 @@ import pytest
 import torch
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-SCRIPTS = ["bench_actors", "bench_collect", "bench_planner", "bench_world_model", "diagnose",
-           "sample_efficiency"]
+SCRIPTS = ["bench_actors", "bench_collect", "bench_phases", "bench_planner", "bench_world_model",
+           "diagnose", "gpu_check", "sample_efficiency"]
 
 
 def _load(name: str):
@@ -68,7 +68,7 @@ def bench_actors():
 
 def test_bench_actors_tiny_run_with_the_prototypes(bench_actors, tmp_path, capsys):
     out = tmp_path / "actors.json"
-    variants = ["ours4_gather", "ours4_stepwise"]
+    variants = ["ours4_all", "ours4_stepwise", "ours4_bf16"]
     result = bench_actors.main(["--sizes", "16", "--repeats", "1", "--warmup", "0",
                                 "--threads", "1", "--variants", *variants,
                                 "--json", str(out)])
@@ -90,24 +90,28 @@ def test_bench_actors_tiny_run_with_the_prototypes(bench_actors, tmp_path, capsy
     for name in variants:
         _check_ratio(ratios[f"a_{name}_over_torchrl1"], med[name], med["torchrl1"])
         _check_ratio(ratios[f"b_{name}_over_ours1"], med[name], med["ours1"])
-    # The work model by hand: four agents do four times one agent's work (all 4 x 15 actor
-    # evaluations), the prototypes evaluate only the 15 + 8 + 5 + 4 = 32 deciding actors.
+    _check_ratio(ratios["ours4_all_over_ours4"], med["ours4_all"], med["ours4"])
+    _check_ratio(ratios["ours4_bf16_over_ours4"], med["ours4_bf16"], med["ours4"])
+    # The work model by hand: four agents evaluate only the 15 + 8 + 5 + 4 = 32 deciding
+    # actors; when every actor runs at every step (ours4_all), 4 x 15: four times one agent.
     model = result["work_model_macs_per_state_step"]
     rest = model["prior_fwd_bwd"] + model["reward_fwd_bwd"] + model["value_fwd_bwd"]
     one = 15 * (rest + model["actor_fwd_bwd"])
-    assert ratios["work_b_ours4_over_ours1"] == pytest.approx(4.0)
-    assert ratios["work_a_ours4_over_torchrl1"] == pytest.approx(4.0)
-    for name in variants:
-        expected = (4 * 15 * rest + 32 * model["actor_fwd_bwd"]) / one
-        assert ratios[f"work_{name}_over_ours1"] == pytest.approx(expected)
-    assert run["ours4"]["gemm_gmacs"] == pytest.approx(16 * 4 * one / 1e9)
+    deciding = (4 * 15 * rest + 32 * model["actor_fwd_bwd"]) / one
+    assert ratios["work_b_ours4_over_ours1"] == pytest.approx(deciding)
+    assert ratios["work_a_ours4_over_torchrl1"] == pytest.approx(deciding)
+    assert ratios["work_ours4_all_over_ours1"] == pytest.approx(4.0)
+    for name in ("ours4_stepwise", "ours4_bf16"):
+        assert ratios[f"work_{name}_over_ours1"] == pytest.approx(deciding)
+    assert run["ours4_all"]["gemm_gmacs"] == pytest.approx(16 * 4 * one / 1e9)
     printed = capsys.readouterr().out
-    assert "(a) ours4 / torchrl1" in printed and "ours4_gather: (a)" in printed
+    assert "(a) ours4 / torchrl1" in printed and "ours4_all: (a)" in printed
 
 
-@pytest.mark.parametrize("variant", ["GatherDecidersLoss", "StepwiseHeadsLoss"])
+@pytest.mark.parametrize("variant", ["AllActorsLoss", "StepwiseHeadsLoss"])
 def test_bench_actors_prototypes_equal_the_library(bench_actors, variant):
-    """Same weights, same noise: the prototypes' losses and gradients are the library's."""
+    """Same weights, same noise: the all-actors path's and the prototype's losses and
+    gradients are the library's (to float rounding)."""
     from mspp_torchrl.objectives import PruningActorsLoss
     from mspp_torchrl.world_model import RSSMWorldModel
 
@@ -120,7 +124,7 @@ def test_bench_actors_prototypes_equal_the_library(bench_actors, variant):
     state, belief = torch.randn(7, 4), torch.randn(7, 6)
     noise = dict(action_noise=torch.randn(3, 7, 5, 2), prior_noise=torch.randn(3, 7, 5, 4))
     expected = ref.losses(ref.imagine(state, belief, **noise))
-    if variant == "GatherDecidersLoss":
+    if variant == "AllActorsLoss":
         imag = proto.imagine(state, belief, **noise)
         assert imag._fields == ref.imagine(state, belief, **noise)._fields
         got = proto.losses(imag)
@@ -201,10 +205,10 @@ TINY_PLANNER = ["--horizon", "3", "--iterations", "2", "--candidates", "16", "--
 def test_bench_planner_tiny_run(tmp_path):
     bench = _load("bench_planner")
     out = tmp_path / "planner.json"
-    result = bench.main([*TINY_PLANNER, "--json", str(out)])
+    result = bench.main([*TINY_PLANNER, "--variants", "mspp_mspp_bf16", "--json", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
     names = ["cem_no_grad", "cem_grad", "mspp_planet_fused", "mspp_planet_generic",
-             "mspp_mspp_fused"]
+             "mspp_mspp_fused", "mspp_mspp_bf16"]
     med = result["seconds_per_action_median"]
     assert list(med) == names
     for name in names:
@@ -214,6 +218,11 @@ def test_bench_planner_tiny_run(tmp_path):
     for name in names[2:]:
         _check_ratio(result["ratio_vs_cem_no_grad"][name], med[name], med["cem_no_grad"])
         _check_ratio(result["ratio_vs_cem_grad"][name], med[name], med["cem_grad"])
+    _check_ratio(result["ratio_vs_mspp_fused"]["mspp_mspp_bf16"], med["mspp_mspp_bf16"],
+                 med["mspp_mspp_fused"])
+    assert list(result["first_call_s"]) == ["mspp_mspp_bf16"]
+    assert _positive(result["first_call_s"]["mspp_mspp_bf16"])
+    assert result["config"]["device"] == "cpu"
     peak = result["matmul_gflops"]
     assert peak["n"] == 32 and peak["peak"] == max(peak["before"], peak["after"]) > 0
     # Matmul FLOPs of one step by hand (2 a multiply-accumulate): prior projector [s, a] 5 -> 8
@@ -245,23 +254,122 @@ def test_bench_world_model_tiny_run(tmp_path):
     bench = _load("bench_world_model")
     out = tmp_path / "bench.json"
     args = ("--cases states pixels --repeats-states 1 --repeats-pixels 1 --warmup 0 "
-            "--states-batch 2 3 --pixels-batch 1 2 --threads 1").split()
+            "--states-batch 2 3 --pixels-batch 1 2 --threads 1 --bf16").split()
     report = bench.main([*args, "--json", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(report))
     assert [r["case"] for r in report["results"]] == ["states", "pixels"]
     assert [(r["batch"], r["seq_len"]) for r in report["results"]] == [(2, 3), (1, 2)]
     for res in report["results"]:
         med = res["median_s"]
-        assert set(med) >= {"ours", "torchrl", "ours+unbind", "ours+unbind+precompute"}
+        assert set(med) >= {"ours", "torchrl", "ours+unbind", "ours+unbind+precompute",
+                            "ours_bf16", "torchrl_bf16"}
         assert ("ours+unbind+onepass" in med) == (res["case"] == "pixels")
         for name, value in med.items():
             assert len(res["times_s"][name]) == 1 and _positive(value)
             _check_ratio(res["ratio_over_torchrl"][name], value, med["torchrl"])
         _check_ratio(res["ratio_ours_over_torchrl"], med["ours"], med["torchrl"])
-        assert set(res["prototype_max_rel_diff"]) == set(med) - {"ours", "torchrl"}
+        assert set(res["prototype_max_rel_diff"]) == set(med) - {
+            "ours", "torchrl", "ours_bf16", "torchrl_bf16"}
         assert all(0 <= diff < 1e-4 for diff in res["prototype_max_rel_diff"].values())
         # Same architectures and sizes on both sides: identical parameter counts.
         assert len(set(res["parameters"].values())) == 1, res["parameters"]
+
+
+# ------------------------------------------------------------------------------------------
+# bench_phases.py
+def test_bench_phases_at_the_debug_preset(tmp_path, capsys):
+    bench = _load("bench_phases")
+    out = tmp_path / "phases.json"
+    result = bench.main(["--preset", "debug", "--threads", "1", "--repeats", "2", "--warmup",
+                         "1", "--act-steps", "3", "--json", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    keys = [f"{phase}/{prec}/1" for phase in ("update", "act") for prec in ("fp32", "bf16")]
+    assert sorted(result["median_s"]) == sorted(keys)
+    for key in keys:
+        assert len(result["times_s"][key]) == 2 and _positive(result["median_s"][key])
+        assert result["min_s"][key] <= result["median_s"][key]
+    for phase in ("update", "act"):
+        _check_ratio(result["ratio_vs_fp32_eager"][f"{phase}/bf16/1"],
+                     result["median_s"][f"{phase}/bf16/1"],
+                     result["median_s"][f"{phase}/fp32/1"])
+        assert len(result["warmup_s"][f"{phase}/fp32"]) == 1
+    assert result["ratio_vs_one_thread"] == {}  # one thread count only
+    assert result["config"]["batch_size"] == 8 and result["config"]["repeats"] == [1, 2, 3, 4]
+    assert "update/bf16/1" in capsys.readouterr().out
+
+
+def test_bench_phases_refuses_bad_sizes(capsys):
+    bench = _load("bench_phases")
+    for argv, message in ((["--repeats", "0"], "--repeats=0: must be >= 1"),
+                          (["--threads", "0"], "--threads=[0]: every count must be >= 1")):
+        with pytest.raises(SystemExit) as exit_info:
+            bench.main(argv)
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------
+# gpu_check.py / gpu_check.sh: the CPU dry path (--device cpu --tiny)
+def _check_gpu_report(result: dict, parts: list[str]):
+    assert result["tiny"] is True and result["machine"]["device"] == "cpu"
+    assert result["errors"] == {}, result["errors"]
+    assert sorted(result["benchmarks"]) == sorted(p for p in parts if p != "train")
+    bench = result["benchmarks"]
+    assert bench["bench_actors"]["device"] == "cpu"
+    assert {"ours4", "ours4_all", "ours4_bf16"} <= set(bench["bench_actors"]["runs"]["16"])
+    assert "mspp_mspp_bf16" in bench["bench_planner"]["seconds_per_action_median"]
+    assert {"ours_bf16", "torchrl_bf16"} <= set(
+        bench["bench_world_model"]["results"][0]["median_s"])
+    assert bench["bench_phases"]["preset"] == "debug"
+    assert list(bench["bench_collect"]["engines"]) == ["sync"]
+    assert _positive(result["wall_s"])
+
+
+def test_gpu_check_dry_run_on_cpu_without_the_training_run(tmp_path):
+    check = _load("gpu_check")
+    out = tmp_path / "gpu.json"
+    result = check.main(["--device", "cpu", "--tiny", "--skip", "train", "--json", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    _check_gpu_report(result, [p for p in check.PARTS if p != "train"])
+    assert "train" not in result
+
+
+@pytest.mark.slow
+def test_gpu_check_sh_dry_path_with_the_pixel_run(tmp_path):
+    """The shell script's own command with --device cpu --tiny: every part, the tiny
+    paper-preset pixel run included (about a minute: it renders pixels on the CPU)."""
+    import os
+    import subprocess
+
+    out = tmp_path / "gpu.json"
+    script = BENCHMARKS / "gpu_check.sh"
+    assert os.access(script, os.X_OK)
+    # gpu_check.sh fixes --device cuda; its CPU twin is the same command with --device cpu.
+    text = script.read_text()
+    assert "benchmarks/gpu_check.py --device cuda --json" in text
+    proc = subprocess.run([sys.executable, str(BENCHMARKS / "gpu_check.py"), "--device", "cpu",
+                           "--tiny", "--json", str(out)], capture_output=True, text=True,
+                          timeout=900, cwd=BENCHMARKS.parent)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    from_module = _load("gpu_check")
+    _check_gpu_report(result, list(from_module.PARTS))
+    train = result["train"]
+    assert train["command"].startswith("mspp-train preset=paper ")
+    assert "video=false" in train["command"] and "total_env_steps=375" in train["command"]
+    assert train["env_steps"] == 375 and train["updates"] == 2 and train["device"] == "cpu"
+    assert set(train["seconds"]) == {"update", "collect", "evaluate"}
+    assert all(v > 0 for v in train["seconds"].values())
+    _check_ratio(train["seconds_per_update"], train["seconds"]["update"], train["updates"])
+
+
+def test_gpu_check_refuses_cuda_without_a_gpu(capsys):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    check = _load("gpu_check")
+    with pytest.raises(SystemExit) as exit_info:
+        check.main(["--device", "cuda", "--json", "unused.json"])
+    assert exit_info.value.code == 2
+    assert "--device=cuda: CUDA is not available" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import pytest
 
 from mspp_torchrl.config import (
     PRESETS,
+    RESUMABLE_OVERRIDES,
     ConfigError,
     TrainConfig,
     config_from_dict,
@@ -92,6 +93,7 @@ def test_config_round_trips_through_a_dict():
         ({"env": "dmc:nope-nothing"}, "env"),
         ({"env": "cartpole"}, "env"),
         ({"from_pixels": True, "image_size": 32}, "image_size"),
+        ({"precision": "fp16"}, "precision"),
     ],
 )
 def test_invalid_values_name_the_field(overrides, field):
@@ -262,3 +264,27 @@ def test_help_lists_every_field(capsys):
     for f in dataclasses.fields(TrainConfig):
         assert f"  {f.name}=" in out
     assert "--print-config" in out and "--cfg job" in out
+
+
+def test_precision_auto_is_resolved_per_device_and_reaches_every_component():
+    from mspp_torchrl.precision import native_bf16
+    from mspp_torchrl.runs import build_run, planner_kwargs
+
+    cfg = make_config("debug")
+    assert (cfg.precision, cfg.compile) == ("auto", False)  # machine fields, in no preset
+    assert all("precision" not in values for values in PRESETS.values())
+    with pytest.raises(ConfigError, match=r"^precision='fp16': choose one of auto, fp32, bf16$"):
+        validate_config(make_config("debug", precision="fp16"), check_env=False)
+    # auto: bf16 for the update where the CPU multiplies bfloat16 natively, the planner
+    # fp32 (its small matrices lose to the casts at the cpu preset's 100 candidates).
+    expected = "bf16" if native_bf16("cpu") else "fp32"
+    run = build_run(cfg, envs=False, device="cpu")
+    assert run.precision == {"update": expected, "planner": "fp32"}
+    assert (run.world_model_loss.precision, run.agents.precision) == (expected, expected)
+    assert run.planner.precision == run.planner.fused.precision == "fp32"
+    assert planner_kwargs(cfg, "cpu")["precision"] == "fp32"
+    run = build_run(make_config("debug", precision="bf16", compile=True), envs=False)
+    assert run.precision == {"update": "bf16", "planner": "bf16"}
+    assert (run.planner.fused.precision, run.agents.compile_steps,
+            run.planner.fused.compile_steps) == ("bf16", True, True)
+    assert "compile" in RESUMABLE_OVERRIDES and "precision" not in RESUMABLE_OVERRIDES

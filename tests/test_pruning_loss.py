@@ -293,3 +293,108 @@ def test_value_estimator_is_td_lambda_and_says_so(loss_fn):
         loss_fn.make_value_estimator(ValueEstimators.TD0)
     with pytest.raises(ValueError, match="value_network=None: only gamma and lmbda"):
         loss_fn.make_value_estimator(value_network=None)
+
+
+class _AllActorsLoss(PruningActorsLoss):
+    """``imagine`` as it was before only the deciding actors ran: every actor at every step,
+    the outputs of the agents that repeat discarded with ``torch.where``."""
+
+    def imagine(self, state, belief, *, action_noise=None, prior_noise=None):
+        from torchrl.objectives.utils import hold_out_net
+
+        from mspp_torchrl.objectives import Imagination, squashed_entropy
+        from mspp_torchrl.objectives.pruning import SATURATION
+
+        wm, n, horizon = self.world_model, self.n_agents, self.horizon
+        s = state.detach().reshape(1, -1, wm.state_dim).expand(n, -1, -1).contiguous()
+        h = belief.detach().reshape(1, -1, wm.belief_dim).expand(n, -1, -1).contiguous()
+        states, beliefs, actions, rewards, next_values, values = [s], [h], [], [], [], []
+        entropy, health = torch.zeros(n), torch.zeros(4, n)
+        action = s.new_zeros(n, s.shape[1], wm.action_dim)
+        with hold_out_net(wm):
+            for tau in range(horizon):
+                loc, scale = self.actors(s, h, agent_dim=True)
+                u = loc + scale * action_noise[:, :, tau]
+                new = torch.tanh(u)
+                decide = self.decision[:, tau]
+                action = torch.where(decide.view(n, 1, 1), new, action)
+                with torch.set_grad_enabled(torch.is_grad_enabled() and self.entropy_coef > 0):
+                    ent = squashed_entropy(loc, scale, u).mean(-1)
+                entropy = entropy + torch.where(decide, ent, torch.zeros_like(ent))
+                with torch.no_grad():
+                    step = torch.stack([
+                        loc.mean((1, 2)), scale.mean((1, 2)), new.abs().mean((1, 2)),
+                        (new.abs() > SATURATION).float().mean((1, 2)),
+                    ])
+                    health += torch.where(decide, step, torch.zeros_like(step))
+                values.append(self.values(s.detach(), h.detach(), agent_dim=True))
+                _, _, s, h = wm.prior_step(s, h, action, prior_noise[:, :, tau])
+                rewards.append(wm.reward(s, h))
+                with hold_out_net(self.values):
+                    next_values.append(self.values(s, h, agent_dim=True))
+                states.append(s)
+                beliefs.append(h)
+                actions.append(action)
+        count = self.decision.sum(-1).to(entropy.dtype)
+        stack = lambda xs: torch.stack(xs, dim=-2)  # noqa: E731
+        return Imagination(stack(states), stack(beliefs), stack(actions), stack(rewards),
+                           stack(next_values), stack(values), self.decision, entropy / count,
+                           health / count)
+
+
+@pytest.mark.parametrize("repeats,num,hidden,exact", [
+    # Per-agent blocks that fill whole AVX-512 registers (N * hidden, N * action_dim
+    # multiples of 32): bit for bit the all-actors path (the cpu preset on cartpole: N 512,
+    # hidden 100, action 1, is such a size).
+    ((1, 2, 3, 4), 64, 16, True),
+    ((2, 3), 64, 16, True),  # steps where no agent decides (tau = 1, 5, 7, ...)
+    # Other sizes: equal to float32 rounding. torch's vectorised elementwise kernels (ELU's
+    # expm1, tanh) compute a tensor's last partial register with scalar code, and which
+    # entries fall there depends on how many agents share the call.
+    ((1, 2, 3, 4), 11, 16, False),
+    ((1, 3, 4), 7, 9, False),
+])
+@pytest.mark.parametrize("entropy_coef", [0.0, 0.1])
+def test_only_deciding_actors_run_and_everything_equals_the_all_actors_path(
+        repeats, num, hidden, exact, entropy_coef):
+    torch.manual_seed(0)
+    wm = RSSMWorldModel(obs_shape=(4,), action_dim=2, state_dim=5, belief_dim=12,
+                        hidden_dim=16, embedding_dim=8)
+    sizes = dict(repeats=repeats, horizon=9, actor_hidden=hidden, value_hidden=hidden,
+                 init_std=1.0, entropy_coef=entropy_coef)
+    new, old = PruningActorsLoss(wm, **sizes), _AllActorsLoss(wm, **sizes)
+    old.load_state_dict(new.state_dict())
+    n = len(repeats)
+    state, belief = torch.randn(num, 5), torch.randn(num, 12)
+    noise = dict(action_noise=torch.randn(n, num, 9, 2), prior_noise=torch.randn(n, num, 9, 5))
+    imag = {k: loss.imagine(state, belief, **noise) for k, loss in (("new", new), ("old", old))}
+    out = {k: loss.losses(imag[k]) for k, loss in (("new", new), ("old", old))}
+    for k in out:
+        sum(v for name, v in out[k].items() if name.startswith("loss_")).backward()
+    check = torch.equal if exact else (
+        lambda a, b: torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6) is None)
+    assert set(out["new"].keys()) == set(out["old"].keys())
+    for key in out["old"].keys():  # losses, returns, entropy and actor-health metrics
+        assert check(out["new"][key], out["old"][key]), key
+    for field in imag["old"]._fields:
+        assert check(getattr(imag["new"], field), getattr(imag["old"], field)), field
+    for (name, p_new), p_old in zip(new.named_parameters(), old.parameters()):
+        assert check(p_new.grad, p_old.grad), name
+
+
+def test_the_schedule_runs_each_actor_at_its_decision_steps_only(loss_fn, monkeypatch):
+    """32 of the 60 actor evaluations of repeats 1-4 over H = 15 (here H = 7: 7 + 4 + 3 + 2
+    = 16 of 28), counted at the stacked network."""
+    calls = []
+    original = type(loss_fn.actors.net).forward
+
+    def counting(self, x, agents=None, **kwargs):
+        out = original(self, x, agents, **kwargs)
+        calls.append(out.shape[0])
+        return out
+
+    monkeypatch.setattr(type(loss_fn.actors.net), "forward", counting)
+    loss_fn.imagine(torch.randn(5, 3), torch.randn(5, 6))
+    actor_rows = calls[0::3]  # per step: the actors, then the two value calls
+    assert actor_rows == [int(loss_fn.decision[:, tau].sum()) for tau in range(H)]
+    assert sum(actor_rows) == sum(-(-H // r) for r in REPEATS) == 16

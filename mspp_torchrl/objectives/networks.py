@@ -44,19 +44,46 @@ class StackedMLP(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(n, w_in, w_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(n, 1, w_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor, agents: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, agents: torch.Tensor | slice | None = None, *,
+        frozen: bool = False,
+    ) -> torch.Tensor:
         """Applies network k to ``x[k]``; ``x`` is ``[n, *batch, in]``.
 
-        With ``agents`` (a 1-D index tensor of length m), ``x`` is ``[m, *batch, in]`` and row j
-        goes through network ``agents[j]`` only (the others are not computed).
+        Args:
+            x: the inputs, ``[n, *batch, in]`` (or ``[m, *batch, in]`` with ``agents``).
+            agents: optional subset of m networks: a 1-D index tensor (row j goes through
+                network ``agents[j]``) or a ``slice`` of the agent dim (a contiguous range,
+                whose weights are views, not copies). The other networks are not computed.
+            frozen: use the weights without recording their gradient (gradients still reach
+                ``x``), as ``torchrl.objectives.utils.hold_out_net`` does by switching
+                ``requires_grad`` off, but without changing the parameters, so that the call
+                can sit inside a compiled function.
+
+        Examples:
+            >>> net = StackedMLP(3, 4, 2, hidden=8, layers=1)
+            >>> x = torch.randn(3, 5, 4)
+            >>> torch.equal(net(x[1:3], slice(1, 3)), net(x)[1:3])
+            True
+            >>> torch.equal(net(x[[0, 2]], torch.tensor([0, 2])), net(x)[[0, 2]])
+            True
         """
-        m = self.n if agents is None else agents.numel()
+        if agents is None:
+            m = self.n
+        elif isinstance(agents, slice):
+            m = len(range(*agents.indices(self.n)))
+        else:
+            m = agents.numel()
         batch = x.shape[1:-1]
         h = x.reshape(m, -1, x.shape[-1])
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            if agents is not None:
+            if isinstance(agents, slice):
+                w, b = w[agents], b[agents]
+            elif agents is not None:
                 w, b = w.index_select(0, agents), b.index_select(0, agents)
+            if frozen:
+                w, b = w.detach(), b.detach()
             h = torch.baddbmm(b, h, w)
             if i < last:
                 h = F.elu(h)
@@ -125,7 +152,7 @@ class PruningActors(nn.Module):
         belief: torch.Tensor,
         *,
         agent_dim: bool = False,
-        agents: torch.Tensor | None = None,
+        agents: torch.Tensor | slice | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Pre-tanh ``(loc, scale)``, each ``[n, *batch, action_dim]``.
 
@@ -134,11 +161,18 @@ class PruningActors(nn.Module):
                 with ``agent_dim=True``.
             belief: same layout with ``belief_dim``.
             agent_dim: whether the inputs already carry the leading agent dim.
-            agents: optional index of a subset of m agents; the inputs then carry a leading
-                dim of size m (with ``agent_dim=True``) and so do the outputs.
+            agents: optional subset of m agents, an index tensor or a ``slice`` (see
+                [`StackedMLP.forward`][mspp_torchrl.objectives.StackedMLP.forward]);
+                the inputs then carry a leading dim of size m (with ``agent_dim=True``) and
+                so do the outputs.
         """
         x = torch.cat([state, belief], dim=-1)
-        m = self.n if agents is None else agents.numel()
+        if agents is None:
+            m = self.n
+        elif isinstance(agents, slice):
+            m = len(range(*agents.indices(self.n)))
+        else:
+            m = agents.numel()
         out = self.net(_per_agent(x, m, agent_dim), agents)
         mean, std = out.chunk(2, dim=-1)
         loc = self.mean_scale * torch.tanh(mean / self.mean_scale)
@@ -183,10 +217,15 @@ class PruningValues(nn.Module):
         self.net = StackedMLP(n, state_dim + belief_dim, 1, hidden=hidden, layers=layers)
 
     def forward(
-        self, state: torch.Tensor, belief: torch.Tensor, *, agent_dim: bool = False
+        self, state: torch.Tensor, belief: torch.Tensor, *, agent_dim: bool = False,
+        frozen: bool = False,
     ) -> torch.Tensor:
         """``[n, *batch, 1]`` values (inputs laid out as in
         [`PruningActors.forward`][mspp_torchrl.objectives.PruningActors.forward]).
+
+        With ``frozen=True`` the value parameters get no gradient (the inputs do), as under
+        ``hold_out_net(values)`` (see
+        [`StackedMLP.forward`][mspp_torchrl.objectives.StackedMLP.forward]).
         """
         x = torch.cat([state, belief], dim=-1)
-        return self.net(_per_agent(x, self.n, agent_dim))
+        return self.net(_per_agent(x, self.n, agent_dim), frozen=frozen)

@@ -23,6 +23,7 @@ from torchrl.objectives.utils import hold_out_net
 
 from mspp_torchrl.functional import lambda_return
 from mspp_torchrl.objectives.networks import PruningActors, PruningValues
+from mspp_torchrl.precision import autocast, check_precision, maybe_compile
 from mspp_torchrl.world_model.rssm import RSSMWorldModel
 
 __all__ = [
@@ -172,9 +173,18 @@ class PruningActorsLoss(LossModule):
         mean_scale: bound of the pre-tanh mean (Dreamer: 5).
         entropy_coef: weight of the action-entropy bonus in the actor loss
             (``-mean(V_lambda) - entropy_coef * entropy``; 0, the paper's Eq. 20, disables it).
+        precision: ``"fp32"`` or ``"bf16"``: with ``"bf16"`` the networks of imagination
+            (actors, values, prior, reward head) run under bfloat16 autocast; their outputs,
+            the latents carried from step to step, the lambda-returns, the losses and the
+            metrics stay float32 (see [`mspp_torchrl.precision`][mspp_torchrl.precision]).
+        compile: run the two per-step functions of ``imagine`` (the deciding actors; values,
+            prior step and reward head) through ``torch.compile``. The first calls compile
+            (one graph per set of deciding agents), the results equal the eager ones to
+            float rounding.
 
     Raises:
-        ValueError: for invalid repeats, a horizon < 1, or gamma / lmbda outside [0, 1].
+        ValueError: for invalid repeats, a horizon < 1, gamma / lmbda outside [0, 1], or an
+            unknown precision.
 
     Examples:
         >>> from mspp_torchrl.world_model import RSSMWorldModel
@@ -223,9 +233,17 @@ class PruningActorsLoss(LossModule):
         min_std: float = 1e-4,
         mean_scale: float = 5.0,
         entropy_coef: float = 0.0,
+        precision: str = "fp32",
+        compile: bool = False,
     ):
         super().__init__()
         self.repeats = validate_repeats(repeats)
+        self.precision = check_precision(precision)
+        if not isinstance(compile, bool):
+            raise ValueError(f"compile must be True or False, got {compile!r}")
+        self.compile_steps = compile
+        self._compiled = None
+        self._schedules: dict[str, list] = {}
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
         if not 0.0 <= gamma <= 1.0:
@@ -352,43 +370,45 @@ class PruningActorsLoss(LossModule):
             action_noise = torch.randn(n, num, horizon, wm.action_dim, device=s.device)
         if prior_noise is None:
             prior_noise = torch.randn(n, num, horizon, wm.state_dim, device=s.device)
-        decision = self.decision.to(s.device)
+        schedule = self._schedule(s.device)
+        decide_fn, heads_fn = self._step_functions()
 
         states, beliefs, actions, rewards, next_values, values = [s], [h], [], [], [], []
         entropy = torch.zeros(n, device=s.device)
         # Actor health at decision steps (detached sums; divided by the decision count below).
         health = torch.zeros(4, n, device=s.device)
         action = s.new_zeros(n, num, wm.action_dim)
-        with hold_out_net(wm):
+        with hold_out_net(wm), autocast(self.precision, s.device):
             for tau in range(horizon):
-                # Decide (Eq. 19): agents whose schedule says so take their actor's new action,
-                # the others keep theirs. All actors run in one stacked call (cheaper here than
-                # gathering the deciding agents); outputs that are not taken get no gradient.
-                loc, scale = self.actors(s, h, agent_dim=True)
-                u = loc + scale * action_noise[:, :, tau]
-                new = torch.tanh(u)
-                decide = decision[:, tau]
-                action = torch.where(decide.view(n, 1, 1), new, action)
-                # Entropy of tanh(u) at decision steps (one-sample estimate); differentiable
-                # only when it enters the actor loss (entropy_coef > 0).
-                with torch.set_grad_enabled(torch.is_grad_enabled() and self.entropy_coef > 0):
-                    ent = squashed_entropy(loc, scale, u).mean(-1)
-                entropy = entropy + torch.where(decide, ent, torch.zeros_like(ent))
-                with torch.no_grad():
-                    step = torch.stack([
-                        loc.mean((1, 2)), scale.mean((1, 2)), new.abs().mean((1, 2)),
-                        (new.abs() > SATURATION).float().mean((1, 2)),
-                    ])
-                    health += torch.where(decide, step, torch.zeros_like(step))
-                # Regression input of Eq. 21: v(s_tau) on the detached state.
-                values.append(self.values(s.detach(), h.detach(), agent_dim=True))
-                # Step the frozen prior: every imagined step has its own state and reward.
-                _, _, s, h = wm.prior_step(s, h, action, prior_noise[:, :, tau])
-                # The heads run step by step: one pass over [n, N] rows per step is faster on
-                # CPU than one pass over the stacked [n, N, H] sequence (smaller buffers).
-                rewards.append(wm.reward(s, h))
-                with hold_out_net(self.values):
-                    next_values.append(self.values(s, h, agent_dim=True))
+                # Decide (Eq. 19): only the agents whose schedule says so run their actor and
+                # take its new action; the others keep theirs (their actors would get no
+                # gradient anyway: 32 of the 60 actor evaluations of repeats 1-4, H = 15).
+                rows, index = schedule[tau]
+                if self.compile_steps and rows is not None:
+                    # Index tensors, not slices: a compiled graph specialises on a slice's
+                    # bounds but only on an index's length (fewer graphs to compile).
+                    rows = index
+                if index is None or index.numel():  # (no agent decides: nothing to run)
+                    loc, scale, u, new = decide_fn(s, h, action_noise[:, :, tau], rows)
+                    action = new if rows is None else action.index_copy(0, index, new)
+                    # Entropy of tanh(u) at decision steps (one-sample estimate);
+                    # differentiable only when it enters the actor loss (entropy_coef > 0).
+                    with torch.set_grad_enabled(torch.is_grad_enabled() and self.entropy_coef > 0):
+                        ent = squashed_entropy(loc, scale, u).mean(-1)
+                    entropy = entropy + ent if rows is None else entropy.index_add(0, index, ent)
+                    with torch.no_grad():
+                        step = torch.stack([
+                            loc.mean((1, 2)), scale.mean((1, 2)), new.abs().mean((1, 2)),
+                            (new.abs() > SATURATION).float().mean((1, 2)),
+                        ])
+                        health = (health + step if rows is None
+                                  else health.index_add(1, index, step))
+                # v(s_tau) on the detached state (regression input of Eq. 21), one step of the
+                # frozen prior, the mean reward and v(s_{tau+1}) of the new latent.
+                value, s, h, reward, next_value = heads_fn(s, h, action, prior_noise[:, :, tau])
+                values.append(value)
+                rewards.append(reward)
+                next_values.append(next_value)
                 states.append(s)
                 beliefs.append(h)
                 actions.append(action)
@@ -405,6 +425,66 @@ class PruningActorsLoss(LossModule):
             entropy,
             health / count,
         )
+
+    def _schedule(self, device: torch.device) -> list[tuple[slice | torch.Tensor | None,
+                                                             torch.Tensor | None]]:
+        """Per imagined step, the deciding agents: ``(rows, index)``.
+
+        ``rows`` selects them for the actor call: ``None`` (all agents), a ``slice`` (a
+        contiguous range: views of the inputs and weights, no copies) or an index tensor;
+        ``index`` is the same set as an index tensor (``None`` for all), for placing their
+        outputs. Built once per device.
+        """
+        key = str(device)
+        cached = self._schedules.get(key)
+        if cached is not None:
+            return cached
+        out = []
+        for tau in range(self.horizon):
+            agents = torch.nonzero(self.decision[:, tau].cpu()).flatten().tolist()
+            if len(agents) == self.n_agents:
+                out.append((None, None))
+                continue
+            index = torch.tensor(agents, dtype=torch.long, device=device)
+            contiguous = bool(agents) and agents == list(range(agents[0], agents[-1] + 1))
+            out.append((slice(agents[0], agents[-1] + 1) if contiguous else index, index))
+        self._schedules[key] = out
+        return out
+
+    def _step_functions(self):
+        """The per-step functions of ``imagine``: eager, or compiled once (``compile=True``)."""
+        if not self.compile_steps:
+            return self._decide, self._heads
+        if self._compiled is None:
+            self._compiled = (maybe_compile(self._decide, True), maybe_compile(self._heads, True))
+        return self._compiled
+
+    def _decide(self, s: torch.Tensor, h: torch.Tensor, noise: torch.Tensor,
+                rows: slice | torch.Tensor | None):
+        """The deciding agents' pre-tanh ``(loc, scale)``, sample ``u`` and action ``tanh(u)``
+        (``[m, N, A]``, float32) at the latents ``s``/``h`` and actor noise ``[n, N, A]``."""
+        if rows is not None:
+            take = (lambda x: x[rows]) if isinstance(rows, slice) else (
+                lambda x: x.index_select(0, rows))
+            s, h, noise = take(s), take(h), take(noise)
+        loc, scale = self.actors(s, h, agent_dim=True, agents=rows)
+        loc, scale = loc.float(), scale.float()  # no-ops in fp32
+        u = loc + scale * noise
+        return loc, scale, u, torch.tanh(u)
+
+    def _heads(self, s: torch.Tensor, h: torch.Tensor, action: torch.Tensor,
+               noise: torch.Tensor):
+        """``v(sg(s_tau))``, the next latent ``s_{tau+1}, h_{tau+1}`` of the frozen prior, its
+        mean reward and its value with the value parameters held out (all float32)."""
+        wm = self.world_model
+        value = self.values(s.detach(), h.detach(), agent_dim=True).float()
+        _, _, s, h = wm.prior_step(s, h, action, noise)
+        s, h = s.float(), h.float()
+        # The heads run step by step: one pass over [n, N] rows per step is faster on CPU than
+        # one pass over the stacked [n, N, H] sequence (smaller buffers).
+        reward = wm.reward(s, h).float()
+        next_value = self.values(s, h, agent_dim=True, frozen=True).float()
+        return value, s, h, reward, next_value
 
     def losses(self, imagination: Imagination) -> TensorDict:
         """``forward``'s output for an [`Imagination`][mspp_torchrl.objectives.Imagination]."""

@@ -27,6 +27,8 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.planners.common import MPCPlannerBase
 
+from mspp_torchrl.precision import autocast, check_precision, compute_dtype, maybe_compile
+
 __all__ = [
     "MODES",
     "FusedRSSM",
@@ -211,11 +213,27 @@ class FusedRSSM:
         True
     """
 
-    def __init__(self, world_model: nn.Module):
+    def __init__(self, world_model: nn.Module, *, precision: str = "fp32",
+                 compile: bool = False):
         self.world_model = world_model
+        self.precision = check_precision(precision)
+        self.compile_steps = bool(compile)
+        self._step = maybe_compile(_fused_step, self.compile_steps)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A compiled function does not pickle (collector workers receive the policy by
+        # pickling): it is rebuilt on the other side.
+        state = dict(self.__dict__)
+        state.pop("_step")
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._step = maybe_compile(_fused_step, self.compile_steps)
 
     @classmethod
-    def from_world_model(cls, world_model: nn.Module) -> FusedRSSM | None:
+    def from_world_model(cls, world_model: nn.Module, *, precision: str = "fp32",
+                         compile: bool = False) -> FusedRSSM | None:
         """A ``FusedRSSM`` when the model has the expected layout, else ``None``."""
         from torchrl.modules import RSSMPrior
 
@@ -245,7 +263,28 @@ class FusedRSSM:
         net = getattr(getattr(wm, "reward_head", None), "net", None)
         if not isinstance(net, nn.Sequential) or _linears(net) is None:
             return None
-        return cls(wm)
+        return cls(wm, precision=precision, compile=compile)
+
+    def weights(self, sdim: int) -> tuple[torch.Tensor, ...]:
+        """The model's weights in the layout of one fused step, in the compute dtype.
+
+        Transposed views of the float32 parameters (read at every call, never copied) or,
+        with ``precision="bf16"``, bfloat16 copies of them made once per rollout.
+        """
+        prior = self.world_model.prior
+        proj = prior.action_state_projector[0]
+        gru = prior.rnn
+        lin_h, lin_out = prior.rnn_to_prior_projector[0], prior.rnn_to_prior_projector[2]
+        reward_layers = _linears(self.world_model.reward_head.net)
+        out = [
+            proj.bias, proj.weight.t(), gru.bias_ih, gru.weight_ih.t(), gru.bias_hh,
+            gru.weight_hh.t(), lin_h.bias, lin_h.weight.t(), lin_out.bias[:sdim],
+            lin_out.weight[:sdim].t(), lin_out.bias[sdim:], lin_out.weight[sdim:].t(),
+        ]
+        for layer in reward_layers:
+            out += [layer.bias, layer.weight.t()]
+        dtype = compute_dtype(self.precision)
+        return tuple(w.to(dtype) for w in out)
 
     @torch.no_grad()
     def rollout(
@@ -270,51 +309,69 @@ class FusedRSSM:
 
         Returns:
             ``(total [N * C], last_state, last_belief)`` (the last two ``None`` unless
-            ``keep_last``).
+            ``keep_last``), float32 in every precision.
         """
-        wm = self.world_model
-        prior = wm.prior
-        proj = prior.action_state_projector[0]
-        gru = prior.rnn
-        lin_h, lin_out = prior.rnn_to_prior_projector[0], prior.rnn_to_prior_projector[2]
-        scale_lb = prior.rnn_to_prior_projector[3].scale_lb
-        reward_layers = _linears(wm.reward_head.net)
+        scale_lb = self.world_model.prior.rnn_to_prior_projector[3].scale_lb
         sdim, bdim = s0.shape[-1], h0.shape[-1]
         horizon, n, cands, adim = actions.shape
         rows = n * cands
-        w_ih, w_hh = gru.weight_ih.t(), gru.weight_hh.t()
-        w_mean, b_mean = lin_out.weight[:sdim].t(), lin_out.bias[:sdim]
-        w_std, b_std = lin_out.weight[sdim:].t(), lin_out.bias[sdim:]
+        weights = self.weights(sdim)
         state = s0.unsqueeze(1).expand(n, cands, sdim).reshape(rows, sdim)
         belief = h0.unsqueeze(1).expand(n, cands, bdim).reshape(rows, bdim)
         flat = actions.reshape(horizon, rows, adim)
         total = s0.new_zeros(rows)
         weight = 1.0
         for t in range(horizon):
-            # RSSMPrior: x = ELU(W [s, a] + b); h' = GRU(x, h); (mu, sigma) = head(h').
-            x = _fast_elu(torch.addmm(proj.bias, torch.cat([state, flat[t]], -1), proj.weight.t()))
-            gi = torch.addmm(gru.bias_ih, x, w_ih)
-            gh = torch.addmm(gru.bias_hh, belief, w_hh)
-            rz = gi[:, : 2 * bdim].add_(gh[:, : 2 * bdim]).sigmoid_()
-            new = gi[:, 2 * bdim :].addcmul_(rz[:, :bdim], gh[:, 2 * bdim :]).tanh_()
-            belief = torch.lerp(new, belief, rz[:, bdim:])  # (1 - z) n + z h
-            y = _fast_elu(torch.addmm(lin_h.bias, belief, lin_h.weight.t()))
-            mean = torch.addmm(b_mean, y, w_mean)
-            if sample:
-                std = F.softplus(torch.addmm(b_std, y, w_std)).clamp_min_(scale_lb)
-                state = torch.addcmul(mean, torch.randn_like(std), std)
-            else:
-                state = mean
-            # Reward head: mean of p(r | s, h).
-            z = torch.cat([state, belief], -1)
-            for layer in reward_layers[:-1]:
-                z = _fast_elu(torch.addmm(layer.bias, z, layer.weight.t()))
-            last = reward_layers[-1]
-            total.add_(torch.addmm(last.bias, z, last.weight.t()).view(rows), alpha=weight)
+            # Drawn outside the step (the draws of RSSMPrior's randn_like, in the same order)
+            # so that a compiled step uses torch's generator too.
+            noise = torch.randn(rows, sdim, dtype=state.dtype, device=state.device) if (
+                sample) else None
+            state, belief, reward = self._step(state, belief, flat[t], noise, weights,
+                                               scale_lb)
+            total.add_(reward, alpha=weight)
             weight *= discount
         if keep_last:
             return total, state, belief
         return total, None, None
+
+
+def _fused_step(state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor,
+                noise: torch.Tensor | None, weights: tuple[torch.Tensor, ...],
+                scale_lb: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step of [`FusedRSSM.rollout`][mspp_torchrl.planners.mspp.FusedRSSM.rollout]:
+    ``(next_state, next_belief, mean_reward [rows])``, float32.
+
+    The matrix products run in the dtype of ``weights`` (their inputs are cast to it, their
+    outputs back to float32: no-ops when it is float32); everything else is float32.
+    ``noise=None`` follows the prior mean.
+    """
+    (b_proj, w_proj, b_ih, w_ih, b_hh, w_hh, b_h, w_h, b_mean, w_mean, b_std, w_std,
+     *reward) = weights
+    dtype = w_proj.dtype
+
+    def mm(bias: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        return torch.addmm(bias, x.to(dtype), w).float()
+
+    bdim = belief.shape[-1]
+    # RSSMPrior: x = ELU(W [s, a] + b); h' = GRU(x, h); (mu, sigma) = head(h').
+    x = _fast_elu(mm(b_proj, torch.cat([state, action], -1), w_proj))
+    gi = mm(b_ih, x, w_ih)
+    gh = mm(b_hh, belief, w_hh)
+    rz = gi[:, : 2 * bdim].add_(gh[:, : 2 * bdim]).sigmoid_()
+    new = gi[:, 2 * bdim :].addcmul_(rz[:, :bdim], gh[:, 2 * bdim :]).tanh_()
+    belief = torch.lerp(new, belief, rz[:, bdim:])  # (1 - z) n + z h
+    y = _fast_elu(mm(b_h, belief, w_h))
+    mean = mm(b_mean, y, w_mean)
+    if noise is not None:
+        std = F.softplus(mm(b_std, y, w_std)).clamp_min_(scale_lb)
+        state = torch.addcmul(mean, noise, std)
+    else:
+        state = mean
+    # Reward head: mean of p(r | s, h).
+    z = torch.cat([state, belief], -1)
+    for i in range(0, len(reward) - 2, 2):
+        z = _fast_elu(mm(reward[i], z, reward[i + 1]))
+    return state, belief, mm(reward[-2], z, reward[-1]).view(-1)
 
 
 class MSPPPlanner(MPCPlannerBase):
@@ -403,6 +460,13 @@ class MSPPPlanner(MPCPlannerBase):
             same maths, fewer tensor ops). ``None`` (default) uses it when the world model
             is a plain [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel]; ``False`` always
             calls ``prior_step``/``reward``.
+        precision: ``"fp32"`` or ``"bf16"``: with ``"bf16"`` the candidates' rollouts run
+            their matrix products in bfloat16 (the fused rollout casts their inputs; the
+            generic one runs under autocast); the latents between steps, the scores, the
+            top-k, the elite mean and std and the returned action stay float32 (see
+            [`mspp_torchrl.precision`][mspp_torchrl.precision]).
+        compile: run the fused rollout's step through ``torch.compile`` (compiled on the
+            first call of each candidate count; the same draws as the eager step).
 
     Raises:
         ValueError: for an unknown mode, bad sizes (K > J, K < 2, U < 1, H < 1, J < number
@@ -452,6 +516,8 @@ class MSPPPlanner(MPCPlannerBase):
         action_key: NestedKey = "action",
         metrics_key: NestedKey | None = "planner",
         fused: bool | None = None,
+        precision: str = "fp32",
+        compile: bool = False,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -473,6 +539,9 @@ class MSPPPlanner(MPCPlannerBase):
         )
         if not 0 < smoothing <= 1:
             raise ValueError(f"smoothing must lie in (0, 1], got {smoothing!r}")
+        precision = check_precision(precision)
+        if not isinstance(compile, bool):
+            raise ValueError(f"compile must be True or False, got {compile!r}")
         actors = _resolve_actors(agents)
         if mode in ("mspp", "dreamer") and actors is None:
             raise ValueError(f"agents must be given in mode {mode!r}, got None")
@@ -507,6 +576,8 @@ class MSPPPlanner(MPCPlannerBase):
         self.smoothing = float(smoothing)
         self.value_fn = value_fn
         self.discount = float(discount)
+        self.precision = precision
+        self.compile_steps = compile
         self.state_key = unravel_key(state_key)
         self.belief_key = unravel_key(belief_key)
         self.action_key = unravel_key(action_key)
@@ -557,7 +628,8 @@ class MSPPPlanner(MPCPlannerBase):
     def _make_fused(self, fused: bool | None) -> FusedRSSM | None:
         if fused is False or self.mode == "dreamer":
             return None
-        model = FusedRSSM.from_world_model(self.world_model)
+        model = FusedRSSM.from_world_model(self.world_model, precision=self.precision,
+                                           compile=self.compile_steps)
         if fused and model is None:
             raise ValueError(
                 "fused must be False or None for a world model that is not a plain "
@@ -689,11 +761,14 @@ class MSPPPlanner(MPCPlannerBase):
             noise = None if sample else torch.zeros_like(state)
             total = state.new_zeros(n * cands)
             weight = 1.0
-            for t in range(horizon):
-                # Lines 6 / 12: s_{t+1} ~ p(s | s_t, a_t); lines 7 / 13: mean reward.
-                _, _, state, belief = wm.prior_step(state, belief, flat[t], noise)
-                total.add_(wm.reward(state, belief).reshape(-1), alpha=weight)
-                weight *= self.discount
+            with autocast(self.precision, state.device):
+                for t in range(horizon):
+                    # Lines 6 / 12: s_{t+1} ~ p(s | s_t, a_t); lines 7 / 13: mean reward.
+                    # Latents and scores stay float32 (no-op casts in fp32).
+                    _, _, state, belief = wm.prior_step(state, belief, flat[t], noise)
+                    state, belief = state.float(), belief.float()
+                    total.add_(wm.reward(state, belief).reshape(-1).float(), alpha=weight)
+                    weight *= self.discount
         if self.value_fn is not None:
             value = self.value_fn(state, belief).reshape(-1)
             total = total + self.discount**horizon * value

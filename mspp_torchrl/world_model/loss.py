@@ -9,6 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
+from mspp_torchrl.precision import autocast, check_precision
 from mspp_torchrl.world_model.rssm import RSSMWorldModel
 
 __all__ = ["WorldModelLoss", "gaussian_kl"]
@@ -76,6 +77,12 @@ class WorldModelLoss(LossModule):
         reco_scale: weight of the reconstruction term.
         observation_key: observation entry; ``"pixels"`` for pixel models and
             ``"observation"`` otherwise when ``None``.
+        precision: ``"fp32"`` or ``"bf16"``: with ``"bf16"`` the encoder, the filtering
+            (prior and posterior networks), the decoder and the reward head run under
+            bfloat16 autocast, while the latents carried from step to step, the KL and every
+            loss term are computed in float32 (see
+            [`mspp_torchrl.precision`][mspp_torchrl.precision]); the random draws are the
+            same as in float32.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -145,8 +152,10 @@ class WorldModelLoss(LossModule):
         reward_scale: float = 1.0,
         reco_scale: float = 1.0,
         observation_key: NestedKey | None = None,
+        precision: str = "fp32",
     ):
         super().__init__()
+        self.precision = check_precision(precision)
         if free_nats < 0:
             raise ValueError(f"free_nats must be >= 0, got {free_nats!r}")
         self.world_model = world_model
@@ -210,17 +219,23 @@ class WorldModelLoss(LossModule):
         # Preprocess o_0 .. o_L once: the encoder sees the same (dequantised) frames that are
         # the reconstruction targets, and the encoder runs in one batched call.
         frames = wm.preprocess(torch.cat([obs0, next_obs], dim=time_dim))
-        starts, init_embedding = self._episode_starts(tensordict)
-        # Restart arguments only when needed: single-episode batches call observe as before.
-        restarts = {} if starts is None else {"is_init": starts, "init_embedding": init_embedding}
-        post = wm.observe(wm.embed(frames), action, **restarts)
+        # The networks run inside the autocast region (bf16), the loss terms after it in
+        # float32: .float() casts the outputs back (no-ops in fp32).
+        with autocast(self.precision, frames.device):
+            starts, init_embedding = self._episode_starts(tensordict)
+            # Restart arguments only when needed: single-episode batches call observe as before.
+            restarts = ({} if starts is None
+                        else {"is_init": starts, "init_embedding": init_embedding})
+            post = wm.observe(wm.embed(frames), action, **restarts)
+            decoded = wm.decode(post.state, post.belief).float()
+            predicted_reward = wm.reward(post.state, post.belief).float()
 
         # Reconstruction: NLL of o_{t+1} under N(decoder(s, h), I), summed over obs dims only.
         target = frames.narrow(time_dim, 1, frames.shape[time_dim] - 1)
         obs_dims = tuple(range(-len(wm.obs_shape), 0))
-        reco = 0.5 * (wm.decode(post.state, post.belief) - target).pow(2).sum(obs_dims)
+        reco = 0.5 * (decoded - target).pow(2).sum(obs_dims)
         # Reward: NLL of r_{t+1} under N(reward(s, h), 1).
-        reward_nll = 0.5 * (wm.reward(post.state, post.belief) - reward).pow(2).sum(-1)
+        reward_nll = 0.5 * (predicted_reward - reward).pow(2).sum(-1)
         # KL(q || p) summed over state dims, clipped per step at free nats, then averaged.
         kl = gaussian_kl(post.posterior_mean, post.posterior_std, post.prior_mean, post.prior_std)
         if self.kl_balance is None:

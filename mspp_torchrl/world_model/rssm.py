@@ -26,6 +26,14 @@ _PIXEL_SHAPE = (3, 64, 64)
 _CONV_EMBEDDING = 1024  # ObsEncoder(channels=32, num_layers=4) on 64x64 images: 256 x 2 x 2
 
 
+def _std_normal(like: torch.Tensor) -> torch.Tensor:
+    """Float32 standard-normal noise of ``like``'s shape: the draws of ``randn_like`` of a
+    float32 tensor of that shape, whatever ``like``'s dtype (so the random stream does not
+    depend on the precision). ``torch.randn_like`` is looked up at call time, as TorchRL's
+    cells look it up (tests replace it to zero the noise)."""
+    return torch.randn_like(like, dtype=torch.float32, memory_format=torch.contiguous_format)
+
+
 def preprocess_pixels(
     pixels: torch.Tensor, *, bit_depth: int = 5, dequantize: bool = True
 ) -> torch.Tensor:
@@ -345,7 +353,10 @@ class RSSMWorldModel(nn.Module):
                     f"given, got {embedding.shape[-2]}"
                 )
             state, belief = self.initial(embedding.shape[:-2], embedding.device)
-            _, _, state = self.posterior_step(belief, embedding[..., 0, :])
+            # The posterior's noise is drawn here in float32 (as RSSMPosterior would draw it
+            # in float32): under bf16 autocast the draws stay those of the float32 model.
+            _, _, state = self.posterior_step(belief, embedding[..., 0, :], _std_normal(state))
+            state = state.float()
             embedding = embedding[..., 1:, :]
         elif embedding.shape[-2] != seq_len:
             raise ValueError(
@@ -368,8 +379,13 @@ class RSSMWorldModel(nn.Module):
                 fresh = r_mean + torch.randn_like(r_std) * r_std
                 state = torch.where(where, fresh, state)
                 belief = torch.where(where, torch.zeros_like(belief), belief)
-            p_mean, p_std, _, belief = self.prior_step(state, belief, act_t)
-            q_mean, q_std = rest(emb_t + F.linear(belief, w_belief))
+            # The prior's sample is not used, but its noise is drawn (float32, see above) to
+            # keep the random stream of prior_step's default draw.
+            p_mean, p_std, _, belief = self.prior_step(state, belief, act_t, _std_normal(state))
+            # Under bf16 autocast the network outputs are bfloat16: the latents carried to
+            # the next step and the distribution parameters are kept float32 (no-ops in fp32).
+            p_mean, p_std, belief = p_mean.float(), p_std.float(), belief.float()
+            q_mean, q_std = (x.float() for x in rest(emb_t + F.linear(belief, w_belief)))
             state = q_mean + torch.randn_like(q_std) * q_std
             out.append((state, belief, p_mean, p_std, q_mean, q_std))
         return Posterior(*(torch.stack(x, dim=-2) for x in zip(*out)))
@@ -417,6 +433,7 @@ class RSSMWorldModel(nn.Module):
         mean, std = self.posterior.obs_rnn_to_post_projector(
             torch.cat([zero.expand(emb.shape[0], -1), emb], dim=-1)
         )
+        mean, std = mean.float(), std.float()  # float32 under bf16 autocast too
         shape = (*batch, seq_len, self.state_dim)
         dense_mean = mean.new_zeros(shape).index_put((starts,), mean)
         dense_std = std.new_ones(shape).index_put((starts,), std)
