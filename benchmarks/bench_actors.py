@@ -574,6 +574,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--malloc-no-mmap", action="store_true",
                    help="mallopt(M_MMAP_MAX=0, M_TRIM_THRESHOLD=64 GiB) before timing: big "
                         "tensors reuse heap pages instead of fresh page-faulting mmaps")
+    p.add_argument("--profile-variants", nargs="+", default=["ours4"], metavar="NAME",
+                   help="the variants whose profiler tables --profile prints (default ours4)")
     p.add_argument("--rows", type=int, default=25, help="rows of the profiler tables")
     p.add_argument("--json", type=Path, default=None, help="write every figure to this file")
     args = p.parse_args(argv)
@@ -709,9 +711,12 @@ def main(argv: list[str] | None = None) -> dict:
         n = max(args.sizes)
         start = make_start_states(wm, n, args.seed + 3)
         prof: dict = {"n": n}
-        by_op, by_shape = profile_table(lambda u=updates["ours4"]: u(start), args.rows)
-        print(f"\nProfile of ours4, N = {n}, sorted by self CPU:\n{by_op}\n{by_shape}")
-        prof["ours4"] = {"by_op": by_op, "by_shape": by_shape}
+        for name in args.profile_variants:
+            if name not in updates:
+                p.error(f"--profile-variants {name}: not a timed variant ({', '.join(updates)})")
+            by_op, by_shape = profile_table(lambda u=updates[name]: u(start), args.rows)
+            print(f"\nProfile of {name}, N = {n}, sorted by self CPU:\n{by_op}\n{by_shape}")
+            prof[name] = {"by_op": by_op, "by_shape": by_shape}
         for name in ["ours1", "ours4"] + [v for v in args.variants if v.startswith("ours4")]:
             split = phase_split(lambda u=updates[name]: u(start), 3)
             prof.setdefault(name, {})["phase_split_s"] = split

@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 
 from mspp_torchrl.config import (
     ConfigError,
@@ -183,8 +184,8 @@ def _check_finite(values: dict[str, torch.Tensor], what: str, step: int, episode
         )
 
 
-def update_step(run: Run, optimizers: dict[str, torch.optim.Optimizer], batch,
-                *, step: int = 1, episodes: int = 0) -> dict[str, float]:
+def update_step(run: Run, optimizers: dict[str, torch.optim.Optimizer],
+                batch: TensorDictBase, *, step: int = 1, episodes: int = 0) -> dict[str, float]:
     """One update step on a ``[B, L]`` batch: the world model, then G actor-critic updates.
 
     World model: the negative ELBO (Eq. 1), Adam, gradient-norm clip. Agents (if any): G =

@@ -41,7 +41,7 @@ _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 def check_precision(precision: Any, name: str = "precision") -> str:
-    """Returns ``precision`` if it is one of [`PRECISIONS`][mspp_torchrl.precision.PRECISIONS].
+    """Returns ``precision`` if it is one of ``PRECISIONS`` (``"fp32"``, ``"bf16"``).
 
     Args:
         precision: the value to check.
