@@ -279,6 +279,12 @@ class PruningActorsLoss(LossModule):
         decision = torch.stack([steps % r == 0 for r in self.repeats])
         self.register_buffer("decision", decision, persistent=False)
 
+    def __getstate__(self) -> dict:
+        # Compiled functions do not pickle; they are rebuilt at the next call.
+        state = dict(super().__getstate__())
+        state["_compiled"] = None
+        return state
+
     @property
     def n_agents(self) -> int:
         return len(self.repeats)

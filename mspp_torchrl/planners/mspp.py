@@ -195,8 +195,18 @@ class FusedRSSM:
     expected layout ([`from_world_model`][mspp_torchrl.planners.mspp.FusedRSSM.from_world_model]
     returns ``None`` otherwise).
 
+    With ``precision="bf16"`` the matrix products take bfloat16 copies of the weights (made
+    once per rollout) and bfloat16 inputs, and their outputs are cast back: the gate maths,
+    the latents between steps and the scores stay float32 (at 1000 candidates a bf16 product
+    with its casts took half the time of the float32 one on the development CPU; at 100
+    candidates the casts cost what the product saves, see ``docs/guides/performance.md``).
+    With ``compile=True`` each step runs through ``torch.compile``; the noise is drawn
+    outside it, so a compiled rollout draws what an eager one draws.
+
     Args:
         world_model: the [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel].
+        precision: ``"fp32"`` or ``"bf16"``, the dtype of the matrix products.
+        compile: compile the step function.
 
     Examples:
         >>> from mspp_torchrl.world_model import RSSMWorldModel
@@ -211,6 +221,9 @@ class FusedRSSM:
         ...     ref = ref + wm.reward(state, belief)[:, 0]
         >>> torch.allclose(total, ref.detach(), atol=1e-5)
         True
+        >>> half, _, _ = FusedRSSM(wm, precision="bf16").rollout(s0, h0, a, sample=False)
+        >>> half.dtype, bool((half - total).abs().max() < 0.05)
+        (torch.float32, True)
     """
 
     def __init__(self, world_model: nn.Module, *, precision: str = "fp32",
