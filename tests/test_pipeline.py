@@ -83,6 +83,17 @@ def check_outputs(run_dir: Path, algo: str) -> None:
     assert summary["config"]["algo"] == algo and summary["env_steps"] == 750
     assert set(summary["versions"]) >= {"torch", "torchrl", "tensordict", "mspp_torchrl"}
     assert summary["device"] == "cpu"
+    # precision=auto (the default), resolved per part for this CPU; compile off.
+    from mspp_torchrl.precision import resolve_precision
+
+    assert summary["precision"] == {part: resolve_precision("auto", "cpu", part)
+                                    for part in ("update", "planner")}
+    assert summary["compile"] is False
+    # The seconds of each phase are the sums of their time/*_s rows.
+    for phase in ("update", "collect", "evaluate"):
+        rows = scalars[f"time/{phase}_s.csv"].split()
+        assert summary["seconds"][phase] == pytest.approx(
+            sum(float(row.split(",")[1]) for row in rows), rel=1e-6)
     final = summary["final_eval"]
     assert float(evals[-1][1]) == pytest.approx(final["return_mean"])
     assert final["return_std"] >= 0
