@@ -7,7 +7,6 @@ import pytest
 import torch
 
 from mspp_torchrl.diagnostics import (
-    CartpoleController,
     OracleModel,
     OraclePolicy,
     RandomPolicy,
