@@ -11,7 +11,7 @@ module-level functions that can be called on their own:
 evaluation episodes), [`collect_episode`][mspp_torchrl.pipeline.collect_episode] (``sync``) and
 [`collect_phase`][mspp_torchrl.pipeline.collect_phase] (``multi``/``ray``: TorchRL's
 ``MultiSyncCollector`` / ``RayCollector``, see [`mspp_torchrl.collect`][mspp_torchrl.collect]);
-the loop counters are a [`LoopState`][mspp_torchrl.pipeline.LoopState]. The three algorithms
+the loop counters are a [`LoopState`][mspp_torchrl.session.LoopState]. The three algorithms
 share the loop:
 
 * ``algo=mspp``: pruning agents ``repeats`` (I) trained in imagination, the fused CEM planner
@@ -30,23 +30,11 @@ checkpoint of the first was written.
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
-import json
-import os
-import random
-import signal
-import subprocess
 import sys
-import threading
 import time
 from collections import defaultdict
-from dataclasses import dataclass, field
-from datetime import datetime
-from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 
@@ -55,12 +43,22 @@ from mspp_torchrl.config import (
     TrainConfig,
     config_from_dict,
     config_to_dict,
-    default_run_name,
     help_text,
     parse_overrides,
     validate_config,
 )
 from mspp_torchrl.runs import CHECKPOINT_NAME, Run, build_run, resolve_device
+from mspp_torchrl.session import (
+    Loggers,
+    LoopState,
+    Phase,
+    Session,
+    Signals,
+    atomic_json,
+    open_run_dir,
+    restore,
+    seed_everything,
+)
 
 __all__ = [
     "LoopState",
@@ -79,7 +77,6 @@ EXIT_NON_FINITE = 3
 #: Exit status of ``mspp-train`` for an invalid configuration.
 EXIT_CONFIG = 2
 
-_CHECKPOINT_VERSION = 2
 #: What the replay keeps of a collected step (besides the observation).
 _REPLAY_KEYS = ("action", "is_init")
 _NEXT_KEYS = ("reward", "done", "terminated", "truncated")
@@ -87,68 +84,6 @@ _NEXT_KEYS = ("reward", "done", "terminated", "truncated")
 
 class NonFiniteError(RuntimeError):
     """A loss or gradient norm became NaN or infinite; training stopped before the update."""
-
-
-@dataclass
-class LoopState:
-    """The training loop's counters; all of it goes into every checkpoint.
-
-    Attributes:
-        env_steps: agent steps of training episodes (seed episodes included).
-        episodes: training episodes collected (seed episodes included).
-        random_episodes: of which collected with random actions (the seed episodes).
-        phases: collection phases (``sync``: episodes).
-        next_traj_id: first unused replay trajectory id.
-        next_stream_id: first unused replay env-stream id (``cross_episodes``; ``multi`` and
-            ``ray`` take a new range per session, ``sync``'s one env is stream 0).
-        updates: update steps done (world model + G actor-critic updates each).
-        phase_updates: update steps done in the current collect interval.
-        phase_sums: running sums of the logged losses of the current interval.
-        last_eval_episode: ``episodes`` at the last evaluation (-1: none yet).
-        last_eval: the last evaluation (``mean``, ``std``, ``returns``, ``step``, ...).
-        wall_time: seconds of training over all sessions.
-        seconds: seconds spent updating, collecting and evaluating, over all sessions.
-        plot: path of the learning-curve PNG.
-        video: path of the last evaluation video.
-
-    Examples:
-        >>> state = LoopState(episodes=7, random_episodes=5)
-        >>> state.trained_episodes
-        2
-        >>> LoopState.from_dict(dataclasses.asdict(state)) == state
-        True
-    """
-
-    env_steps: int = 0
-    episodes: int = 0
-    random_episodes: int = 0
-    phases: int = 0
-    next_traj_id: int = 0
-    next_stream_id: int = 0
-    updates: int = 0
-    phase_updates: int = 0
-    phase_sums: dict[str, float] = field(default_factory=dict)
-    last_eval_episode: int = -1
-    last_eval: dict[str, Any] | None = None
-    wall_time: float = 0.0
-    seconds: dict[str, float] = field(
-        default_factory=lambda: {"update": 0.0, "collect": 0.0, "evaluate": 0.0})
-    plot: str | None = None
-    video: str | None = None
-
-    @property
-    def trained_episodes(self) -> int:
-        """Episodes collected with the learned policy."""
-        return self.episodes - self.random_episodes
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> LoopState:
-        """The state saved in a checkpoint (unknown keys are refused, missing ones default)."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise ValueError(f"unknown loop-state entries in the checkpoint: {unknown}")
-        return cls(**values)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -296,17 +231,6 @@ def _planner_metrics(batch, repeats: tuple[int, ...]) -> dict[str, float]:
     return metrics
 
 
-@dataclass
-class Phase:
-    """What one collection phase brought: finished episodes ``(return, length)``, frames
-    collected, planner metrics, and whether the actions were random."""
-
-    episodes: list[tuple[float, int]]
-    frames: int
-    metrics: dict[str, float]
-    random_actions: bool
-
-
 def _replay_keys(obs_key: str) -> list:
     return [obs_key, *_REPLAY_KEYS, *[("next", k) for k in (obs_key, *_NEXT_KEYS)]]
 
@@ -371,293 +295,6 @@ def _start_collection(run: Run, state: LoopState, seed_frames: int):
 
 
 # ---------------------------------------------------------------------------------------------
-# Run directory, logging, checkpoints
-class _Signals:
-    """SIGINT/SIGTERM: the first sets a flag (checked at safe points), a second one raises."""
-
-    def __init__(self) -> None:
-        self.received: str | None = None
-        self._previous: dict[int, Any] = {}
-
-    def _handler(self, signum, frame) -> None:
-        if self.received is not None:
-            raise KeyboardInterrupt
-        self.received = signal.Signals(signum).name
-
-    def __enter__(self) -> _Signals:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._previous[sig] = signal.signal(sig, self._handler)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-
-
-class _Loggers:
-    """TorchRL loggers: CSV always (the plot and resume read it), plus TensorBoard or W&B."""
-
-    def __init__(self, cfg: TrainConfig, run_dir: Path) -> None:
-        from torchrl.record.loggers import CSVLogger
-
-        self.loggers = [CSVLogger(exp_name="metrics", log_dir=str(run_dir))]
-        if cfg.logger == "tensorboard":
-            from torchrl.record.loggers import TensorboardLogger
-
-            self.loggers.append(
-                TensorboardLogger(exp_name="metrics", log_dir=str(run_dir / "tensorboard"))
-            )
-        elif cfg.logger == "wandb":
-            from torchrl.record.loggers import WandbLogger
-
-            offline = os.environ.get("WANDB_MODE", "offline") != "online"
-            self.loggers.append(
-                WandbLogger(exp_name=run_dir.name, save_dir=str(run_dir), offline=offline,
-                            project=os.environ.get("WANDB_PROJECT", "mspp_torchrl"))
-            )
-
-    def log(self, name: str, value: float, step: int) -> None:
-        for logger in self.loggers:
-            logger.log_scalar(name, float(value), step=step)
-
-    def close(self) -> None:
-        for logger in self.loggers:
-            experiment = getattr(logger, "experiment", None)
-            for f in getattr(experiment, "files", {}).values():
-                with contextlib.suppress(Exception):
-                    f.close()
-            finish = getattr(experiment, "finish", None) or getattr(experiment, "close", None)
-            if callable(finish) and not hasattr(experiment, "files"):
-                with contextlib.suppress(Exception):
-                    finish()
-
-
-def _git_commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-            capture_output=True, text=True, timeout=5, check=False,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None if out.returncode == 0 else None
-
-
-def _versions() -> dict[str, str]:
-    import tensordict
-    import torchrl
-
-    import mspp_torchrl
-
-    return {
-        "python": sys.version.split()[0],
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-        "mspp_torchrl": mspp_torchrl.__version__,
-    }
-
-
-def _open_run_dir(cfg: TrainConfig) -> tuple[Path, bool]:
-    """The run directory and whether a checkpoint is resumed.
-
-    A new run gets a fresh directory (an existing one is refused, exit 2). ``resume=RUN_DIR``
-    continues its checkpoint; a run directory whose process died before its first checkpoint
-    (``config.json`` but no ``checkpoint.pt``) starts over in place, its partial logs cut
-    back to empty as any resume cuts the rows written after its checkpoint.
-    """
-    if cfg.resume is not None:
-        run_dir = Path(cfg.resume)
-        return run_dir, (run_dir / CHECKPOINT_NAME).is_file()
-    name = cfg.name or default_run_name(cfg, datetime.now().strftime("%Y%m%d-%H%M%S"))
-    run_dir = Path(cfg.runs_root) / name  # an absolute name replaces runs_root
-    try:
-        run_dir.parent.mkdir(parents=True, exist_ok=True)
-        run_dir.mkdir()
-    except FileExistsError:
-        where = "name" if cfg.name else "runs_root"
-        raise ConfigError(
-            f"{where}={(cfg.name or cfg.runs_root)!r}: run directory {str(run_dir)!r} already "
-            f"exists; choose another name or continue it with resume={run_dir}"
-        ) from None
-    except OSError as err:
-        raise ConfigError(f"name={name!r}: cannot create {str(run_dir)!r}: {err}") from None
-    _atomic_json(config_to_dict(cfg), run_dir / "config.json")
-    return run_dir, False
-
-
-def _atomic_json(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
-
-
-def _seed_everything(cfg: TrainConfig, device: torch.device) -> None:
-    torch.set_num_threads(cfg.num_threads or os.cpu_count() or 1)
-    if cfg.deterministic:
-        torch.use_deterministic_algorithms(True, warn_only=device.type != "cpu")
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    random.seed(cfg.seed)
-
-
-class _Session:
-    """One training session's outputs: logs, evaluations, checkpoints of a run directory."""
-
-    def __init__(self, cfg, run, run_dir, state, optimizers, replay, loggers):
-        self.cfg, self.run, self.run_dir, self.state = cfg, run, run_dir, state
-        self.optimizers, self.replay, self.loggers = optimizers, replay, loggers
-        self.t_start = time.time()
-        self.steps_at_start = state.env_steps
-        self.postfix: dict[str, str] = {}
-
-    def record_update(self, values: dict[str, float]) -> None:
-        state = self.state
-        state.updates += 1
-        state.phase_updates += 1
-        for name, value in values.items():
-            state.phase_sums[name] = state.phase_sums.get(name, 0.0) + value
-        self.postfix["wm"] = f"{values['loss_model_reco'] + values['loss_model_reward']:.3g}"
-
-    def save_checkpoint(self) -> None:
-        """Atomic checkpoint of everything the loop needs to continue exactly."""
-        from mspp_torchrl import checkpoint as ckpt
-
-        run, state = self.run, self.state
-        saved_state = dataclasses.asdict(state)
-        saved_state["wall_time"] = state.wall_time + time.time() - self.t_start
-        ckpt.atomic_save(
-            {
-                "version": _CHECKPOINT_VERSION,
-                "config": config_to_dict(self.cfg),
-                "state": saved_state,
-                "world_model": run.world_model.state_dict(),
-                "agents": None if run.agents is None else run.agents.state_dict(),
-                "optimizers": {name: opt.state_dict() for name, opt in self.optimizers.items()},
-                "replay": ckpt.replay_state(self.replay, root=self.run_dir),
-                "rng": ckpt.rng_state({"train": run.env, "eval": run.eval_env}),
-                "logs": ckpt.log_positions(self.run_dir / "metrics"),
-            },
-            self.run_dir / CHECKPOINT_NAME,
-        )
-
-    def evaluate_and_log(self) -> None:
-        from mspp_torchrl import reporting
-        from mspp_torchrl.envs import video_fps
-
-        state, t0 = self.state, time.perf_counter()
-        result = evaluate(self.run, record=self.cfg.video)
-        frames = result.pop("frames")
-        result.update(step=state.env_steps, episodes=state.episodes, video=None)
-        if frames is not None:
-            path = self.run_dir / "videos" / f"eval_{state.episodes:05d}.mp4"
-            reporting.write_video(frames, path, fps=video_fps(self.run.eval_env), overwrite=True)
-            result["video"] = str(path)
-        self.loggers.log("eval/return_mean", result["mean"], state.env_steps)
-        self.loggers.log("eval/return_std", result["std"], state.env_steps)
-        state.last_eval, state.last_eval_episode = result, state.episodes
-        state.video = result["video"] or state.video
-        state.plot = str(reporting.plot_learning_curve(self.run_dir))
-        seconds = time.perf_counter() - t0
-        state.seconds["evaluate"] += seconds
-        self.loggers.log("time/evaluate_s", seconds, state.env_steps)  # wall-clock
-        self.postfix["eval"] = f"{result['mean']:.1f}"
-
-    def after_phase(self, phase: Phase, seconds: dict[str, float]) -> None:
-        """Log the phase's episodes, the update phase before it and its timing; evaluate and
-        checkpoint when due."""
-        cfg, state = self.cfg, self.state
-        trained_before, start = state.trained_episodes, state.env_steps
-        state.episodes += len(phase.episodes)
-        if phase.random_actions:
-            state.random_episodes += len(phase.episodes)
-        state.phases += 1
-        state.env_steps += phase.frames
-        step = state.env_steps
-        # -- log: every finished episode, at the step it would end at had the phase's episodes
-        # been collected one after another (sync: the phase's only episode, at `step`).
-        at = start
-        for ret, length in phase.episodes:
-            at = min(at + length, step)
-            self.loggers.log("train/episode_return", ret, at)
-            self.loggers.log("train/episode_length", length, at)
-        n = state.phase_updates
-        for name, total in sorted(state.phase_sums.items()):
-            self.loggers.log(f"train/{name}", total / max(n, 1), step)
-        for name, value in sorted(phase.metrics.items()):
-            self.loggers.log(name, value, step)
-        for name, value in sorted(seconds.items()):  # wall-clock: not reproducible
-            state.seconds[name] += value
-            self.loggers.log(f"time/{name}_s", value, step)
-        state.phase_updates, state.phase_sums = 0, {}
-        # -- evaluate / checkpoint every eval_every / checkpoint_every trained episodes (when
-        # the count crosses a multiple) and at the end of the budget.
-        final = state.env_steps >= cfg.total_env_steps
-
-        def due(every: int) -> bool:
-            trained = state.trained_episodes
-            return trained > 0 and (trained // every > trained_before // every or final)
-
-        if due(cfg.eval_every):
-            self.evaluate_and_log()
-        if due(cfg.checkpoint_every):
-            self.save_checkpoint()
-        if phase.episodes:
-            self.postfix["ret"] = f"{sum(r for r, _ in phase.episodes) / len(phase.episodes):.1f}"
-
-    def summary(self, status: str, device: torch.device, collection) -> dict[str, Any]:
-        state = self.state
-        state.wall_time += time.time() - self.t_start
-        last = state.last_eval or {}
-        return {
-            "status": status,
-            "run_dir": str(self.run_dir),
-            "config": config_to_dict(self.cfg),
-            "versions": _versions(),
-            "git_commit": _git_commit(),
-            "device": str(device) if device.type == "cpu" else
-            f"{device} ({torch.cuda.get_device_name(device)})",
-            "num_threads": torch.get_num_threads(),
-            "precision": self.run.precision,
-            "compile": self.cfg.compile,
-            "wall_time_s": state.wall_time,
-            "session_wall_time_s": time.time() - self.t_start,
-            "seconds": dict(state.seconds),
-            "env_steps": state.env_steps,
-            "episodes": state.episodes,
-            "updates": state.updates,
-            "collection": {
-                "collector": self.cfg.collector, "num_workers": self.cfg.num_workers,
-                "envs_per_worker": self.cfg.envs_per_worker,
-                "startup_s": None if collection is None else collection.startup_s,
-            },
-            "final_eval": {"return_mean": last.get("mean"), "return_std": last.get("std"),
-                           "returns": last.get("returns"), "env_steps": last.get("step")},
-            "paths": {
-                "plot": state.plot,
-                "video": state.video,
-                "checkpoint": str(self.run_dir / CHECKPOINT_NAME),
-                "metrics": str(self.run_dir / "metrics" / "scalars"),
-            },
-        }
-
-
-def _restore(run: Run, saved: dict[str, Any], optimizers, replay, run_dir: Path) -> LoopState:
-    from mspp_torchrl import checkpoint as ckpt
-
-    run.world_model.load_state_dict(saved["world_model"])
-    if run.agents is not None:
-        run.agents.load_state_dict(saved["agents"])
-    for name, opt in optimizers.items():
-        opt.load_state_dict(saved["optimizers"][name])
-    ckpt.load_replay_state(replay, saved["replay"], root=run_dir)
-    ckpt.truncate_logs(run_dir / "metrics", saved["logs"])
-    ckpt.set_rng_state(saved["rng"], {"train": run.env, "eval": run.eval_env})
-    return LoopState.from_dict(saved["state"])
-
-
-# ---------------------------------------------------------------------------------------------
 # Algorithm 2
 def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     """Trains one agent with Algorithm 2 and writes every output into its run directory.
@@ -694,9 +331,9 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     # replay, loggers; or all of it restored from the checkpoint of resume=RUN_DIR.
     cfg = cfg if isinstance(cfg, TrainConfig) else config_from_dict(cfg)
     validate_config(cfg)
-    run_dir, resuming = _open_run_dir(cfg)
+    run_dir, resuming = open_run_dir(cfg)
     print(f"mspp-train: run directory {run_dir}", file=sys.stderr, flush=True)
-    _seed_everything(cfg, resolve_device(cfg.device))
+    seed_everything(cfg, resolve_device(cfg.device))
     run = build_run(cfg)  # after seeding: the initial weights depend on cfg.seed only
     optimizers = make_optimizers(run)
     cross = cfg.cross_episodes if cfg.cross_episodes is not None else cfg.env.startswith("gym:")
@@ -706,12 +343,13 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
         cross_episodes=cross,
     )
     if resuming:
-        state = _restore(run, ckpt.load_checkpoint(run_dir / CHECKPOINT_NAME), optimizers,
+        state = restore(run, ckpt.load_checkpoint(run_dir / CHECKPOINT_NAME), optimizers,
                          replay, run_dir)
     else:
         state = LoopState()
         ckpt.truncate_logs(run_dir / "metrics", {})  # a restart in place drops partial logs
-    session = _Session(cfg, run, run_dir, state, optimizers, replay, _Loggers(cfg, run_dir))
+    session = Session(cfg, run, run_dir, state, optimizers, replay, Loggers(cfg, run_dir),
+                      evaluate)
     # Collection phases: sync, one episode each; multi/ray, one batch of limit frames from
     # each of the n_envs envs, with C * n_envs update steps before it (Algorithm 2's ratio).
     sync = cfg.collector == "sync"
@@ -747,7 +385,7 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
                unit="step", disable=not cfg.progress, dynamic_ncols=True, file=sys.stderr,
                desc=f"{cfg.algo} {cfg.env}")
     status = "finished"
-    with _Signals() as signals:
+    with Signals() as signals:
 
         def stop() -> bool:
             return signals.received is not None or (
@@ -807,7 +445,7 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
 
     summary = session.summary(status, run.device, collection)
     if status == "finished":
-        _atomic_json(summary, run_dir / "summary.json")
+        atomic_json(summary, run_dir / "summary.json")
     else:
         summary["signal"] = signals.received
     return summary

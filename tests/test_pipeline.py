@@ -83,11 +83,8 @@ def check_outputs(run_dir: Path, algo: str) -> None:
     assert summary["config"]["algo"] == algo and summary["env_steps"] == 750
     assert set(summary["versions"]) >= {"torch", "torchrl", "tensordict", "mspp_torchrl"}
     assert summary["device"] == "cpu"
-    # precision=auto (the default), resolved per part for this CPU; compile off.
-    from mspp_torchrl.precision import resolve_precision
-
-    assert summary["precision"] == {part: resolve_precision("auto", "cpu", part)
-                                    for part in ("update", "planner")}
+    # precision=fp32 (the default) for every part; compile off.
+    assert summary["precision"] == {"update": "fp32", "planner": "fp32"}
     assert summary["compile"] is False
     # The seconds of each phase are the sums of their time/*_s rows.
     for phase in ("update", "collect", "evaluate"):
