@@ -16,7 +16,9 @@ reads                     ``observation`` o_t, ``is_init``, ``belief`` h_t (carr
 ========================  =============================================================
 
 The env must carry ``belief`` from step to step (the policy raises a ``KeyError`` on an env
-step without it): append
+step without it). TorchRL's collectors add what the policy needs themselves when built with
+``auto_register_policy_transforms=True`` (they find ``make_tensordict_primer``); otherwise
+append
 [`make_tensordict_primer`][mspp_torchrl.policy.RealWorldPolicy.make_tensordict_primer]'s
 primer to it (as for TorchRL's ``LSTMModule``), and an ``InitTracker`` so that the policy sees
 episode starts.

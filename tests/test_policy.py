@@ -224,3 +224,17 @@ def test_make_real_world_policy_returns_the_module():
     assert policy.out_keys == ["state", "belief", "action", ("next", "belief")]
     with pytest.raises(ValueError, match="planner"):
         make_real_world_policy(policy.world_model, torch.nn.Linear(2, 2))
+
+
+def test_collector_adds_the_primer_itself_when_asked():
+    """TorchRL's own contract: a policy with make_tensordict_primer() gets its primer (and
+    InitTracker) appended by the collector with auto_register_policy_transforms=True."""
+    policy = _policy(mode="planet")
+    env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
+    collector = Collector(env, policy, frames_per_batch=6, total_frames=6,
+                          auto_register_policy_transforms=True)
+    batch = next(iter(collector))
+    collector.shutdown()
+    belief = batch["belief"].reshape(-1, BELIEF)
+    assert (belief[0] == 0).all() and (belief[1:].abs().sum(-1) > 0).all()
+    torch.testing.assert_close(belief[1:], batch["next", "belief"].reshape(-1, BELIEF)[:-1])
