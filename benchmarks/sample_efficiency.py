@@ -58,13 +58,14 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 #: table reports the return, and extra overrides. The default runs on a 2-core CPU in hours;
 #: ``paper-pixels`` is the paper's setting (Sec. 4.1-4.2) and needs a GPU.
 STUDIES: dict[str, dict] = {
+    # The cpu preset's budget: 12,500 agent steps = 100k simulator steps at frame skip 8.
     "cartpole-balance": {
-        "env": "dmc:cartpole-balance", "preset": "cpu", "total_env_steps": 50_000,
-        "report_steps": [10_000, 25_000, 50_000], "overrides": [],
+        "env": "dmc:cartpole-balance", "preset": "cpu", "total_env_steps": 12_500,
+        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
     },
     "cartpole-swingup": {
-        "env": "dmc:cartpole-swingup", "preset": "cpu", "total_env_steps": 50_000,
-        "report_steps": [10_000, 25_000, 50_000], "overrides": [],
+        "env": "dmc:cartpole-swingup", "preset": "cpu", "total_env_steps": 12_500,
+        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
         "variants": {"mspp": ["algo=mspp"], "dreamer": ["algo=dreamer"]},
     },
     "hopper-hop": {
@@ -380,7 +381,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
              "std over seeds.", "",
              f"Command: `{command}`", ""]
     header = ["algo", "seeds finished", "final eval return",
-              *[f"return at {s // 1000}k" for s in steps], "wall time per run (min)"]
+              *[f"return at {s:,} steps" for s in steps], "wall time per run (min)"]
     lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     per_seed_lines = []
     diagnostics = []

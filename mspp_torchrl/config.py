@@ -205,6 +205,11 @@ class TrainConfig:
         1.0,
     )
     cem_min_std: float = _help("Lower bound of the CEM std (0: none, Algorithm 1).", 0.0)
+    planner_sample_prior: bool = _help(
+        "Score the planner's candidates with sampled prior transitions (Algorithm 1, PlaNet) "
+        "or, false, with the prior mean.",
+        True,
+    )
     planner_proposals: str = _help(
         "Iteration 0 of the planner (algo=mspp): 'broadcast' (Algorithm 1: each agent's action "
         "distribution at the current state, fresh noise per step) or 'rollout' (each agent's "
@@ -291,11 +296,17 @@ _PAPER = {f.name: (f.default_factory() if f.default_factory is not dataclasses.M
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": _PAPER,
     "cpu": {
+        # State observations, sized for a 2-core CPU. The learning levers below are
+        # deviations from the paper, each measured in docs/results.md and
+        # docs/deviations.md: a control step of 8 simulator steps and a 12-step planning
+        # horizon (the planner sees about 1 s ahead), the CEM std bounded below, the agents'
+        # policies rolled out as iteration 0, the prior mean in the planner's rollouts, and
+        # tanh-Gaussian actors that start near-uniform and keep their entropy.
         "from_pixels": False,
-        "frame_skip": 2,
-        "total_env_steps": 50_000,
+        "frame_skip": 8,
+        "total_env_steps": 12_500,  # 100k simulator steps
         "seed_episodes": 5,
-        "collect_interval": 20,
+        "collect_interval": 100,
         "batch_size": 16,
         "seq_len": 32,
         "replay_capacity": 100_000,
@@ -305,13 +316,20 @@ PRESETS: dict[str, dict[str, Any]] = {
         "embedding_dim": 100,
         "training_repeats": 1,
         "imagination_horizon": 15,
+        "imagination_starts": 128,
         "actor_hidden": 100,
-        "planning_horizon": 8,
+        "actor_init_std": 1.0,
+        "return_norm": True,
+        "actor_entropy": 3e-3,
+        "planning_horizon": 12,
         "optim_steps": 4,
         "num_candidates": 100,
         "top_k": 10,
+        "cem_min_std": 0.3,
+        "planner_proposals": "rollout",
+        "planner_sample_prior": False,
         "eval_every": 10,
-        "eval_episodes": 2,
+        "eval_episodes": 5,
         "checkpoint_every": 10,
         "num_threads": 1,
     },

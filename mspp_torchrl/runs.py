@@ -91,7 +91,7 @@ def planner_kwargs(cfg: TrainConfig, device: str | torch.device | None = None) -
         num_candidates=cfg.num_candidates, top_k=cfg.top_k,
         exploration_noise=cfg.exploration_noise, min_std=cfg.cem_min_std,
         smoothing=cfg.cem_smoothing, discount=cfg.planning_discount,
-        proposals=cfg.planner_proposals,
+        proposals=cfg.planner_proposals, sample_prior=cfg.planner_sample_prior,
         precision=resolve_precision(cfg.precision, dev, "planner"), compile=cfg.compile,
     )
 

@@ -97,7 +97,7 @@ def test_report_numbers_are_hand_computable(study, tmp_path):
     _fake_run(tmp_path, "dreamer", 0, {7500: 50.0, 25000: 150.0}, None)
     runs = [_run(study, tmp_path, "mspp", 0), _run(study, tmp_path, "mspp", 1),
             _run(study, tmp_path, "dreamer", 0)]
-    spec = study.STUDIES["cartpole-balance"]
+    spec = dict(study.STUDIES["cartpole-balance"], report_steps=[10_000, 25_000, 50_000])
     table = study.write_report("unit", spec, runs, tmp_path / "out", "python x.py").read_text()
     rows = {line.split(" | ")[0].strip("| "): line for line in table.splitlines()
             if line.startswith("| mspp | 2/2") or line.startswith("| dreamer | 0/1")}
