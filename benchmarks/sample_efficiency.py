@@ -323,7 +323,7 @@ def _machine() -> str:
     return f"{model}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
 
 
-def reference_returns(out_dir: Path, config: dict, seeds: list[int]) -> dict[str, dict]:
+def study_references(out_dir: Path, config: dict, seeds: list[int]) -> dict[str, dict]:
     """Mean return of every reference policy on each seed's evaluation episodes.
 
     The episodes are those the runs evaluate on (the env seeded with the run's evaluation
@@ -334,9 +334,7 @@ def reference_returns(out_dir: Path, config: dict, seeds: list[int]) -> dict[str
     Returns:
         ``{policy: {seed: mean return}}``.
     """
-    from mspp_torchrl.diagnostics import reference_policies
-    from mspp_torchrl.envs import make_env
-    from mspp_torchrl.evaluate import evaluate_policy
+    from mspp_torchrl.diagnostics import reference_returns
     from mspp_torchrl.runs import eval_seed
 
     key = {"env": config["env"], "frame_skip": config["frame_skip"],
@@ -347,15 +345,12 @@ def reference_returns(out_dir: Path, config: dict, seeds: list[int]) -> dict[str
         if saved.get("key") == key:
             return {k: {int(s): v for s, v in d.items()} for k, d in saved["returns"].items()}
     out: dict[str, dict] = {}
-    env = make_env(config["env"], frame_skip=config["frame_skip"], seed=0)
-    try:
-        for seed in seeds:
-            for name, policy in reference_policies(env).items():
-                result = evaluate_policy(env, policy, config["eval_episodes"],
-                                         seed=eval_seed(seed))
-                out.setdefault(name, {})[seed] = result["mean"]
-    finally:
-        env.close()
+    for seed in seeds:
+        refs = reference_returns(config["env"], frame_skip=config["frame_skip"],
+                                 episodes=config["eval_episodes"], seed=eval_seed(seed),
+                                 from_pixels=config.get("from_pixels", False))
+        for name, result in refs.items():
+            out.setdefault(name, {})[seed] = result["mean"]
     out_dir.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps({"key": key, "returns": out}, indent=2) + "\n")
     return out
@@ -429,7 +424,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                 f" | {_fmt(_tail_mean(scalars, 'train/episode_return'), None, 1)}"
                 f" | {shares or '–'} |")
     # Reference policies on the same evaluation episodes as the runs (every seed's own).
-    refs = reference_returns(out_dir, config, sorted({r.seed for r in runs})) if config else {}
+    refs = study_references(out_dir, config, sorted({r.seed for r in runs})) if config else {}
     for ref, per_seed in refs.items():
         values = list(per_seed.values())
         value = _fmt(float(np.mean(values)), float(np.std(values)))

@@ -1,12 +1,13 @@
-"""``make demo``: a short MSPP run on state cartpole-balance, then where its outputs are.
+"""``make demo``: a short MSPP run on state cartpole-balance, judged against reference policies.
 
-Runs the ``cpu`` preset of ``algo=mspp`` on ``dmc:cartpole-balance`` for
-`DEMO_ENV_STEPS` environment steps (5 random seed episodes + 5 trained episodes of 500
-steps), evaluates at the end, and prints the final evaluation return and the paths of the
-learning-curve PNG, the evaluation video and the checkpoint. It demonstrates the pipeline end
-to end; it is far too short to learn the task. Its measured running time (minutes on a CPU)
-and what a run that learns needs are in ``docs/guides/presets.md``. Extra Hydra overrides on
-the command line are passed on, e.g. ``python -m mspp_torchrl.demo seed=1``.
+Runs the ``cpu`` preset of ``algo=mspp`` on ``dmc:cartpole-balance`` (frame skip 8, 125 agent
+steps an episode) for `DEMO_ENV_STEPS` agent steps (5 random seed episodes + 10 trained
+episodes), evaluates at the end, then plays the reference policies (zero action, uniform random,
+a scripted controller) on the *same* evaluation episodes and prints every return side by side,
+with the paths of the learning-curve PNG, the evaluation video and the checkpoint. The run is
+far shorter than the study's 12,500 steps; its measured running time and return are in
+``docs/guides/presets.md``. Extra Hydra overrides on the command line are passed on, e.g.
+``python -m mspp_torchrl.demo seed=1``.
 """
 
 from __future__ import annotations
@@ -18,8 +19,8 @@ from mspp_torchrl.pipeline import EXIT_CONFIG, train
 
 __all__ = ["DEMO_ENV_STEPS", "DEMO_OVERRIDES", "main"]
 
-#: Environment steps of the demo (5 seed + 5 trained episodes of 500 steps).
-DEMO_ENV_STEPS = 5000
+#: Agent steps of the demo (5 seed + 10 trained episodes of 125 steps at frame skip 8).
+DEMO_ENV_STEPS = 1875
 #: The demo's overrides, before any given on the command line.
 DEMO_OVERRIDES = (
     "preset=cpu",
@@ -28,6 +29,7 @@ DEMO_OVERRIDES = (
     f"total_env_steps={DEMO_ENV_STEPS}",
     "eval_every=1000",  # evaluate (and checkpoint) once, at the end
     "checkpoint_every=1000",
+    "num_threads=2",  # the demo has the machine to itself
 )
 
 
@@ -37,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     Args:
         argv: extra Hydra overrides (default ``sys.argv[1:]``).
     """
+    from mspp_torchrl.diagnostics import reference_returns
+    from mspp_torchrl.runs import eval_seed
+
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         cfg = parse_overrides([*DEMO_OVERRIDES, *argv])
@@ -49,8 +54,17 @@ def main(argv: list[str] | None = None) -> int:
               f"mspp-train resume={summary['run_dir']}")
         return 0
     final, paths = summary["final_eval"], summary["paths"]
-    print(f"demo: final eval return {final['return_mean']:.1f} +- {final['return_std']:.1f} "
-          f"after {summary['env_steps']} env steps ({summary['wall_time_s'] / 60:.1f} min)")
+    print(f"demo: {summary['env_steps']} env steps in {summary['wall_time_s'] / 60:.1f} min; "
+          f"returns on the same {cfg.eval_episodes} evaluation episodes:")
+    print(f"demo:   {cfg.algo:<9} {final['return_mean']:7.1f} +- {final['return_std']:.1f}")
+    refs = reference_returns(cfg.env, frame_skip=cfg.frame_skip, episodes=cfg.eval_episodes,
+                             seed=eval_seed(cfg.seed), from_pixels=cfg.from_pixels)
+    for name, ref in refs.items():
+        print(f"demo:   {name:<9} {ref['mean']:7.1f} +- {ref['std']:.1f}  (reference)")
+    zero = refs["zero"]["mean"]
+    verdict = "above" if final["return_mean"] > zero else "not above"
+    print(f"demo: {cfg.algo} is {verdict} the zero-action policy "
+          f"({final['return_mean']:.1f} vs {zero:.1f})")
     print(f"demo: learning curve  {paths['plot']}")
     print(f"demo: eval video      {paths['video']}")
     print(f"demo: checkpoint      {paths['checkpoint']}")

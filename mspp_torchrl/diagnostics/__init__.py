@@ -26,6 +26,7 @@ from mspp_torchrl.diagnostics.reference import (
     RandomPolicy,
     ZeroPolicy,
     reference_policies,
+    reference_returns,
 )
 
 __all__ = [
@@ -39,5 +40,6 @@ __all__ = [
     "contrast_scores",
     "model_returns",
     "reference_policies",
+    "reference_returns",
     "rollout_value_fn",
 ]

@@ -161,3 +161,42 @@ def reference_policies(env: Any) -> dict[str, TensorDictModuleBase]:
         policies["scripted"] = CartpoleController(spec, observation_key=key,
                                                   frame_skip=env.base_env.frame_skip)
     return policies
+
+
+def reference_returns(env_name: str, *, frame_skip: int, episodes: int, seed: int,
+                      from_pixels: bool = False) -> dict[str, dict[str, Any]]:
+    """Every reference policy's returns on the evaluation episodes of ``seed``.
+
+    The episodes are those [`evaluate_policy`][mspp_torchrl.evaluate.evaluate_policy] plays
+    with the same ``seed`` (a run's evaluation seed is
+    [`eval_seed`][mspp_torchrl.runs.eval_seed] of its seed), so a learned policy and its
+    references are compared on the same initial states.
+
+    Args:
+        env_name: a task of [`make_env`][mspp_torchrl.envs.make_env].
+        frame_skip: the run's frame skip.
+        episodes: number of evaluation episodes (>= 1).
+        seed: the evaluation seed.
+        from_pixels: pixel observations (the scripted controller needs states and is left out).
+
+    Returns:
+        ``{policy: {"mean", "std", "returns"}}`` for the policies of
+        [`reference_policies`][mspp_torchrl.diagnostics.reference_policies].
+
+    Examples:
+        >>> refs = reference_returns("dmc:cartpole-balance", frame_skip=8, episodes=1, seed=3)
+        >>> sorted(refs), refs["zero"]["mean"] > refs["random"]["mean"]
+        (['random', 'scripted', 'zero'], True)
+    """
+    from mspp_torchrl.envs import make_env
+    from mspp_torchrl.evaluate import evaluate_policy
+
+    env = make_env(env_name, frame_skip=frame_skip, from_pixels=from_pixels, seed=0)
+    try:
+        out = {}
+        for name, policy in reference_policies(env).items():
+            result = evaluate_policy(env, policy, episodes, seed=seed)
+            out[name] = {k: result[k] for k in ("mean", "std", "returns")}
+        return out
+    finally:
+        env.close()
