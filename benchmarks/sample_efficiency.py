@@ -422,6 +422,8 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                 f" | {_fmt(_tail_mean(scalars, 'train/imagined_return_1'), None, 1)}"
                 f" | {_fmt(_tail_mean(scalars, 'plan/predicted_return'), None, 1)}"
                 f" | {_fmt(_tail_mean(scalars, 'train/episode_return'), None, 1)}"
+                f" | {_fmt(_tail_mean(scalars, 'train/actor_std_1'), None, 3)}"
+                f" | {_fmt(_tail_mean(scalars, 'train/action_saturated_1'), None, 3)}"
                 f" | {shares or '–'} |")
     # Reference policies on the same evaluation episodes as the runs (every seed's own).
     refs = study_references(out_dir, config, sorted({r.seed for r in runs})) if config else {}
@@ -444,10 +446,12 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
               "unclipped posterior-prior KL, `imagined return (i=1)`: the first agent's mean "
               "lambda-return in imagination, `planned return`: the planner's predicted return of "
               "the chosen plan, `train return`: return of the training episodes (with "
-              "exploration noise), top-K shares of agents i = 1/2/3/4.", "",
+              "exploration noise), `actor std (i=1)`: the first agent's pre-tanh std, "
+              "`saturated (i=1)`: its share of actions with |a| > 0.99 (both at decision steps "
+              "in imagination), top-K shares of agents i = 1/2/3/4.", "",
               "| algo | seed | reco | reward | kl | imagined return (i=1) | planned return | "
-              "train return | top-K share i=1/2/3/4 |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |", *diagnostics]
+              "train return | actor std (i=1) | saturated (i=1) | top-K share i=1/2/3/4 |",
+              "|" + " --- |" * 11, *diagnostics]
     # Machine, versions, commit: from the runs themselves (what produced the numbers).
     first = next((summary_of[r.label] for r in present if summary_of[r.label]), {})
     commits = sorted({str(summary_of[r.label].get("git_commit")) for r in present

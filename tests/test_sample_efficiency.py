@@ -73,6 +73,8 @@ def _fake_run(root: Path, algo: str, seed: int, evals: dict[int, float], final: 
         for step in evals:
             logger.log_scalar("plan/topk_share_1", 0.75, step=step)
             logger.log_scalar("plan/topk_share_2", 0.25, step=step)
+            logger.log_scalar("train/actor_std_1", 0.125, step=step)
+            logger.log_scalar("train/action_saturated_1", 0.5, step=step)
     config = {"algo": algo, "env": "dmc:cartpole-balance", "seed": seed,
               "total_env_steps": 50_000, "frame_skip": 2, "eval_episodes": 2}
     (run_dir / "config.json").write_text(json.dumps(config))
@@ -106,6 +108,8 @@ def test_report_numbers_are_hand_computable(study, tmp_path):
     # Dreamer: 10k interpolated 50 + 100 * 2500/17500; 50k not reached yet.
     assert rows["dreamer"].startswith("| dreamer | 0/1 | – | 64.3 ± 0.0 | 150.0 ± 0.0 | – |")
     assert "0.75 / 0.25" in table  # top-K shares of the MSPP runs
+    # Actor health of agent i = 1 (mean of the last 5 values), then the top-K shares.
+    assert "| 0.125 | 0.500 | 0.75 / 0.25 |" in table
     # The reference policies on the seeds' own evaluation episodes (2 each, frame skip 2).
     refs = json.loads((tmp_path / "out" / "references.json").read_text())["returns"]
     assert set(refs) == {"zero", "random", "scripted"} and set(refs["zero"]) == {"0", "1"}
