@@ -95,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("run_dir", type=Path, help="a run directory of mspp-train")
     run.add_argument("--long-horizon", type=int, default=0,
                      help="also act with this planning horizon (0: skip)")
+    run.add_argument("--wide-search", type=int, nargs=2, default=None, metavar=("J", "K"),
+                     help="also act with J candidates and the top K of them")
     run.add_argument("--contrast-episodes", type=int, default=2,
                      help="held-out episodes of the action-contrast check (0: skip)")
     run.add_argument("--contrast-horizon", type=int, default=None,
@@ -183,6 +185,10 @@ def run_ablation(args) -> dict[str, Any]:
     if args.long_horizon:
         variants[f"planner, horizon {args.long_horizon}"] = run.make_policy(
             run.make_planner(planning_horizon=args.long_horizon))
+    if args.wide_search:
+        wide_j, wide_k = args.wide_search
+        variants[f"planner, J{wide_j}/K{wide_k}"] = run.make_policy(
+            run.make_planner(num_candidates=wide_j, top_k=wide_k))
     out: dict[str, Any] = {"run_dir": str(args.run_dir), "seed": seed, "acting": {}}
     for name, policy in variants.items():
         t0 = time.time()
@@ -216,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
         for flag in ("long_horizon", "contrast_episodes"):
             if getattr(args, flag) < 0:
                 parser.error(f"--{flag.replace('_', '-')} {getattr(args, flag)}: must be >= 0")
+        if args.wide_search and not 2 <= args.wide_search[1] <= args.wide_search[0]:
+            parser.error(f"--wide-search {args.wide_search[0]} {args.wide_search[1]}: "
+                         "need 2 <= K <= J")
         if not (args.run_dir / "checkpoint.pt").is_file():
             parser.error(f"run_dir {args.run_dir}: no checkpoint.pt there")
     else:

@@ -47,14 +47,16 @@ def test_run_ablation_reproduces_the_runs_final_evaluation(diagnose, dreamer_run
     run_dir, summary = dreamer_run
     out = tmp_path / "diag.json"
     assert diagnose.main(["run", str(run_dir), "--episodes", "2", "--contrast-episodes", "1",
-                          "--json", str(out)]) == 0
+                          "--wide-search", "8", "4", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     acting = result["acting"]
     assert set(acting) == {"as trained", "planner, agents' terminal value",
-                           "planner, no terminal value", "actor i=1 alone"}
+                           "planner, no terminal value", "actor i=1 alone", "planner, J8/K4"}
     # The run's policy on its fixed evaluation episodes: exactly its own final evaluation.
     assert acting["as trained"]["returns"] == summary["final_eval"]["returns"]
     assert acting["actor i=1 alone"]["returns"] == summary["final_eval"]["returns"]  # dreamer
+    # Dreamer acts with its actor: the search size does not change its actions.
+    assert acting["planner, J8/K4"]["returns"] == summary["final_eval"]["returns"]
     assert set(result["references"]) == {"zero", "random", "scripted"}
     assert result["references"]["scripted"]["mean"] > result["references"]["random"]["mean"]
     check = result["contrast"]
@@ -120,6 +122,7 @@ def test_oracle_subcommand_is_deterministic(diagnose, tmp_path):
         (["oracle", "--env", "gym:Hopper-v5"], "--env gym:Hopper-v5: the oracle supports DMC"),
         (["references", "--seed", "-1"], "--seed -1: must lie in [0, 2**32)"),
         (["run", "nowhere"], "run_dir nowhere: no checkpoint.pt there"),
+        (["run", "nowhere", "--wide-search", "10", "20"], "--wide-search 10 20: need 2 <= K <= J"),
         (["oracle", "--episodes", "0"], "--episodes must be >= 1, got 0"),
     ],
 )
