@@ -281,9 +281,8 @@ def test_debug_preset_learns_cartpole_balance(tmp_path):
 
 
 #: The learning check: the debug preset with more world-model updates per episode, a larger
-#: planner and a 20-episode budget (PlaNet, the cheapest of the three per update; measured: eval
-#: return 604 +- 82 against a random policy's ~280, 2 min of CPU time, 7.7 min wall on a
-#: heavily loaded 2-core machine).
+#: planner and a 20-episode budget (PlaNet, the cheapest of the three per update). It shows that
+#: training learns (measured in docs/guides/presets.md), not that it solves the task.
 LEARNING_OVERRIDES = (
     "algo=planet", "total_env_steps=2500", "collect_interval=100", "batch_size=16",
     "seq_len=20", "num_candidates=200", "top_k=20", "optim_steps=5", "planning_horizon=8",

@@ -25,7 +25,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["CartpoleController", "RandomPolicy", "ZeroPolicy", "reference_policies"]
+__all__ = ["CartpoleController", "RandomPolicy", "ZeroPolicy", "reference_policies",
+           "reference_returns"]
 
 
 class _ActionPolicy(TensorDictModuleBase):
