@@ -29,7 +29,6 @@ DEMO_OVERRIDES = (
     f"total_env_steps={DEMO_ENV_STEPS}",
     "eval_every=1000",  # evaluate (and checkpoint) once, at the end
     "checkpoint_every=1000",
-    "num_threads=2",  # the demo has the machine to itself
 )
 
 
