@@ -68,12 +68,7 @@ class StackedMLP(nn.Module):
             >>> torch.equal(net(x[[0, 2]], torch.tensor([0, 2])), net(x)[[0, 2]])
             True
         """
-        if agents is None:
-            m = self.n
-        elif isinstance(agents, slice):
-            m = len(range(*agents.indices(self.n)))
-        else:
-            m = agents.numel()
+        m = _agent_count(agents, self.n)
         batch = x.shape[1:-1]
         h = x.reshape(m, -1, x.shape[-1])
         last = len(self.weights) - 1
@@ -88,6 +83,15 @@ class StackedMLP(nn.Module):
             if i < last:
                 h = F.elu(h)
         return h.reshape(m, *batch, h.shape[-1])
+
+
+def _agent_count(agents: slice | torch.Tensor | None, n: int) -> int:
+    """How many of ``n`` stacked agents ``agents`` selects (``None``: all of them)."""
+    if agents is None:
+        return n
+    if isinstance(agents, slice):
+        return len(range(*agents.indices(n)))
+    return agents.numel()
 
 
 def _per_agent(x: torch.Tensor, n: int, agent_dim: bool) -> torch.Tensor:
@@ -167,12 +171,7 @@ class PruningActors(nn.Module):
                 so do the outputs.
         """
         x = torch.cat([state, belief], dim=-1)
-        if agents is None:
-            m = self.n
-        elif isinstance(agents, slice):
-            m = len(range(*agents.indices(self.n)))
-        else:
-            m = agents.numel()
+        m = _agent_count(agents, self.n)
         out = self.net(_per_agent(x, m, agent_dim), agents)
         mean, std = out.chunk(2, dim=-1)
         loc = self.mean_scale * torch.tanh(mean / self.mean_scale)
