@@ -60,12 +60,19 @@ class StackedMLP(nn.Module):
                 ``requires_grad`` off, but without changing the parameters, so that the call
                 can sit inside a compiled function.
 
+        A subset gives agent k's outputs of the full call up to float32 rounding, not always
+        bit for bit: torch's vectorised ELU computes the last partial vector register of a
+        tensor with scalar code, and which entries fall there depends on how many agents share
+        the call (bit for bit where each agent's block fills whole registers; see
+        ``docs/guides/performance.md``).
+
         Examples:
             >>> net = StackedMLP(3, 4, 2, hidden=8, layers=1)
             >>> x = torch.randn(3, 5, 4)
-            >>> torch.equal(net(x[1:3], slice(1, 3)), net(x)[1:3])
+            >>> torch.allclose(net(x[1:3], slice(1, 3)), net(x)[1:3], rtol=1e-5, atol=1e-6)
             True
-            >>> torch.equal(net(x[[0, 2]], torch.tensor([0, 2])), net(x)[[0, 2]])
+            >>> torch.allclose(net(x[[0, 2]], torch.tensor([0, 2])), net(x)[[0, 2]],
+            ...                rtol=1e-5, atol=1e-6)
             True
         """
         m = _agent_count(agents, self.n)
