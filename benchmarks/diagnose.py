@@ -18,10 +18,12 @@ discounted return of 100 steps of the zero action from the plan's last state)::
 
 ``run RUN_DIR``: a trained run's world model and agents acted with several policies on the
 run's evaluation episodes (its planner as trained, the planner with and without the agents'
-terminal value, agent i = 1's actor alone, optionally a longer horizon), the reference
-policies on the same episodes, and the action-contrast check of the world model::
+terminal value, agent i = 1's actor alone, optionally a longer horizon, a wider search or
+other planner arguments), the reference policies on the same episodes, and the action-contrast
+check of the world model::
 
-    python benchmarks/diagnose.py run runs/<run> --episodes 5
+    python benchmarks/diagnose.py run runs/<run> --episodes 5 \\
+        --planner mode=planet --planner proposals=broadcast --planner min_std=0.5
 
 The default seed is the evaluation seed of a run with seed 0 (``mspp_torchrl.runs.eval_seed``),
 so ``references`` and ``oracle`` meet the evaluation episodes of ``mspp-train seed=0``.
@@ -50,6 +52,36 @@ def _positive(name: str):
         return value
 
     return check
+
+
+#: ``MSPPPlanner`` arguments that ``run --planner`` may change (the models and keys stay the
+#: run's).
+PLANNER_FIELDS = ("mode", "planning_horizon", "optim_steps", "num_candidates", "top_k",
+                  "min_std", "max_std", "sample_prior", "keep_elites", "smoothing", "proposals",
+                  "discount")
+
+
+def _planner_override(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` of ``run --planner`` as ``(key, value)``: an int, a float, a bool or text.
+
+    Examples:
+        >>> _planner_override("min_std=0.5"), _planner_override("mode=planet")
+        (('min_std', 0.5), ('mode', 'planet'))
+        >>> _planner_override("top_k=20"), _planner_override("sample_prior=false")
+        (('top_k', 20), ('sample_prior', False))
+    """
+    key, sep, raw = text.partition("=")
+    if not sep or key not in PLANNER_FIELDS:
+        raise argparse.ArgumentTypeError(
+            f"--planner {text!r}: expected KEY=VALUE with KEY one of {', '.join(PLANNER_FIELDS)}")
+    if raw.lower() in ("true", "false"):
+        return key, raw.lower() == "true"
+    for kind in (int, float):
+        try:
+            return key, kind(raw)
+        except ValueError:
+            pass
+    return key, raw
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,6 +129,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="also act with this planning horizon (0: skip)")
     run.add_argument("--wide-search", type=int, nargs=2, default=None, metavar=("J", "K"),
                      help="also act with J candidates and the top K of them")
+    run.add_argument("--planner", nargs="+", action="append", default=[], metavar="KEY=VALUE",
+                     type=_planner_override,
+                     help="also act with the run's planner with these MSPPPlanner arguments "
+                          "changed, e.g. --planner mode=planet --planner min_std=0.5 "
+                          "(repeatable; one variant each)")
     run.add_argument("--contrast-episodes", type=int, default=2,
                      help="held-out episodes of the action-contrast check (0: skip)")
     run.add_argument("--contrast-horizon", type=int, default=None,
@@ -189,6 +226,9 @@ def run_ablation(args) -> dict[str, Any]:
         wide_j, wide_k = args.wide_search
         variants[f"planner, J{wide_j}/K{wide_k}"] = run.make_policy(
             run.make_planner(num_candidates=wide_j, top_k=wide_k))
+    for overrides in args.planner:
+        name = "planner, " + " ".join(f"{key}={value}" for key, value in overrides)
+        variants[name] = run.make_policy(run.make_planner(**dict(overrides)))
     out: dict[str, Any] = {"run_dir": str(args.run_dir), "seed": seed, "acting": {}}
     for name, policy in variants.items():
         t0 = time.time()

@@ -1,8 +1,9 @@
 """``make demo``: a short MSPP run on state cartpole-balance, judged against reference policies.
 
-Runs the ``cpu`` preset of ``algo=mspp`` on ``dmc:cartpole-balance`` (frame skip 8, 125 agent
-steps an episode) for `DEMO_ENV_STEPS` agent steps (5 random seed episodes + 10 trained
-episodes), evaluates at the end, then plays the reference policies (zero action, uniform random,
+Runs the ``cpu`` preset of ``algo=mspp`` with KL balancing (``kl_balance=0.8``, DreamerV2's
+alpha) on ``dmc:cartpole-balance`` (frame skip 8, 125 agent steps an episode) for
+`DEMO_ENV_STEPS` agent steps (5 random seed episodes + 10 trained episodes), evaluates at the
+end, then plays the reference policies (zero action, uniform random,
 a scripted controller) on the *same* evaluation episodes and prints every return side by side,
 with the paths of the learning-curve PNG, the evaluation video and the checkpoint. The run is
 far shorter than the study's 12,500 steps; its measured running time and return are in
@@ -27,6 +28,10 @@ DEMO_OVERRIDES = (
     "algo=mspp",
     "env=dmc:cartpole-balance",
     f"total_env_steps={DEMO_ENV_STEPS}",
+    # KL balancing trains the prior, which the planner rolls out, faster than plain Eq. 1's
+    # KL: measured at 1,875 steps, seeds 0/1/2 end at 948.2/704.2/670.5 with it and
+    # 708.1/518.2/586.6 without (docs/guides/presets.md).
+    "kl_balance=0.8",
     "eval_every=1000",  # evaluate (and checkpoint) once, at the end
     "checkpoint_every=1000",
 )

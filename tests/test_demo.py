@@ -19,9 +19,14 @@ TINY = ("total_env_steps=375", "seed_episodes=2", "collect_interval=2", "batch_s
         "eval_episodes=2", "video=false", "num_threads=1", "progress=false")
 
 
-def test_demo_overrides_are_the_cpu_preset_on_cartpole_balance():
+def test_demo_overrides_are_the_cpu_preset_on_cartpole_balance_with_kl_balancing():
     cfg = parse_overrides(list(demo.DEMO_OVERRIDES))
     assert (cfg.preset, cfg.algo, cfg.env) == ("cpu", "mspp", "dmc:cartpole-balance")
+    assert cfg.kl_balance == 0.8
+    # Everything else is the cpu preset.
+    preset = parse_overrides(["preset=cpu", "algo=mspp", "env=dmc:cartpole-balance"])
+    changed = {k for k, v in vars(cfg).items() if vars(preset)[k] != v}
+    assert changed == {"total_env_steps", "eval_every", "checkpoint_every", "kl_balance"}
     assert cfg.total_env_steps == demo.DEMO_ENV_STEPS
     # 5 seed episodes + 10 trained episodes of 1000 / frame_skip agent steps.
     assert demo.DEMO_ENV_STEPS == (cfg.seed_episodes + 10) * (1000 // cfg.frame_skip)

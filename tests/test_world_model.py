@@ -198,6 +198,34 @@ def test_kl_matches_torch_distributions(monkeypatch):
     torch.testing.assert_close(out["kl"], kl_ref.mean())
 
 
+@pytest.mark.parametrize("alpha", [0.5, 0.8])
+def test_kl_balance_splits_the_gradient_between_prior_and_posterior(monkeypatch, alpha):
+    """DreamerV2's balancing with our scale, ``2 (a KL(sg(q) || p) + (1 - a) KL(q || sg(p)))``:
+    the value is twice the clipped KL; the prior gets 2a and the posterior 2(1 - a) times the
+    plain KL's gradient (a = 0.5: exactly the plain KL's), step by step, clamp included."""
+    wm = _state_model()
+
+    def grads(kl_balance):
+        post = _fake_posterior(wm, KL_STEPS)
+        post.prior_mean.requires_grad_(True)
+        monkeypatch.setattr(wm, "observe", lambda embedding, action: post)
+        out = WorldModelLoss(wm, free_nats=3.0, kl_balance=kl_balance)(_batch(*KL_STEPS.shape))
+        out["loss_model_kl"].backward()
+        return out, post.prior_mean.grad[..., 0], post.posterior_mean.grad[..., 0]
+
+    plain, prior_grad, post_grad = grads(None)
+    out, balanced_prior_grad, balanced_post_grad = grads(alpha)
+    assert out["loss_model_kl"].item() == pytest.approx(2 * KL_CLAMPED_MEAN, abs=1e-5)
+    assert out["kl"].item() == pytest.approx(KL_MEAN, abs=1e-5)  # the metric is unchanged
+    # The plain KL's gradients: d/dm_q = (m_q - m_p) / (std^2 B L) on unclamped steps.
+    clamped = KL_STEPS < 3.0
+    expected = 2.0 * torch.sqrt(2.0 * KL_STEPS) / (4.0 * KL_STEPS.numel())
+    torch.testing.assert_close(post_grad, torch.where(clamped, 0.0, expected))
+    torch.testing.assert_close(prior_grad, -post_grad)
+    torch.testing.assert_close(balanced_prior_grad, 2 * alpha * prior_grad)
+    torch.testing.assert_close(balanced_post_grad, 2 * (1 - alpha) * post_grad)
+
+
 def test_negative_free_nats_rejected():
     with pytest.raises(ValueError, match="free_nats"):
         WorldModelLoss(_state_model(), free_nats=-1.0)

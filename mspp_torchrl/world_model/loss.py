@@ -242,8 +242,9 @@ class WorldModelLoss(LossModule):
             kl_clipped = kl.clamp_min(self.free_nats)
         else:
             # KL balancing (DreamerV2): the prior moves towards the posterior with weight
-            # alpha, the posterior towards the prior with 1 - alpha; same value as the KL.
-            # Each term is clipped per step at free nats like the plain KL.
+            # alpha, the posterior towards the prior with 1 - alpha. Scaled by 2: the value
+            # is twice the clipped KL and alpha = 0.5 has the plain KL's gradient. Each term
+            # is clipped per step at free nats like the plain KL.
             sg = lambda x: x.detach()  # noqa: E731
             to_prior = gaussian_kl(sg(post.posterior_mean), sg(post.posterior_std),
                                    post.prior_mean, post.prior_std)
