@@ -319,6 +319,12 @@ BAD_INPUTS = [
     (dict(min_std=-1.0), "min_std"),
     (dict(min_std=0.5, max_std=0.5), "max_std"),
     (dict(discount=0.0), "discount"),
+    # Text (e.g. from a command line) is refused by name, not with a TypeError.
+    (dict(min_std="abc"), "min_std must be a real number"),
+    (dict(min_std=0.1, max_std="1"), "max_std must be a real number"),
+    (dict(exploration_noise="x"), "exploration_noise must be a real number"),
+    (dict(discount="y"), "discount must be a real number"),
+    (dict(smoothing="y"), "smoothing must be a real number"),
     (dict(value_fn=3), "value_fn"),
     (dict(fused=True), "fused"),
     (dict(env=_bad_spec_env(Unbounded(shape=(2,)))), "action_spec"),

@@ -213,7 +213,7 @@ def test_kl_balance_splits_the_gradient_between_prior_and_posterior(monkeypatch,
         out["loss_model_kl"].backward()
         return out, post.prior_mean.grad[..., 0], post.posterior_mean.grad[..., 0]
 
-    plain, prior_grad, post_grad = grads(None)
+    _, prior_grad, post_grad = grads(None)
     out, balanced_prior_grad, balanced_post_grad = grads(alpha)
     assert out["loss_model_kl"].item() == pytest.approx(2 * KL_CLAMPED_MEAN, abs=1e-5)
     assert out["kl"].item() == pytest.approx(KL_MEAN, abs=1e-5)  # the metric is unchanged

@@ -13,6 +13,7 @@ bounds, so no candidate outside the training range enters the world model.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 from contextlib import contextmanager
 from typing import Any
@@ -147,6 +148,12 @@ def _check_int(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
     return value
+
+
+def _check_real(name: str, value) -> None:
+    """A number (not a bool, not text), so that the range checks below can compare it."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
 
 
 def _resolve_actors(agents) -> nn.Module | None:
@@ -568,6 +575,7 @@ class MSPPPlanner(MPCPlannerBase):
             planning_horizon, optim_steps, num_candidates, top_k, min_std, max_std,
             exploration_noise, discount, value_fn,
         )
+        _check_real("smoothing", smoothing)
         if not 0 < smoothing <= 1:
             raise ValueError(f"smoothing must lie in (0, 1], got {smoothing!r}")
         if proposals not in PROPOSALS:
@@ -639,6 +647,11 @@ class MSPPPlanner(MPCPlannerBase):
         _check_int("top_k", top_k, 2)
         if top_k > candidates:
             raise ValueError(f"top_k must be <= num_candidates ({candidates}), got {top_k}")
+        for name, value in (("min_std", min_std), ("exploration_noise", noise),
+                            ("discount", discount)):
+            _check_real(name, value)
+        if max_std is not None:
+            _check_real("max_std", max_std)
         if not min_std >= 0:
             raise ValueError(f"min_std must be >= 0, got {min_std!r}")
         if max_std is not None and not max_std > min_std:
