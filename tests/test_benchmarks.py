@@ -22,7 +22,7 @@ import torch
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 SCRIPTS = ["bench_actors", "bench_collect", "bench_phases", "bench_planner", "bench_world_model",
-           "diagnose", "gpu_check", "sample_efficiency"]
+           "diagnose", "gpu_check", "metrics_fingerprint", "sample_efficiency"]
 
 
 def _load(name: str):
@@ -421,3 +421,20 @@ def test_sample_efficiency_writes_repo_relative_paths(study, tmp_path, monkeypat
     # --report-only keeps the recorded command.
     assert study.main([*argv, "--report-only"]) == 0
     assert f"Command: `{command}`" in (study_dir / "table.md").read_text()
+
+
+def test_metrics_fingerprint_of_a_short_run_equals_itself_and_sees_a_change(tmp_path, capsys):
+    fp = _load("metrics_fingerprint")
+    out = tmp_path / "fp.json"
+    args = ["--runs", "debug-planet", "--override", "total_env_steps=250"]
+    assert fp.main([*args, "--json", str(out)]) == 0
+    prints = json.loads(out.read_text())
+    files = prints["debug-planet"]
+    assert "eval/return_mean.csv" in files and "train/episode_return.csv" in files
+    assert not any(name.startswith("time/") for name in files)
+    # The same run again is identical; a changed fingerprint is reported and fails.
+    assert fp.main([*args, "--compare", str(out)]) == 0
+    prints["debug-planet"]["eval/return_mean.csv"] = "0" * 64
+    out.write_text(json.dumps(prints))
+    assert fp.main([*args, "--compare", str(out)]) == 1
+    assert "debug-planet: eval/return_mean.csv differs" in capsys.readouterr().out
