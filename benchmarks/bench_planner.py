@@ -160,8 +160,8 @@ def main(argv: list[str] | None = None) -> dict:
     sizes = dict(planning_horizon=args.horizon, optim_steps=args.iterations,
                  num_candidates=args.candidates, top_k=args.top_k)
     cem = CEMPlanner(env, args.horizon, args.iterations, args.candidates, args.top_k)
-    planet = MSPPPlanner(env, mode="planet", **sizes)
-    planet_generic = MSPPPlanner(env, mode="planet", fused=False, **sizes)
+    planet = MSPPPlanner(env, proposal="gaussian", **sizes)
+    planet_generic = MSPPPlanner(env, proposal="gaussian", fused=False, **sizes)
     actors = PruningActors((1, 2, 3, 4), state_dim=args.state_dim,
                            belief_dim=args.belief_dim, action_dim=args.action_dim).to(device)
     mspp = MSPPPlanner(env, agents=actors, **sizes)

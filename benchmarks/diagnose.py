@@ -23,7 +23,7 @@ other planner arguments), the reference policies on the same episodes, and the a
 check of the world model::
 
     python benchmarks/diagnose.py run runs/<run> --episodes 5 \\
-        --planner mode=planet --planner proposals=broadcast --planner min_std=0.5
+        --planner proposal=gaussian --planner proposal=broadcast --planner min_std=0.5
 
 The default seed is the evaluation seed of a run with seed 0 (``mspp_torchrl.runs.eval_seed``),
 so ``references`` and ``oracle`` meet the evaluation episodes of ``mspp-train seed=0``.
@@ -56,8 +56,8 @@ def _positive(name: str):
 
 #: ``MSPPPlanner`` arguments that ``run --planner`` may change (the models and keys stay the
 #: run's).
-PLANNER_FIELDS = ("mode", "planning_horizon", "optim_steps", "num_candidates", "top_k",
-                  "min_std", "max_std", "sample_prior", "keep_elites", "smoothing", "proposals",
+PLANNER_FIELDS = ("proposal", "planning_horizon", "optim_steps", "num_candidates", "top_k",
+                  "min_std", "max_std", "sample_prior", "keep_elites", "smoothing",
                   "discount")
 
 
@@ -65,8 +65,8 @@ def _planner_override(text: str) -> tuple[str, Any]:
     """``KEY=VALUE`` of ``run --planner`` as ``(key, value)``: an int, a float, a bool or text.
 
     Examples:
-        >>> _planner_override("min_std=0.5"), _planner_override("mode=planet")
-        (('min_std', 0.5), ('mode', 'planet'))
+        >>> _planner_override("min_std=0.5"), _planner_override("proposal=gaussian")
+        (('min_std', 0.5), ('proposal', 'gaussian'))
         >>> _planner_override("top_k=20"), _planner_override("sample_prior=false")
         (('top_k', 20), ('sample_prior', False))
     """
@@ -132,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--planner", nargs="+", action="append", default=[], metavar="KEY=VALUE",
                      type=_planner_override,
                      help="also act with the run's planner with these MSPPPlanner arguments "
-                          "changed, e.g. --planner mode=planet --planner min_std=0.5 "
+                          "changed, e.g. --planner proposal=gaussian --planner min_std=0.5 "
                           "(repeatable; one variant each)")
     run.add_argument("--contrast-episodes", type=int, default=2,
                      help="held-out episodes of the action-contrast check (0: skip)")
@@ -180,7 +180,7 @@ def oracle_settings(args) -> dict[str, Any]:
                 value_fn = rollout_value_fn(oracle, steps=args.value_steps,
                                             discount=args.discount)
             planner = MSPPPlanner(
-                RSSMWorldModelEnv(oracle), mode="planet", planning_horizon=horizon,
+                RSSMWorldModelEnv(oracle), proposal="gaussian", planning_horizon=horizon,
                 optim_steps=args.optim_steps, num_candidates=args.candidates,
                 top_k=args.top_k, smoothing=args.smoothing, min_std=args.min_std,
                 value_fn=value_fn,
@@ -212,13 +212,12 @@ def run_ablation(args) -> dict[str, Any]:
           f" {args.episodes} deterministic episodes each, evaluation seed {seed}")
     variants: dict[str, Any] = {"as trained": run.policy}
     if run.agents is not None:
-        mode = "mspp" if cfg.algo == "mspp" else "planet"
         value = agents_value_fn(run.agents.values, reduce="mean")
         variants["planner, agents' terminal value"] = run.make_policy(run.make_planner(
-            mode=mode, value_fn=value, discount=cfg.gamma))
+            value_fn=value, discount=cfg.gamma))
         variants["planner, no terminal value"] = run.make_policy(run.make_planner(
-            mode=mode, value_fn=None, discount=1.0))
-        variants["actor i=1 alone"] = run.make_policy(run.make_planner(mode="dreamer"))
+            value_fn=None, discount=1.0))
+        variants["actor i=1 alone"] = run.make_policy(run.make_actor_policy())
     if args.long_horizon:
         variants[f"planner, horizon {args.long_horizon}"] = run.make_policy(
             run.make_planner(planning_horizon=args.long_horizon))

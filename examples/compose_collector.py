@@ -159,7 +159,7 @@ def main(argv=None) -> dict:
         world_model, repeats=args.repeats, horizon=args.horizon,
         actor_hidden=args.hidden, value_hidden=args.hidden)
     planner = MSPPPlanner(  # <- mspp_torchrl
-        world_model=world_model, agents=agents, mode="mspp",
+        world_model=world_model, agents=agents, proposal="broadcast",
         planning_horizon=args.planning_horizon, optim_steps=args.optim_steps,
         num_candidates=args.candidates, top_k=args.top_k, exploration_noise=0.3)
     policy = make_real_world_policy(world_model, planner)  # <- mspp_torchrl

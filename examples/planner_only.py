@@ -2,8 +2,8 @@
 
 Takes a world model with its pruning agents (``--checkpoint`` of ``mspp-train``, or a fresh
 model trained briefly on random data, as in ``imagine.py``), filters a few real steps into
-the latent (s_t, h_t), and plans from that one latent with ``mode="mspp"`` (iteration 0
-drawn from the agents, Algorithm 1) and ``mode="planet"`` (iteration 0 from N(0, I)), with
+the latent (s_t, h_t), and plans from that one latent with ``proposal="broadcast"`` (iteration 0
+drawn from the agents, Algorithm 1) and ``proposal="gaussian"`` (iteration 0 from N(0, I)), with
 the same seeds. For each trial it prints the chosen action, the predicted return of the
 plan, the elites' mean return and, for ``mspp``, each agent's share of the top K. Then it
 uses each mode as an MPC controller for a few real steps (``--mpc-steps``) and prints the
@@ -111,8 +111,8 @@ def main(argv=None) -> dict:
     sizes = dict(planning_horizon=args.planning_horizon, optim_steps=args.optim_steps,
                  num_candidates=args.candidates, top_k=args.top_k)
     planners = {
-        "mspp": MSPPPlanner(world_model=wm, agents=agents, mode="mspp", **sizes),
-        "planet": MSPPPlanner(world_model=wm, mode="planet", **sizes),
+        "mspp": MSPPPlanner(world_model=wm, agents=agents, proposal="broadcast", **sizes),
+        "planet": MSPPPlanner(world_model=wm, proposal="gaussian", **sizes),
     }
     results: dict[str, list] = {mode: [] for mode in planners}
     # ---- the same state, several trials (the same seed per trial for both modes) --------------

@@ -173,8 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--act=actor: the run {str(args.run_dir)!r} (algo=planet) has no actor")
     torch.set_num_threads(max(cfg.num_threads, 1) if cfg.num_threads else torch.get_num_threads())
     seed = run.eval_seed if args.seed is None else args.seed
-    policy = run.policy if args.act == "planner" else run.make_policy(
-        run.make_planner(mode="dreamer"))
+    policy = run.policy if args.act == "planner" else run.make_policy(run.make_actor_policy())
     steps = run.checkpoint["state"].get("env_steps")
     print(f"mspp-eval: {args.run_dir} (algo={cfg.algo}, env={cfg.env}, {steps} env steps), "
           f"{args.episodes} deterministic episodes, seed {seed}")

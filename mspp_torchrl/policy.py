@@ -35,9 +35,103 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from mspp_torchrl.planners.mspp import eval_mode
+from mspp_torchrl.planners.common import eval_mode, resolve_actors
 
-__all__ = ["RealWorldPolicy", "make_real_world_policy"]
+__all__ = ["ActorPolicy", "RealWorldPolicy", "make_real_world_policy"]
+
+
+class ActorPolicy(TensorDictModuleBase):
+    """Acts with one pruning agent's actor alone, no search (Dreamer's acting).
+
+    The action is the agent's ``tanh(loc)`` (deterministic) or, while exploring
+    (``exploration_type() is ExplorationType.RANDOM``), a sample ``tanh(loc + scale * eps)``
+    plus ``exploration_noise * N(0, I)``, clipped to the action bounds (Dreamer-v1's additive
+    Gaussian exploration, as in the paper's reference code). It has the planner's
+    ``plan(state, belief) -> (action, metrics)`` (no metrics), so it takes the planner's place
+    in [`RealWorldPolicy`][mspp_torchrl.policy.RealWorldPolicy]; as a TensorDict module it
+    reads ``state``/``belief`` and writes ``action``.
+
+    Args:
+        agents: a [`PruningActors`][mspp_torchrl.objectives.PruningActors] or an object whose
+            ``.actors`` is one (e.g. ``PruningActorsLoss``).
+        repeat: which agent acts: the one with this repeat i (Dreamer: 1).
+        exploration_noise: std of the Gaussian noise added while exploring.
+        low: lower action bound ``[A]`` (default -1).
+        high: upper action bound ``[A]`` (default 1).
+        state_key: input key of s_t.
+        belief_key: input key of h_t.
+        action_key: output key of a_t.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from mspp_torchrl.objectives import PruningActors
+        >>> actors = PruningActors((1, 2), state_dim=2, belief_dim=4, action_dim=1, hidden=8)
+        >>> actor = ActorPolicy(actors, repeat=1)
+        >>> td = actor(TensorDict({"state": torch.zeros(3, 2), "belief": torch.zeros(3, 4)}, [3]))
+        >>> loc, _ = actors(torch.zeros(3, 2), torch.zeros(3, 4))
+        >>> bool(torch.equal(td["action"], torch.tanh(loc[0])))  # agent i = 1's mean action
+        True
+    """
+
+    def __init__(
+        self,
+        agents: nn.Module,
+        *,
+        repeat: int = 1,
+        exploration_noise: float = 0.3,
+        low: torch.Tensor | None = None,
+        high: torch.Tensor | None = None,
+        state_key: NestedKey = "state",
+        belief_key: NestedKey = "belief",
+        action_key: NestedKey = "action",
+    ):
+        super().__init__()
+        actors = resolve_actors(agents)
+        if actors is None:
+            raise ValueError("agents=None: ActorPolicy acts with one of the agents' actors")
+        repeats = tuple(getattr(actors, "repeats", (1,) * int(actors.n)))
+        if repeat not in repeats:
+            raise ValueError(f"repeat={repeat!r}: the agents' repeats are {repeats}")
+        if isinstance(exploration_noise, bool) or not exploration_noise >= 0:
+            raise ValueError(f"exploration_noise={exploration_noise!r}: must be >= 0")
+        self.actors = actors
+        self.agent = repeats.index(repeat)
+        self.exploration_noise = float(exploration_noise)
+        low = torch.full((1,), -1.0) if low is None else torch.as_tensor(low).float()
+        high = torch.full((1,), 1.0) if high is None else torch.as_tensor(high).float()
+        self.register_buffer("low", low.detach().clone(), persistent=False)
+        self.register_buffer("high", high.detach().clone(), persistent=False)
+        self.state_key = unravel_key(state_key)
+        self.belief_key = unravel_key(belief_key)
+        self.action_key = unravel_key(action_key)
+        self.metric_keys: list[NestedKey] = []
+        self.last_metrics: dict[str, torch.Tensor] = {}
+        self.in_keys = [self.state_key, self.belief_key]
+        self.out_keys = [self.action_key]
+
+    def plan(self, state: torch.Tensor, belief: torch.Tensor
+             ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The action for latents of any batch shape, and no metrics."""
+        batch = state.shape[:-1]
+        exploring = exploration_type() is ExplorationType.RANDOM
+        with torch.no_grad(), eval_mode(self.actors):
+            # One row per latent, as the planner computes (the same products bit for bit).
+            loc, scale = self.actors(state.reshape(-1, state.shape[-1]),
+                                     belief.reshape(-1, belief.shape[-1]))
+            loc, scale = loc[self.agent], scale[self.agent]
+            if not exploring:
+                action = torch.tanh(loc)
+            else:
+                action = torch.tanh(loc + scale * torch.randn_like(loc))
+                if self.exploration_noise > 0:
+                    noisy = action + self.exploration_noise * torch.randn_like(action)
+                    action = torch.maximum(torch.minimum(noisy, self.high), self.low)
+        return action.reshape(*batch, -1), {}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes the action for the latents in ``tensordict``."""
+        action, _ = self.plan(tensordict.get(self.state_key), tensordict.get(self.belief_key))
+        return tensordict.set(self.action_key, action)
 
 
 class RealWorldPolicy(TensorDictModuleBase):
@@ -65,7 +159,7 @@ class RealWorldPolicy(TensorDictModuleBase):
         >>> from mspp_torchrl.world_model import RSSMWorldModel
         >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4, belief_dim=8,
         ...                     hidden_dim=16, embedding_dim=16)
-        >>> planner = MSPPPlanner(world_model=wm, mode="planet", planning_horizon=3,
+        >>> planner = MSPPPlanner(world_model=wm, proposal="gaussian", planning_horizon=3,
         ...                       optim_steps=2, num_candidates=16, top_k=4)
         >>> policy = RealWorldPolicy(wm, planner)
         >>> td = TensorDict({"observation": torch.randn(2, 5), "belief": torch.randn(2, 8),
@@ -122,7 +216,7 @@ class RealWorldPolicy(TensorDictModuleBase):
             >>> from mspp_torchrl.world_model import RSSMWorldModel
             >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4,
             ...                     belief_dim=8, hidden_dim=16, embedding_dim=16)
-            >>> planner = MSPPPlanner(world_model=wm, mode="planet", num_candidates=8,
+            >>> planner = MSPPPlanner(world_model=wm, proposal="gaussian", num_candidates=8,
             ...                       top_k=2)
             >>> primer = RealWorldPolicy(wm, planner).make_tensordict_primer()
             >>> primer.primers["belief"].shape
@@ -212,7 +306,7 @@ def make_real_world_policy(
         >>> env = make_env("dmc:cartpole-balance", seed=0)
         >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4, belief_dim=8,
         ...                     hidden_dim=16, embedding_dim=16)
-        >>> planner = MSPPPlanner(world_model=wm, mode="planet", planning_horizon=3,
+        >>> planner = MSPPPlanner(world_model=wm, proposal="gaussian", planning_horizon=3,
         ...                       optim_steps=2, num_candidates=16, top_k=4)
         >>> policy = make_real_world_policy(wm, planner)
         >>> env = TransformedEnv(env, policy.make_tensordict_primer())

@@ -27,9 +27,12 @@ from torch import nn
 from mspp_torchrl.config import ConfigError, TrainConfig, config_from_dict
 
 __all__ = [
+    "ALGORITHMS",
     "CHECKPOINT_NAME",
     "EVAL_SEED_OFFSET",
+    "Algorithm",
     "Run",
+    "agent_repeats",
     "build_run",
     "eval_seed",
     "load_run",
@@ -70,28 +73,72 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+@dataclass(frozen=True)
+class Algorithm:
+    """What one ``algo`` is built from (the one place an algorithm is mapped to components).
+
+    Attributes:
+        repeats: the repeats I of the pruning agents it trains: a tuple, ``"config"`` for the
+            config's ``repeats``, or ``None`` (no agents).
+        acts: ``"planner"`` (the CEM planner, [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner])
+            or ``"actor"`` (agent i = 1's actor alone,
+            [`ActorPolicy`][mspp_torchrl.policy.ActorPolicy]).
+        proposal: the planner's iteration 0: a name of
+            [`PROPOSALS`][mspp_torchrl.planners.PROPOSALS], or ``"config"`` for the config's
+            ``planner_proposals``.
+    """
+
+    repeats: tuple[int, ...] | str | None
+    acts: str
+    proposal: str
+
+
+#: The algorithms of ``algo``: MSPP and the paper's two baselines on the same code path.
+ALGORITHMS: dict[str, Algorithm] = {
+    "mspp": Algorithm(repeats="config", acts="planner", proposal="config"),
+    "dreamer": Algorithm(repeats=(1,), acts="actor", proposal="gaussian"),
+    "planet": Algorithm(repeats=None, acts="planner", proposal="gaussian"),
+}
+
+
+def agent_repeats(cfg: TrainConfig) -> tuple[int, ...] | None:
+    """The repeats of the agents ``cfg.algo`` trains (``None``: no agents).
+
+    Examples:
+        >>> from mspp_torchrl.config import make_config
+        >>> [agent_repeats(make_config("debug", algo=a)) for a in ("mspp", "dreamer", "planet")]
+        [(1, 2, 3, 4), (1,), None]
+    """
+    repeats = ALGORITHMS[cfg.algo].repeats
+    return tuple(cfg.repeats) if repeats == "config" else repeats
+
+
 def planner_kwargs(cfg: TrainConfig, device: str | torch.device | None = None) -> dict[str, Any]:
     """The keyword arguments of the run's [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner].
 
     Everything but ``world_model``, ``agents`` and ``value_fn``, read from the config (the
-    planner's mode is the config's ``algo``; its precision is the config's, ``"auto"``
+    proposal is the algorithm's, see `ALGORITHMS`; the precision is the config's, ``"auto"``
     resolved for the planner on ``device``, default the config's device).
 
     Examples:
         >>> from mspp_torchrl.config import make_config
         >>> kw = planner_kwargs(make_config("debug"))
-        >>> kw["mode"], kw["num_candidates"], kw["top_k"], kw["precision"], kw["compile"]
-        ('mspp', 32, 4, 'fp32', False)
+        >>> kw["proposal"], kw["num_candidates"], kw["top_k"], kw["precision"], kw["compile"]
+        ('broadcast', 32, 4, 'fp32', False)
+        >>> planner_kwargs(make_config("debug", algo="planet"))["proposal"]
+        'gaussian'
     """
     from mspp_torchrl.precision import resolve_precision
 
     dev = resolve_device(cfg.device) if device is None else torch.device(device)
+    proposal = ALGORITHMS[cfg.algo].proposal
     return dict(
-        mode=cfg.algo, planning_horizon=cfg.planning_horizon, optim_steps=cfg.optim_steps,
+        proposal=cfg.planner_proposals if proposal == "config" else proposal,
+        planning_horizon=cfg.planning_horizon, optim_steps=cfg.optim_steps,
         num_candidates=cfg.num_candidates, top_k=cfg.top_k,
         exploration_noise=cfg.exploration_noise, min_std=cfg.cem_min_std,
         smoothing=cfg.cem_smoothing, discount=cfg.planning_discount,
-        proposals=cfg.planner_proposals, sample_prior=cfg.planner_sample_prior,
+        sample_prior=cfg.planner_sample_prior,
         precision=resolve_precision(cfg.precision, dev, "planner"), compile=cfg.compile,
     )
 
@@ -107,7 +154,9 @@ class Run:
         world_model_loss: its [`WorldModelLoss`][mspp_torchrl.world_model.WorldModelLoss].
         agents: the [`PruningActorsLoss`][mspp_torchrl.objectives.PruningActorsLoss] holding
             every agent (``None`` for ``algo=planet``).
-        planner: the acting [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner].
+        planner: what acts in the latent space: the
+            [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] (``mspp``, ``planet``) or agent
+            i = 1's [`ActorPolicy`][mspp_torchrl.policy.ActorPolicy] (``dreamer``).
         policy: the real-world policy (encoder -> posterior -> planner -> prior).
         env: the training env (seed ``cfg.seed``), ``None`` when built without envs.
         eval_env: the evaluation env (seed ``eval_seed(cfg.seed)``), or ``None``.
@@ -143,19 +192,36 @@ class Run:
         return eval_seed(self.cfg.seed)
 
     def make_planner(self, **overrides: Any) -> nn.Module:
-        """A planner over this run's world model and agents, with some settings changed.
+        """A CEM planner over this run's world model and agents, with some settings changed.
 
         Args:
             **overrides: [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] keyword arguments
-                that replace the run's (e.g. ``mode="dreamer"`` to act with agent i = 1's
-                actor, ``planning_horizon=30``, ``value_fn=None``).
+                that replace the run's (e.g. ``proposal="gaussian"``, ``planning_horizon=30``,
+                ``value_fn=None``); the default proposal is the run's algorithm's.
         """
         from mspp_torchrl.planners import MSPPPlanner
 
-        kwargs = dict(planner_kwargs(self.cfg, self.device), value_fn=self.planner.value_fn)
+        kwargs = dict(planner_kwargs(self.cfg, self.device),
+                      value_fn=getattr(self.planner, "value_fn", None))
         kwargs.update(overrides)
-        agents = self.agents if kwargs["mode"] != "planet" else None
-        return MSPPPlanner(world_model=self.world_model, agents=agents, **kwargs).to(self.device)
+        return MSPPPlanner(world_model=self.world_model, agents=self.agents,
+                           **kwargs).to(self.device)
+
+    def make_actor_policy(self, repeat: int = 1) -> nn.Module:
+        """Acting with agent ``repeat``'s actor alone (Dreamer's acting), for this run's env.
+
+        Raises:
+            ValueError: the run has no agents (``algo=planet``) or none with this repeat.
+        """
+        from mspp_torchrl.policy import ActorPolicy
+        from mspp_torchrl.world_model import RSSMWorldModelEnv
+
+        if self.agents is None:
+            raise ValueError(f"repeat={repeat!r}: the run (algo={self.cfg.algo}) has no agents")
+        space = RSSMWorldModelEnv(self.world_model).action_spec.space
+        return ActorPolicy(self.agents, repeat=repeat,
+                           exploration_noise=self.cfg.exploration_noise,
+                           low=space.low, high=space.high).to(self.device)
 
     def make_policy(self, planner: nn.Module) -> nn.Module:
         """A real-world policy like ``self.policy`` around another planner."""
@@ -211,9 +277,9 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
     from mspp_torchrl.envs import env_specs, make_env
     from mspp_torchrl.objectives import PruningActorsLoss
     from mspp_torchrl.planners import MSPPPlanner, agents_value_fn
-    from mspp_torchrl.policy import make_real_world_policy
+    from mspp_torchrl.policy import ActorPolicy, make_real_world_policy
     from mspp_torchrl.precision import resolve_precision
-    from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss
+    from mspp_torchrl.world_model import RSSMWorldModel, RSSMWorldModelEnv, WorldModelLoss
 
     if not isinstance(cfg, TrainConfig):
         cfg = config_from_dict(cfg)
@@ -231,10 +297,12 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
                                       kl_balance=cfg.kl_balance, reco_scale=cfg.reco_scale,
                                       reward_scale=cfg.reward_scale,
                                       precision=precision["update"])
+    # The algorithm's components (ALGORITHMS): the agents it trains, what acts.
+    algorithm, repeats = ALGORITHMS[cfg.algo], agent_repeats(cfg)
     agents = None
-    if cfg.algo != "planet":
+    if repeats is not None:
         agents = PruningActorsLoss(
-            world_model, repeats=tuple(cfg.repeats) if cfg.algo == "mspp" else (1,),
+            world_model, repeats=repeats,
             horizon=cfg.imagination_horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
             actor_hidden=cfg.actor_hidden, value_hidden=cfg.actor_hidden,
             init_std=cfg.actor_init_std, min_std=cfg.actor_min_std,
@@ -242,11 +310,17 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
             return_norm=cfg.return_norm,
             precision=precision["update"], compile=cfg.compile,
         ).to(dev)
-    value_fn = None
-    if cfg.planner_value != "none":
-        value_fn = agents_value_fn(agents.values, reduce=cfg.planner_value)
-    planner = MSPPPlanner(world_model=world_model, agents=agents, value_fn=value_fn,
-                          **planner_kwargs(cfg, dev)).to(dev)
+    if algorithm.acts == "actor":
+        # The action bounds of the world model's latent env, as the planner's.
+        space = RSSMWorldModelEnv(world_model).action_spec.space
+        planner = ActorPolicy(agents, repeat=1, exploration_noise=cfg.exploration_noise,
+                              low=space.low, high=space.high).to(dev)
+    else:
+        value_fn = None
+        if cfg.planner_value != "none":
+            value_fn = agents_value_fn(agents.values, reduce=cfg.planner_value)
+        planner = MSPPPlanner(world_model=world_model, agents=agents, value_fn=value_fn,
+                              **planner_kwargs(cfg, dev)).to(dev)
     policy = make_real_world_policy(world_model, planner, observation_key=specs.obs_key)
 
     env = eval_env = None

@@ -1,4 +1,13 @@
-"""``ActionRepeat``: the pruning policy pi^i as a TensorDict policy wrapper (paper Eq. 19)."""
+"""The pruning schedule (paper Eq. 19) and ``ActionRepeat``, the pruning policy pi^i.
+
+[`decides`][mspp_torchrl.transforms.decides] is the schedule, written once: agent i re-decides at
+step t (counted from the start of a rollout or an episode) when ``t % i == 0`` and repeats its
+last action otherwise. Everything that follows the schedule is built on it:
+[`ActionRepeat`][mspp_torchrl.transforms.ActionRepeat] (any TorchRL policy as pi^i),
+[`decision_table`][mspp_torchrl.transforms.decision_table] (the ``[n_agents, H]`` table of the
+batched imagination of ``PruningActorsLoss``) and the planner's agent rollouts
+(``MSPPPlanner(proposal="rollout")``).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +16,34 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 
-__all__ = ["ActionRepeat"]
+__all__ = ["ActionRepeat", "decides", "decision_table"]
+
+
+def decides(step: torch.Tensor | int, repeat: torch.Tensor | int) -> torch.Tensor:
+    """Whether an agent with repeat ``repeat`` re-decides at step ``step`` (Eq. 19).
+
+    ``step % repeat == 0``, elementwise with broadcasting; ``step`` counts from the start of
+    the rollout or the episode (0: every agent decides).
+
+    Examples:
+        >>> decides(torch.arange(7), 3).tolist()
+        [True, False, False, True, False, False, True]
+        >>> decides(4, torch.tensor([1, 2, 3, 4])).tolist()
+        [True, True, False, True]
+    """
+    return torch.as_tensor(step) % torch.as_tensor(repeat) == 0
+
+
+def decision_table(repeats, horizon: int, device: torch.device | str | None = None
+                   ) -> torch.Tensor:
+    """``table[k, t]``: agent k (repeat ``repeats[k]``) decides at step t (Eq. 19).
+
+    Examples:
+        >>> decision_table((1, 2, 3), 4).int().tolist()
+        [[1, 1, 1, 1], [1, 0, 1, 0], [1, 0, 0, 1]]
+    """
+    steps = torch.arange(horizon, device=device)
+    return decides(steps.unsqueeze(0), torch.as_tensor(repeats, device=device).unsqueeze(-1))
 
 
 def _as_key_list(keys) -> list[NestedKey]:
@@ -43,8 +79,9 @@ class ActionRepeat(TensorDictModuleBase):
         init_key: the episode-start flag written by ``InitTracker``.
 
     Raises:
-        ValueError: for a ``repeat`` that is not an integer >= 1, or a policy that does not
-            declare ``action_key`` among its out_keys.
+        ValueError: for a ``repeat`` that is not an integer >= 1, or a ``policy`` that is not
+            a TensorDict module (``in_keys``/``out_keys``) declaring ``action_key`` among its
+            out_keys.
 
     Examples:
         >>> import torch
@@ -76,12 +113,19 @@ class ActionRepeat(TensorDictModuleBase):
         super().__init__()
         if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
             raise ValueError(f"repeat must be an integer >= 1, got {repeat!r}")
+        if not isinstance(policy, TensorDictModuleBase):
+            # A plain nn.Module would only fail at the first call, deep inside torch.
+            raise ValueError(
+                f"policy={type(policy).__name__}: must be a TensorDict module with in_keys and "
+                f"out_keys writing {action_key!r} (e.g. TensorDictModule(net, in_keys=[...], "
+                f"out_keys=[{action_key!r}]))"
+            )
         self.policy = policy
         self.repeat = repeat
         self.action_key = unravel_key(action_key)
         self.cache_key = cache_key
         self.init_key = unravel_key(init_key)
-        policy_out = _as_key_list(getattr(policy, "out_keys", [self.action_key]))
+        policy_out = _as_key_list(policy.out_keys)
         if self.action_key not in policy_out:
             raise ValueError(
                 f"policy must write action_key={action_key!r}; its out_keys are {policy_out}"
@@ -90,7 +134,7 @@ class ActionRepeat(TensorDictModuleBase):
         self.phase_key = (cache_key, "phase")
         self.cached_keys = [(cache_key, *(k if isinstance(k, tuple) else (k,)))
                             for k in policy_out]
-        self.in_keys = _as_key_list(getattr(policy, "in_keys", [])) + [
+        self.in_keys = _as_key_list(policy.in_keys) + [
             self.phase_key, *self.cached_keys, self.init_key
         ]
         self.out_keys = policy_out + [self.phase_key, *self.cached_keys]
@@ -99,14 +143,15 @@ class ActionRepeat(TensorDictModuleBase):
         batch = tensordict.batch_size
         prev_phase = tensordict.get(self.phase_key, None)
         if prev_phase is None:
-            # Fresh rollout: every entry decides.
-            phase = torch.zeros(*batch, 1, dtype=torch.long, device=tensordict.device)
+            # Fresh rollout: step 0 for every entry.
+            step = torch.zeros(*batch, 1, dtype=torch.long, device=tensordict.device)
         else:
-            phase = (prev_phase + 1) % self.repeat
+            step = prev_phase + 1
             is_init = tensordict.get(self.init_key, None)
             if is_init is not None:
-                phase = torch.where(is_init.reshape(phase.shape), torch.zeros_like(phase), phase)
-        decide = phase == 0  # [*batch, 1]
+                step = torch.where(is_init.reshape(step.shape), torch.zeros_like(step), step)
+        decide = decides(step, self.repeat)  # [*batch, 1]
+        phase = step % self.repeat  # steps since the last decision
 
         if prev_phase is None or bool(decide.all()):
             tensordict = self.policy(tensordict)

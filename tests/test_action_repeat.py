@@ -149,3 +149,56 @@ def test_policy_without_action_key_is_rejected():
     policy = TensorDictModule(torch.nn.Identity(), in_keys=["state"], out_keys=["other"])
     with pytest.raises(ValueError, match="action_key"):
         ActionRepeat(policy, 2)
+
+
+def test_plain_module_is_rejected_by_name():
+    # A plain nn.Module would only fail at its first call ("Multiple dispatch failed ...").
+    with pytest.raises(ValueError, match="policy=Linear: must be a TensorDict module"):
+        ActionRepeat(torch.nn.Linear(5, 1), 2)
+
+
+class _MeanActors(torch.nn.Module):
+    """PruningActors with zero std: each agent acts tanh(loc(s, h)), deterministic."""
+
+    def __init__(self, actors):
+        super().__init__()
+        self.inner, self.n, self.repeats = actors, actors.n, actors.repeats
+
+    def forward(self, state, belief):
+        loc, _ = self.inner(state, belief)
+        return loc, torch.zeros_like(loc)
+
+
+def test_one_schedule_for_wrapping_imagination_and_planning(world_model):
+    """ActionRepeat(pi_k, repeat=i), the loss's imagination table and the planner's agent
+    rollouts follow the same Eq. 19 schedule, and give the same actions."""
+    from mspp_torchrl.objectives import PruningActors, PruningActorsLoss
+    from mspp_torchrl.planners import MSPPPlanner
+    from mspp_torchrl.transforms import decision_table
+
+    repeats, horizon = (1, 2, 3, 4), 7
+    loss = PruningActorsLoss(world_model, repeats=repeats, horizon=horizon, actor_hidden=8,
+                             value_hidden=8)
+    assert torch.equal(loss.decision, decision_table(repeats, horizon))
+    actors = _MeanActors(PruningActors(repeats, state_dim=3, belief_dim=5, action_dim=2,
+                                       hidden=8))
+    planner = MSPPPlanner(world_model=world_model, agents=actors, proposal="rollout",
+                          planning_horizon=horizon, num_candidates=4, top_k=2,
+                          sample_prior=False)
+    s0, h0 = torch.randn(1, 3), torch.randn(1, 5)
+    with torch.no_grad():
+        planned = planner.proposal(planner, s0, h0).actions[:, 0]  # [H, J = one per agent, A]
+    env = RSSMWorldModelEnv(world_model, sample_prior=False)
+    for k, repeat in enumerate(repeats):
+
+        def act(state, belief, k=k):
+            return torch.tanh(actors(state.unsqueeze(0), belief.unsqueeze(0))[0][k, 0])
+
+        policy = ActionRepeat(TensorDictModule(act, in_keys=["state", "belief"],
+                                               out_keys=["action"]), repeat=repeat)
+        start = TensorDict({"state": s0[0], "belief": h0[0]}, [])
+        with torch.no_grad():
+            traj = env.rollout(horizon, policy, auto_reset=False, tensordict=env.reset(start))
+        decided = traj["action_repeat", "phase"].squeeze(-1) == 0
+        assert torch.equal(decided, loss.decision[k])
+        torch.testing.assert_close(traj["action"], planned[:, k], atol=1e-6, rtol=1e-5)

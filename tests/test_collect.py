@@ -433,7 +433,7 @@ def small_policy(exploration_noise=0.0):
                         hidden_dim=32, embedding_dim=32)
     agents = PruningActorsLoss(wm, repeats=(1, 2), horizon=5, actor_hidden=32,
                                value_hidden=32)
-    planner = MSPPPlanner(world_model=wm, agents=agents, mode="mspp", planning_horizon=4,
+    planner = MSPPPlanner(world_model=wm, agents=agents, proposal="broadcast", planning_horizon=4,
                           optim_steps=2, num_candidates=32, top_k=4,
                           exploration_noise=exploration_noise)
     return wm, agents, make_real_world_policy(wm, planner)

@@ -48,17 +48,17 @@ def test_run_ablation_reproduces_the_runs_final_evaluation(diagnose, dreamer_run
     out = tmp_path / "diag.json"
     assert diagnose.main(["run", str(run_dir), "--episodes", "2", "--contrast-episodes", "1",
                           "--wide-search", "8", "4", "--planner", "num_candidates=8",
-                          "top_k=4", "--planner", "mode=planet", "--json", str(out)]) == 0
+                          "top_k=4", "--planner", "proposal=gaussian", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     acting = result["acting"]
     assert set(acting) == {"as trained", "planner, agents' terminal value",
                            "planner, no terminal value", "actor i=1 alone", "planner, J8/K4",
-                           "planner, num_candidates=8 top_k=4", "planner, mode=planet"}
+                           "planner, num_candidates=8 top_k=4", "planner, proposal=gaussian"}
     # --planner changes the same arguments as --wide-search: the same episodes, bit for bit.
     assert acting["planner, num_candidates=8 top_k=4"] | {"seconds": 0} == (
         acting["planner, J8/K4"] | {"seconds": 0})
-    # mode=planet plans with CEM from N(0, I) instead of acting with the actor.
-    assert acting["planner, mode=planet"]["returns"] != summary["final_eval"]["returns"]
+    # proposal=gaussian plans with CEM from N(0, I) instead of acting with the actor.
+    assert acting["planner, proposal=gaussian"]["returns"] != summary["final_eval"]["returns"]
     # The run's policy on its fixed evaluation episodes: exactly its own final evaluation.
     assert acting["as trained"]["returns"] == summary["final_eval"]["returns"]
     assert acting["actor i=1 alone"]["returns"] == summary["final_eval"]["returns"]  # dreamer
@@ -106,7 +106,7 @@ def test_run_planner_overrides_name_a_planner_argument(diagnose, capsys):
     with pytest.raises(SystemExit) as info:
         diagnose.main(["run", "some_run", "--planner", "horizon=20"])
     assert info.value.code == 2
-    assert "--planner 'horizon=20': expected KEY=VALUE with KEY one of mode," in (
+    assert "--planner 'horizon=20': expected KEY=VALUE with KEY one of proposal," in (
         capsys.readouterr().err)
 
 

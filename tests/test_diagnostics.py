@@ -129,7 +129,7 @@ def test_oracle_planner_beats_random_and_its_score_sees_the_rail(env):
     from mspp_torchrl.world_model import RSSMWorldModelEnv
 
     oracle = OracleModel(env)
-    planner = MSPPPlanner(RSSMWorldModelEnv(oracle), mode="planet", planning_horizon=8,
+    planner = MSPPPlanner(RSSMWorldModelEnv(oracle), proposal="gaussian", planning_horizon=8,
                           optim_steps=3, num_candidates=64, top_k=8)
     planned = evaluate_policy(env, OraclePolicy(env, planner), 1, seed=2, limit=60)["mean"]
     rand = evaluate_policy(env, RandomPolicy(env.action_spec), 1, seed=2, limit=60)["mean"]
@@ -142,7 +142,7 @@ def test_oracle_policy_needs_an_oracle_planner(env):
 
     wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=2, belief_dim=4,
                         hidden_dim=8, embedding_dim=8)
-    planner = MSPPPlanner(world_model=wm, mode="planet", num_candidates=8, top_k=2)
+    planner = MSPPPlanner(world_model=wm, proposal="gaussian", num_candidates=8, top_k=2)
     with pytest.raises(ValueError, match="OracleModel"):
         OraclePolicy(env, planner)
 

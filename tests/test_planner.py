@@ -13,8 +13,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mspp_torchrl.objectives.networks import PruningActors
 from mspp_torchrl.planners import MSPPPlanner, split_candidates
-from mspp_torchrl.planners.mspp import FusedRSSM
 from mspp_torchrl.world_model import RSSMWorldModel, RSSMWorldModelEnv
+from mspp_torchrl.world_model.rollout import FusedRSSM
 
 # Analytic problem: s_{t+1} = W a_t, h_{t+1} = h_t, r = -||s_{t+1} - g||^2 with the goal g read
 # from the belief. The optimal plan is a_t = W^{-1} g at every step, score 0.
@@ -86,10 +86,11 @@ def test_split_candidates_is_even():
     assert sum(split_candidates(1001, 4)) == 1001
 
 
-@pytest.mark.parametrize("mode", ["planet", "mspp"])
-def test_finds_the_analytic_optimum(mode):
-    agents = FixedActors([[0.0, 0.0]] * 4, scale=1.0) if mode == "mspp" else None
-    planner = _planner(mode=mode, agents=agents)  # paper defaults: H 8, U 10, J 1200, K 100
+@pytest.mark.parametrize("proposal", ["gaussian", "broadcast", "rollout"])
+def test_finds_the_analytic_optimum(proposal):
+    agents = FixedActors([[0.0, 0.0]] * 4, scale=1.0) if proposal != "gaussian" else None
+    # paper defaults: H 8, U 10, J 1200, K 100
+    planner = _planner(proposal=proposal, agents=agents)
     action = planner(_latents())["action"]
     assert (action - A_STAR).abs().max() < 0.03
     ret = planner.last_metrics["return"]
@@ -99,17 +100,18 @@ def test_finds_the_analytic_optimum(mode):
 def test_good_agent_dominates_the_top_k_and_converges_faster():
     agents = FixedActors(GOOD_AND_BAD, scale=0.1)
 
-    def error(mode, steps):
+    def error(proposal, steps):
         planner = _planner(
-            mode=mode, agents=agents if mode == "mspp" else None, optim_steps=steps
+            proposal=proposal, agents=agents if proposal == "broadcast" else None,
+            optim_steps=steps,
         )
         action = planner(_latents())["action"]
         return float((action - A_STAR).abs().max()), planner.last_metrics
 
-    err_mspp, metrics = error("mspp", 1)
+    err_mspp, metrics = error("broadcast", 1)
     assert metrics["iter0_top_k_share"].tolist() == [1.0, 0.0, 0.0]
     assert metrics["top_k_share"].tolist() == [1.0, 0.0, 0.0]
-    err_planet = [error("planet", u)[0] for u in (1, 2, 3)]
+    err_planet = [error("gaussian", u)[0] for u in (1, 2, 3)]
     assert err_mspp < 0.02
     assert err_planet[0] > 5 * err_mspp  # one iteration: seeded by the agent vs N(0, I)
     assert err_planet[0] > 0.02 and err_planet[1] > err_mspp  # planet needs more iterations
@@ -146,7 +148,7 @@ def test_keep_elites_still_finds_the_optimum():
 def test_batched_problems_are_solved_independently():
     goals = torch.tensor([[[0.1, -0.6], [0.5, 0.5]], [[-0.7, 0.2], [0.0, 0.0]]])  # [2, 2, 2]
     td = TensorDict({"state": torch.zeros(2, 2, 2), "belief": goals}, [2, 2])
-    planner = _planner(mode="planet", num_candidates=600, top_k=60)
+    planner = _planner(proposal="gaussian", num_candidates=600, top_k=60)
     out = planner(td)
     optimum = torch.linalg.solve(W, goals.unsqueeze(-1)).squeeze(-1)
     assert out["action"].shape == (2, 2, 2)
@@ -164,7 +166,7 @@ def test_value_fn_and_discount_shift_the_optimum():
 
     for discount in (1.0, 0.5):
         planner = _planner(
-            mode="planet", planning_horizon=1, value_fn=value_fn, discount=discount
+            proposal="gaussian", planning_horizon=1, value_fn=value_fn, discount=discount
         )
         action = planner(_latents())["action"]
         s_star = (GOAL + 4 * discount * goal2) / (1 + 4 * discount)
@@ -204,7 +206,7 @@ def test_input_tensordict_is_unchanged_and_seed_reproducible():
 
 def test_exploration_noise_only_while_exploring():
     planner = _planner(
-        mode="planet", planning_horizon=2, num_candidates=100, top_k=10, optim_steps=3
+        proposal="gaussian", planning_horizon=2, num_candidates=100, top_k=10, optim_steps=3
     )
     td = _latents((1000,), goal=torch.zeros(2))  # optimum a = 0, away from the bounds
     torch.manual_seed(0)
@@ -221,14 +223,17 @@ def test_exploration_noise_only_while_exploring():
     assert 0.28 < float(noise.std(0).min()) and float(noise.std(0).max()) < 0.32
 
 
-def test_dreamer_mode_acts_with_agent_one():
+def test_actor_policy_acts_with_agent_one():
+    """Dreamer's acting: agent i = 1's tanh(mean), or a sample plus clipped Gaussian noise."""
+    from mspp_torchrl.policy import ActorPolicy
+
     agents = FixedActors([[0.9, 0.9], [0.3, -0.2], [-0.5, 0.1]], scale=0.5, repeats=(2, 1, 3))
-    planner = _planner(mode="dreamer", agents=agents)
-    assert planner.out_keys == ["action"]
+    planner = ActorPolicy(agents, repeat=1)
+    assert planner.out_keys == ["action"] and planner.metric_keys == []
     td = planner(_latents((500,)))
     torch.testing.assert_close(td["action"], torch.tensor([0.3, -0.2]).expand(500, 2))
     assert "planner" not in td.keys()
-    quiet = _planner(mode="dreamer", agents=agents, exploration_noise=0.0)
+    quiet = ActorPolicy(agents, repeat=1, exploration_noise=0.0)
     with set_exploration_type(ExplorationType.RANDOM):
         sample = quiet(_latents((500,)))["action"]
         noisy = planner(_latents((4000,)))["action"]
@@ -240,6 +245,13 @@ def test_dreamer_mode_acts_with_agent_one():
     assert (noisy.std(0) - reference.std(0)).abs().max() < 0.03
     assert (noisy.mean(0) - reference.mean(0)).abs().max() < 0.04
     assert noisy.abs().max() <= 1
+    # Unbatched latents give the batched action of one row.
+    one = planner.plan(torch.zeros(2), GOAL)[0]
+    assert one.shape == (2,) and torch.equal(one, td["action"][0])
+    with pytest.raises(ValueError, match="repeat=4: the agents' repeats are"):
+        ActorPolicy(agents, repeat=4)
+    with pytest.raises(ValueError, match="agents=None"):
+        ActorPolicy(None)
 
 
 def test_accepts_an_object_holding_actors():
@@ -276,16 +288,16 @@ def test_with_rssm_world_model_and_pruning_actors():
 def test_fused_rollout_matches_prior_step(sample):
     wm = RSSMWorldModel(obs_shape=(5,), action_dim=3, state_dim=6, belief_dim=12,
                         hidden_dim=10, embedding_dim=16)
-    generic = MSPPPlanner(world_model=wm, mode="planet", fused=False)
-    fused = MSPPPlanner(world_model=wm, mode="planet", fused=True)
+    generic = MSPPPlanner(world_model=wm, proposal="gaussian", fused=False)
+    fused = MSPPPlanner(world_model=wm, proposal="gaussian", fused=True)
     assert generic.fused is None and isinstance(fused.fused, FusedRSSM)
     s0, h0 = torch.randn(2, 6), torch.randn(2, 12)
     actions = torch.rand(7, 2, 50, 3) * 2 - 1
     with torch.no_grad():
         torch.manual_seed(3)
-        ref = generic._score(s0, h0, actions, sample)
+        ref = generic.score(s0, h0, actions, sample)
         torch.manual_seed(3)
-        got = fused._score(s0, h0, actions, sample)
+        got = fused.score(s0, h0, actions, sample)
     torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
 
 
@@ -296,7 +308,7 @@ def test_fused_is_not_used_for_overridden_models():
 
     wm = Custom(obs_shape=(3,), action_dim=1, state_dim=2, belief_dim=4, hidden_dim=8,
                 embedding_dim=8)
-    assert MSPPPlanner(world_model=wm, mode="planet").fused is None
+    assert MSPPPlanner(world_model=wm, proposal="gaussian").fused is None
 
 
 def _bad_spec_env(spec):
@@ -312,19 +324,19 @@ BAD_INPUTS = [
     (dict(planning_horizon=0), "planning_horizon"),
     (dict(num_candidates=2, top_k=2), "num_candidates"),
     (dict(agents=None), "agents"),
-    (dict(mode="cem"), "mode"),
+    (dict(proposal="cem"), "proposal='cem': choose one of gaussian, broadcast, rollout"),
+    (dict(proposal="rollout", agents=None), "agents=None: proposal 'rollout' draws from"),
     (dict(agents=object()), "agents"),
-    (dict(mode="dreamer", agents=FixedActors([[0.1, 0.1]], 0.1, repeats=(2,))), "agents"),
     (dict(exploration_noise=-0.1), "exploration_noise"),
     (dict(min_std=-1.0), "min_std"),
     (dict(min_std=0.5, max_std=0.5), "max_std"),
     (dict(discount=0.0), "discount"),
     # Text (e.g. from a command line) is refused by name, not with a TypeError.
-    (dict(min_std="abc"), "min_std must be a real number"),
-    (dict(min_std=0.1, max_std="1"), "max_std must be a real number"),
-    (dict(exploration_noise="x"), "exploration_noise must be a real number"),
-    (dict(discount="y"), "discount must be a real number"),
-    (dict(smoothing="y"), "smoothing must be a real number"),
+    (dict(min_std="abc"), "min_std='abc': must be a real number"),
+    (dict(min_std=0.1, max_std="1"), "max_std='1': must be a real number"),
+    (dict(exploration_noise="x"), "exploration_noise='x': must be a real number"),
+    (dict(discount="y"), "discount='y': must be a real number"),
+    (dict(smoothing="y"), "smoothing='y': must be a real number"),
     (dict(value_fn=3), "value_fn"),
     (dict(fused=True), "fused"),
     (dict(env=_bad_spec_env(Unbounded(shape=(2,)))), "action_spec"),
@@ -343,14 +355,14 @@ def test_bad_input_names_the_argument(kwargs, name):
 
 def test_env_or_world_model_is_required():
     with pytest.raises(ValueError, match="env"):
-        MSPPPlanner(mode="planet")
+        MSPPPlanner(proposal="gaussian")
     with pytest.raises(ValueError, match="world_model"):
         MSPPPlanner(RSSMWorldModelEnv(LinearQuadraticModel()), world_model=nn.Linear(2, 2),
-                    mode="planet")
+                    proposal="gaussian")
 
 
 def test_fast_elu_matches_elu():
-    from mspp_torchrl.planners.mspp import _fast_elu
+    from mspp_torchrl.world_model.rollout import _fast_elu
 
     x = torch.cat([torch.randn(10_000) * 5, torch.tensor([0.0, -1e-8, 1e-8, -80.0, 80.0])])
     torch.testing.assert_close(_fast_elu(x.clone()), torch.nn.functional.elu(x),
@@ -359,18 +371,18 @@ def test_fast_elu_matches_elu():
 
 def test_smoothing_blends_the_refit_with_the_previous_distribution():
     """Eq. 29: mu_u = alpha mu_elite + (1 - alpha) mu_{u-1}, from iteration 0's candidates."""
-    from mspp_torchrl.planners.mspp import MSPPPlanner as Planner
+    from mspp_torchrl.planners import GaussianProposal
 
     torch.manual_seed(0)
-    plain = _planner(mode="planet", planning_horizon=2, optim_steps=1, num_candidates=64,
+    plain = _planner(proposal="gaussian", planning_horizon=2, optim_steps=1, num_candidates=64,
                      top_k=8, smoothing=1.0)
-    smooth = _planner(mode="planet", planning_horizon=2, optim_steps=1, num_candidates=64,
+    smooth = _planner(proposal="gaussian", planning_horizon=2, optim_steps=1, num_candidates=64,
                       top_k=8, smoothing=0.25)
     s0, h0 = torch.zeros(1, 2), GOAL.view(1, 2)
     torch.manual_seed(3)
     a_plain, _ = plain.plan(s0, h0)
     torch.manual_seed(3)
-    candidates, _ = Planner._initial_candidates(smooth, s0, h0)  # the same first draw
+    candidates = GaussianProposal()(smooth, s0, h0).actions  # the same first draw
     torch.manual_seed(3)
     a_smooth, _ = smooth.plan(s0, h0)
     # One iteration: the output is the blend of the elite mean (the plain planner's output)
@@ -378,10 +390,10 @@ def test_smoothing_blends_the_refit_with_the_previous_distribution():
     expected = 0.25 * a_plain + 0.75 * candidates[0, :, :].mean(1)
     assert torch.allclose(a_smooth, expected, atol=1e-6)
     # Still converges to the optimum with more iterations.
-    slow = _planner(mode="planet", optim_steps=15, smoothing=0.5)
+    slow = _planner(proposal="gaussian", optim_steps=15, smoothing=0.5)
     assert (slow(_latents())["action"] - A_STAR).abs().max() < 0.05
-    with pytest.raises(ValueError, match="smoothing must lie in"):
-        _planner(mode="planet", smoothing=0.0)
+    with pytest.raises(ValueError, match="smoothing=0.0: must lie in"):
+        _planner(proposal="gaussian", smoothing=0.0)
 
 
 def test_agents_value_fn_reduces_over_agents():
@@ -402,13 +414,13 @@ def test_agents_value_fn_reduces_over_agents():
 
 
 def test_rollout_proposals_follow_each_agents_repeat_schedule():
-    """proposals="rollout": agent k re-samples every repeats[k] steps; scores match _score."""
+    """proposal="rollout": agent k re-samples every repeats[k] steps; scores match score."""
     torch.manual_seed(0)
     actors = FixedActors([[0.2, -0.3], [-0.5, 0.1]], scale=0.5, repeats=(1, 3))
-    planner = _planner(agents=actors, mode="mspp", planning_horizon=7, optim_steps=2,
-                       num_candidates=8, top_k=2, proposals="rollout", sample_prior=False)
+    planner = _planner(agents=actors, planning_horizon=7, optim_steps=2,
+                       num_candidates=8, top_k=2, proposal="rollout", sample_prior=False)
     s0, h0 = torch.zeros(1, 2), GOAL.view(1, 2)
-    actions, labels, returns = planner._rollout_candidates(s0, h0)  # [H, 1, 8, 2]
+    actions, labels, returns = planner.proposal(planner, s0, h0)  # [H, 1, 8, 2]
     agent = planner.agent_of_candidate
     for j in range(8):
         seq = actions[:, 0, j]
@@ -419,9 +431,9 @@ def test_rollout_proposals_follow_each_agents_repeat_schedule():
             assert changes == [3, 6]  # repeat 3: decisions at steps 0, 3, 6 only
     assert torch.equal(labels[0].argmax(-1), agent)
     # The returns computed on the way equal the planner's own scoring of those sequences.
-    assert torch.allclose(returns, planner._score(s0, h0, actions, sample=False), atol=1e-5)
+    assert torch.allclose(returns, planner.score(s0, h0, actions, sample=False), atol=1e-5)
     # And a full plan still finds the analytic optimum from these proposals.
-    planner = _planner(agents=actors, mode="mspp", optim_steps=10, proposals="rollout")
+    planner = _planner(agents=actors, optim_steps=10, proposal="rollout")
     assert (planner(_latents())["action"] - A_STAR).abs().max() < 0.05
-    with pytest.raises(ValueError, match="proposals must be one of"):
-        _planner(agents=actors, mode="mspp", proposals="sequence")
+    with pytest.raises(ValueError, match="proposal='sequence': choose one of"):
+        _planner(agents=actors, proposal="sequence")

@@ -14,7 +14,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from mspp_torchrl.envs import make_env
 from mspp_torchrl.objectives.networks import PruningActors
 from mspp_torchrl.planners import MSPPPlanner
-from mspp_torchrl.policy import RealWorldPolicy, make_real_world_policy
+from mspp_torchrl.policy import ActorPolicy, RealWorldPolicy, make_real_world_policy
 from mspp_torchrl.world_model import RSSMWorldModel
 
 OBS, ACT, STATE, BELIEF = 5, 1, 4, 8  # cartpole-balance: 5 observations, 1 action
@@ -26,13 +26,17 @@ def _world_model(obs_shape=(OBS,)):
                           belief_dim=BELIEF, hidden_dim=16, embedding_dim=16)
 
 
-def _policy(mode="mspp", wm=None):
+def _policy(proposal="broadcast", wm=None):
+    """The real-world policy around a CEM planner, or around agent i = 1 (``"actor"``)."""
     wm = wm if wm is not None else _world_model()
     agents = PruningActors((1, 2, 3, 4), state_dim=STATE, belief_dim=BELIEF, action_dim=ACT,
                            hidden=16)
-    planner = MSPPPlanner(world_model=wm, agents=agents if mode != "planet" else None,
-                          mode=mode, planning_horizon=3, optim_steps=2, num_candidates=24,
-                          top_k=4)
+    if proposal == "actor":
+        planner = ActorPolicy(agents, repeat=1)
+    else:
+        planner = MSPPPlanner(world_model=wm, agents=agents if proposal != "gaussian" else None,
+                              proposal=proposal, planning_horizon=3, optim_steps=2,
+                              num_candidates=24, top_k=4)
     return make_real_world_policy(wm, planner)
 
 
@@ -86,7 +90,7 @@ def test_exploring_samples_the_posterior_and_restores_modes():
 
 
 def test_missing_belief_in_an_env_step_is_an_error():
-    policy = _policy(mode="planet")
+    policy = _policy(proposal="gaussian")
     for flags in ([[True], [False]], [[True], [True]]):  # also at an episode start
         td = TensorDict({"observation": torch.randn(2, OBS),
                          "is_init": torch.tensor(flags)}, [2])
@@ -98,7 +102,7 @@ def test_rollout_and_collector_without_the_primer_raise():
     """Without the primer TorchRL would keep the first (zero) belief at every step."""
     from torchrl.collectors import Collector
 
-    policy = _policy(mode="planet")
+    policy = _policy(proposal="gaussian")
     env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
     with pytest.raises(KeyError, match="make_tensordict_primer"):
         env.rollout(3, policy)
@@ -114,7 +118,7 @@ def test_rollout_and_collector_without_the_primer_raise():
 def test_pixel_observations():
     wm = RSSMWorldModel(obs_shape=(3, 64, 64), action_dim=ACT, state_dim=STATE,
                         belief_dim=BELIEF, hidden_dim=16)
-    planner = _policy(mode="dreamer", wm=wm).planner
+    planner = _policy("actor", wm=wm).planner
     policy = make_real_world_policy(wm, planner, observation_key="pixels")
     assert policy.in_keys == ["pixels", "is_init", "belief"]
     pixels = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
@@ -125,7 +129,7 @@ def test_pixel_observations():
     with torch.no_grad():
         mean, _, _ = wm.posterior_step(zero, wm.encode(pixels, dequantize=False))
         noisy_mean, _, _ = wm.posterior_step(zero, wm.encode(pixels))  # dequantised: differs
-        action, _ = planner.plan(mean, zero)  # dreamer mode: tanh(mean) of agent i = 1
+        action, _ = planner.plan(mean, zero)  # the actor: tanh(mean) of agent i = 1
         _, _, _, nxt = wm.prior_step(mean, zero, out["action"], torch.zeros_like(mean))
     torch.testing.assert_close(out["belief"], zero)
     torch.testing.assert_close(out["state"], mean)
@@ -188,7 +192,7 @@ def test_collector_batches_have_beliefs_reset_at_boundaries():
 
 
 def test_collector_registers_the_primer_itself():
-    policy = _policy(mode="planet")
+    policy = _policy(proposal="gaussian")
     collector = Collector(functools.partial(_short_env), policy, frames_per_batch=8,
                           total_frames=8, auto_register_policy_transforms=True)
     try:
@@ -218,7 +222,7 @@ def test_multisync_collector_with_two_workers():
 
 
 def test_make_real_world_policy_returns_the_module():
-    policy = _policy(mode="dreamer")
+    policy = _policy("actor")
     assert isinstance(policy, RealWorldPolicy)
     assert policy.in_keys == ["observation", "is_init", "belief"]
     assert policy.out_keys == ["state", "belief", "action", ("next", "belief")]
@@ -229,7 +233,7 @@ def test_make_real_world_policy_returns_the_module():
 def test_collector_adds_the_primer_itself_when_asked():
     """TorchRL's own contract: a policy with make_tensordict_primer() gets its primer (and
     InitTracker) appended by the collector with auto_register_policy_transforms=True."""
-    policy = _policy(mode="planet")
+    policy = _policy(proposal="gaussian")
     env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
     collector = Collector(env, policy, frames_per_batch=6, total_frames=6,
                           auto_register_policy_transforms=True)

@@ -16,8 +16,8 @@ from mspp_torchrl import precision as prec
 from mspp_torchrl.objectives import PruningActorsLoss
 from mspp_torchrl.objectives.networks import PruningActors
 from mspp_torchrl.planners import MSPPPlanner
-from mspp_torchrl.planners.mspp import FusedRSSM
 from mspp_torchrl.world_model import RSSMWorldModel, RSSMWorldModelEnv, WorldModelLoss
+from mspp_torchrl.world_model.rollout import FusedRSSM
 
 TOLERANCE = 0.02  # the target: every reduced-precision loss or score within 2%
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -51,7 +51,7 @@ def test_precision_helpers():
 @pytest.mark.parametrize("make", [
     lambda wm: WorldModelLoss(wm, precision="fp16"),
     lambda wm: PruningActorsLoss(wm, repeats=(1,), horizon=2, precision="fp16"),
-    lambda wm: MSPPPlanner(world_model=wm, mode="planet", precision="fp16"),
+    lambda wm: MSPPPlanner(world_model=wm, proposal="gaussian", precision="fp16"),
 ])
 def test_an_unknown_precision_is_refused_by_every_component(make):
     wm = RSSMWorldModel(obs_shape=(3,), action_dim=1, state_dim=2, belief_dim=4,
@@ -235,7 +235,7 @@ def test_planner_scores_in_bf16_are_within_2_percent_of_fp32(fused):
         assert (planner.fused is None) == (fused is False)
         with torch.no_grad():
             torch.manual_seed(3)
-            scores[precision] = planner._score(s0, h0, actions, sample=False)
+            scores[precision] = planner.score(s0, h0, actions, sample=False)
         torch.manual_seed(4)
         metrics[precision] = planner(start.clone())
     assert scores["bf16"].dtype == torch.float32
@@ -255,10 +255,10 @@ def test_planner_elites_in_bf16_are_fp32_elites():
     actions = torch.rand(8, 2, 100, 2) * 2 - 1
     elites = {}
     for precision in ("fp32", "bf16"):
-        planner = MSPPPlanner(world_model=wm, mode="planet", planning_horizon=8,
+        planner = MSPPPlanner(world_model=wm, proposal="gaussian", planning_horizon=8,
                               num_candidates=100, top_k=10, precision=precision)
         with torch.no_grad():
-            scores = planner._score(start["state"], start["belief"], actions, sample=False)
+            scores = planner.score(start["state"], start["belief"], actions, sample=False)
         elites[precision] = scores.topk(10, dim=1).indices
     for fp32, bf16 in zip(elites["fp32"].tolist(), elites["bf16"].tolist()):
         assert len(set(fp32) & set(bf16)) >= 9
@@ -271,14 +271,14 @@ def test_cem_statistics_stay_float32_under_bf16(monkeypatch):
     planner = MSPPPlanner(world_model=wm, agents=actors, planning_horizon=4, optim_steps=3,
                           num_candidates=40, top_k=8, precision="bf16")
     seen = []
-    original = planner._score
+    original = planner.score
 
     def recording(s0, h0, actions, sample):
         returns = original(s0, h0, actions, sample)
         seen.append((actions.dtype, returns.dtype))
         return returns
 
-    monkeypatch.setattr(planner, "_score", recording)
+    monkeypatch.setattr(planner, "score", recording)
     out = planner(start.clone())
     assert len(seen) == 3 + 1  # three CEM iterations, then the chosen plan's return
     assert all(d == (torch.float32, torch.float32) for d in seen)

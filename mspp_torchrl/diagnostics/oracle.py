@@ -247,7 +247,7 @@ class OraclePolicy(TensorDictModuleBase):
         env: the env the policy acts in (the one whose ``rollout`` calls it).
         planner: an [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] over an
             [`OracleModel`][mspp_torchrl.diagnostics.OracleModel] of the same task
-            (``mode="planet"``: its candidates start from N(0, I)).
+            (``proposal="gaussian"``: its candidates start from N(0, I)).
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
@@ -256,7 +256,7 @@ class OraclePolicy(TensorDictModuleBase):
         >>> from mspp_torchrl.world_model import RSSMWorldModelEnv
         >>> env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
         >>> oracle = OracleModel(env)
-        >>> planner = MSPPPlanner(RSSMWorldModelEnv(oracle), mode="planet",
+        >>> planner = MSPPPlanner(RSSMWorldModelEnv(oracle), proposal="gaussian",
         ...                       planning_horizon=4, optim_steps=2, num_candidates=32,
         ...                       top_k=4)
         >>> result = evaluate_policy(env, OraclePolicy(env, planner), 1, seed=0, limit=10)

@@ -24,6 +24,7 @@ from torchrl.objectives.utils import hold_out_net
 from mspp_torchrl.functional import lambda_return
 from mspp_torchrl.objectives.networks import PruningActors, PruningValues
 from mspp_torchrl.precision import autocast, check_precision, maybe_compile
+from mspp_torchrl.transforms import decision_table
 from mspp_torchrl.world_model.rssm import RSSMWorldModel
 
 __all__ = [
@@ -288,9 +289,9 @@ class PruningActorsLoss(LossModule):
         self.values = PruningValues(
             len(self.repeats), hidden=value_hidden, layers=value_layers, **dims
         )
-        # decision[k, tau]: agent k re-decides at imagined step tau (Eq. 19).
-        steps = torch.arange(horizon)
-        decision = torch.stack([steps % r == 0 for r in self.repeats])
+        # decision[k, tau]: agent k re-decides at imagined step tau (Eq. 19), the schedule of
+        # ActionRepeat(actor_k, repeat=repeats[k]).
+        decision = decision_table(self.repeats, horizon)
         self.register_buffer("decision", decision, persistent=False)
 
     def __getstate__(self) -> dict:
