@@ -93,12 +93,13 @@ class Algorithm:
     proposal: str
 
 
-#: The algorithms of ``algo``: MSPP and the paper's two baselines on the same code path.
 ALGORITHMS: dict[str, Algorithm] = {
     "mspp": Algorithm(repeats="config", acts="planner", proposal="config"),
     "dreamer": Algorithm(repeats=(1,), acts="actor", proposal="gaussian"),
     "planet": Algorithm(repeats=None, acts="planner", proposal="gaussian"),
 }
+"""The algorithms of ``algo``: MSPP and the paper's two baselines on the same code path
+(``dreamer``'s proposal is what ``Run.make_planner`` plans with for it)."""
 
 
 def agent_repeats(cfg: TrainConfig) -> tuple[int, ...] | None:
@@ -117,7 +118,7 @@ def planner_kwargs(cfg: TrainConfig, device: str | torch.device | None = None) -
     """The keyword arguments of the run's [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner].
 
     Everything but ``world_model``, ``agents`` and ``value_fn``, read from the config (the
-    proposal is the algorithm's, see `ALGORITHMS`; the precision is the config's, ``"auto"``
+    proposal is the algorithm's, see [`ALGORITHMS`][mspp_torchrl.runs.ALGORITHMS]; the precision is the config's, ``"auto"``
     resolved for the planner on ``device``, default the config's device).
 
     Examples:

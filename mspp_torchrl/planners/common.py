@@ -105,7 +105,18 @@ def eval_mode(*modules: nn.Module | None):
 
 
 def resolve_actors(agents) -> nn.Module | None:
-    """A ``PruningActors`` (or look-alike), or the ``.actors`` of a loss that holds one."""
+    """A ``PruningActors`` (or look-alike), or the ``.actors`` of a loss that holds one.
+
+    Raises:
+        ValueError: ``agents`` is neither (the message names its type).
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> from mspp_torchrl.objectives import PruningActors
+        >>> actors = PruningActors((1, 2), state_dim=2, belief_dim=4, action_dim=1, hidden=8)
+        >>> resolve_actors(SimpleNamespace(actors=actors)) is actors, resolve_actors(None)
+        (True, None)
+    """
     if agents is None:
         return None
     actors = getattr(agents, "actors", None)

@@ -20,6 +20,7 @@ one entry in ``PROPOSALS`` (see CONTRIBUTING.md).
 
 from __future__ import annotations
 
+import abc
 from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import torch
@@ -57,8 +58,13 @@ class Candidates(NamedTuple):
     returns: torch.Tensor | None = None
 
 
-class Proposal:
+class Proposal(abc.ABC):
     """Base class: ``proposal(planner, s0, h0) -> Candidates`` for ``[N, dim]`` latents.
+
+    A proposal reads what it needs from the planner: its sizes (``planning_horizon``,
+    ``num_candidates``, ``action_dim``), ``clip``, the agents (``actors``, ``agent_params``,
+    ``agent_of_candidate``, ``n_agents``) and, to score while rolling out, ``world_model``,
+    ``sample_prior``, ``discount``, ``precision`` and ``terminal_value``.
 
     Attributes:
         name: the key in ``PROPOSALS``.
@@ -68,8 +74,9 @@ class Proposal:
     name: ClassVar[str]
     needs_agents: ClassVar[bool] = False
 
+    @abc.abstractmethod
     def __call__(self, planner: MSPPPlanner, s0: torch.Tensor, h0: torch.Tensor) -> Candidates:
-        raise NotImplementedError
+        """Iteration 0's candidates for ``[N, state_dim]`` / ``[N, belief_dim]`` latents."""
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
@@ -198,7 +205,8 @@ class AgentRolloutProposal(Proposal):
                           self.agent_labels(planner, n, s0.dtype), returns)
 
 
-#: The registered iteration-0 proposals: name -> class (``MSPPPlanner(proposal=name)``).
 PROPOSALS: dict[str, type[Proposal]] = {
     cls.name: cls for cls in (GaussianProposal, AgentDistributionProposal, AgentRolloutProposal)
 }
+"""The registered iteration-0 proposals: name -> class (``MSPPPlanner(proposal=name)``, the
+config's ``planner_proposals``)."""
