@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -290,3 +291,20 @@ def test_precision_auto_is_resolved_per_device_and_reaches_every_component():
     assert (run.planner.fused.precision, run.agents.compile_steps,
             run.planner.fused.compile_steps) == ("bf16", True, True)
     assert "compile" in RESUMABLE_OVERRIDES and "precision" not in RESUMABLE_OVERRIDES
+
+
+#: What every preset resolved to before the presets became complete data (issue 20): the
+#: redesign may not change a number.
+PRESET_VALUES = json.loads((ROOT / "tests" / "data" / "preset_values.json").read_text())
+
+
+@pytest.mark.parametrize("preset", sorted(PRESET_VALUES))
+def test_every_preset_resolves_to_the_values_it_always_had(preset):
+    assert sorted(PRESETS) == sorted(PRESET_VALUES)
+    expected = PRESET_VALUES[preset]
+    assert config_to_dict(make_config(preset)) == expected
+    assert config_to_dict(parse_overrides([f"preset={preset}"])) == expected
+    assert config_to_dict(config_from_dict({"preset": preset})) == expected
+    if preset == "cpu":  # the default preset: what a run without preset= gets
+        assert config_to_dict(parse_overrides([])) == expected
+        assert config_to_dict(config_from_dict({})) == expected
