@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -21,6 +21,7 @@ from torch.nn import functional as F
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import hold_out_net
 
+from mspp_torchrl.arguments import argument_error, check_int, check_number, with_defaults
 from mspp_torchrl.functional import lambda_return
 from mspp_torchrl.objectives.networks import PruningActors, PruningValues
 from mspp_torchrl.precision import autocast, check_precision, maybe_compile
@@ -187,7 +188,7 @@ class PruningActorsLoss(LossModule):
             float rounding.
 
     Raises:
-        ValueError: for invalid repeats, a horizon < 1, gamma / lmbda outside [0, 1], or an
+        ValueError: a bad argument, named with its value (see `check_arguments`), or an
             unknown precision.
 
     Examples:
@@ -221,6 +222,48 @@ class PruningActorsLoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
+    @classmethod
+    def check_arguments(cls, **kwargs: Any) -> None:
+        """Checks the constructor's arguments without building the agents (``__init__`` calls it).
+
+        Args:
+            **kwargs: any of the constructor's keyword arguments but ``precision``: ``repeats``
+                (see [`validate_repeats`][mspp_torchrl.objectives.validate_repeats]),
+                ``horizon``, ``actor_hidden``, ``actor_layers``, ``value_hidden``,
+                ``value_layers`` (integers >= 1), ``gamma``, ``lmbda`` (in [0, 1]),
+                ``init_std``, ``mean_scale`` (> 0), ``min_std`` (in [0, init_std)),
+                ``entropy_coef`` (>= 0), ``return_decay`` (in [0, 1)) and ``compile`` (a
+                boolean); the others take the constructor's defaults.
+
+        Raises:
+            ValueError: ``<argument>=<value!r>: <why>`` for the first bad one.
+            TypeError: a name that is not one of the constructor's keyword arguments.
+
+        Examples:
+            >>> PruningActorsLoss.check_arguments(repeats=(1, 2), init_std=1.0, min_std=0.1)
+            >>> PruningActorsLoss.check_arguments(init_std=1.0, min_std=2.0)
+            Traceback (most recent call last):
+            ...
+            ValueError: min_std=2.0: must lie in [0, init_std=1.0)
+        """
+        args = with_defaults(cls.__init__, kwargs)
+        try:
+            validate_repeats(args["repeats"])
+        except ValueError as err:
+            raise argument_error("repeats", args["repeats"], str(err)) from None
+        for name in ("horizon", "actor_hidden", "actor_layers", "value_hidden", "value_layers"):
+            check_int(name, args[name], 1)
+        for name in ("gamma", "lmbda"):
+            check_number(name, args[name], at_least=0, at_most=1)
+        for name in ("init_std", "mean_scale"):
+            check_number(name, args[name], above=0)
+        check_number("min_std", args["min_std"], at_least=0,
+                     below=("init_std", args["init_std"]))
+        check_number("entropy_coef", args["entropy_coef"], at_least=0)
+        check_number("return_decay", args["return_decay"], at_least=0, below=1)
+        if not isinstance(args["compile"], bool):
+            raise argument_error("compile", args["compile"], "must be True or False")
+
     def __init__(
         self,
         world_model: RSSMWorldModel,
@@ -243,29 +286,19 @@ class PruningActorsLoss(LossModule):
         compile: bool = False,
     ):
         super().__init__()
+        self.check_arguments(
+            repeats=repeats, horizon=horizon, gamma=gamma, lmbda=lmbda,
+            actor_hidden=actor_hidden, actor_layers=actor_layers, value_hidden=value_hidden,
+            value_layers=value_layers, init_std=init_std, min_std=min_std,
+            mean_scale=mean_scale, entropy_coef=entropy_coef, return_norm=return_norm,
+            return_decay=return_decay, compile=compile,
+        )
         self.repeats = validate_repeats(repeats)
         self.precision = check_precision(precision)
-        if not isinstance(compile, bool):
-            raise ValueError(f"compile must be True or False, got {compile!r}")
         self.compile_steps = compile
         self._compiled = None
         self._schedules: dict[str, list] = {}
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
-        if not 0.0 <= lmbda <= 1.0:
-            raise ValueError(f"lmbda must lie in [0, 1], got {lmbda!r}")
-        for name, value in (("init_std", init_std), ("mean_scale", mean_scale)):
-            if not value > 0:
-                raise ValueError(f"{name} must be > 0, got {value!r}")
-        if not 0 <= min_std < init_std:
-            raise ValueError(f"min_std must lie in [0, init_std={init_std}), got {min_std!r}")
-        if not entropy_coef >= 0:
-            raise ValueError(f"entropy_coef must be >= 0, got {entropy_coef!r}")
         self.entropy_coef = float(entropy_coef)
-        if not 0.0 <= return_decay < 1.0:
-            raise ValueError(f"return_decay must lie in [0, 1), got {return_decay!r}")
         self.return_norm = bool(return_norm)
         self.return_decay = float(return_decay)
         # S of the return normalisation, one per agent (kept in the state dict: it is part of

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
+from mspp_torchrl.arguments import check_number, with_defaults
 from mspp_torchrl.precision import autocast, check_precision
 from mspp_torchrl.world_model.rssm import RSSMWorldModel
 
@@ -84,6 +86,9 @@ class WorldModelLoss(LossModule):
             [`mspp_torchrl.precision`][mspp_torchrl.precision]); the random draws are the
             same as in float32.
 
+    Raises:
+        ValueError: a bad argument, named with its value (see `check_arguments`).
+
     Examples:
         >>> from tensordict import TensorDict
         >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4, belief_dim=8,
@@ -155,20 +160,45 @@ class WorldModelLoss(LossModule):
         precision: str = "fp32",
     ):
         super().__init__()
+        self.check_arguments(free_nats=free_nats, kl_scale=kl_scale, kl_balance=kl_balance,
+                             reward_scale=reward_scale, reco_scale=reco_scale)
         self.precision = check_precision(precision)
-        if free_nats < 0:
-            raise ValueError(f"free_nats must be >= 0, got {free_nats!r}")
         self.world_model = world_model
         self.free_nats = float(free_nats)
         self.kl_scale = kl_scale
-        if kl_balance is not None and not 0.0 < kl_balance < 1.0:
-            raise ValueError(f"kl_balance must be None or lie in (0, 1), got {kl_balance!r}")
         self.kl_balance = None if kl_balance is None else float(kl_balance)
         self.reward_scale = reward_scale
         self.reco_scale = reco_scale
         if observation_key is None:
             observation_key = "pixels" if world_model.from_pixels else "observation"
         self.set_keys(observation=observation_key)
+
+    @classmethod
+    def check_arguments(cls, **kwargs: Any) -> None:
+        """Checks the loss's numeric arguments without building it (``__init__`` calls it).
+
+        Args:
+            **kwargs: any of ``free_nats`` (finite, >= 0), ``kl_scale`` (finite, >= 0),
+                ``kl_balance`` (``None`` or in (0, 1)), ``reward_scale`` and ``reco_scale``
+                (finite, > 0); the others take the constructor's defaults.
+
+        Raises:
+            ValueError: ``<argument>=<value!r>: <why>`` for the first bad one.
+            TypeError: a name that is not one of the constructor's keyword arguments.
+
+        Examples:
+            >>> WorldModelLoss.check_arguments(free_nats=3.0, kl_balance=0.8)
+            >>> WorldModelLoss.check_arguments(kl_balance=1.5)
+            Traceback (most recent call last):
+            ...
+            ValueError: kl_balance=1.5: must be None or lie in (0, 1)
+        """
+        args = with_defaults(cls.__init__, kwargs)
+        check_number("free_nats", args["free_nats"], at_least=0)
+        check_number("kl_scale", args["kl_scale"], at_least=0)
+        check_number("kl_balance", args["kl_balance"], above=0, below=1, optional=True)
+        check_number("reward_scale", args["reward_scale"], above=0)
+        check_number("reco_scale", args["reco_scale"], above=0)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
