@@ -664,6 +664,59 @@ class MSPPPlanner(MPCPlannerBase):
             raise ValueError(f"value_fn must be None or callable, got {value_fn!r}")
 
     @staticmethod
+    def check_arguments(**kwargs: Any) -> None:
+        """Checks planner settings without building a planner (the config's checks call it).
+
+        Temporary: wraps ``_validate`` until the planner rewrite brings its own.
+
+        Args:
+            **kwargs: any of ``planning_horizon``, ``optim_steps``, ``num_candidates``,
+                ``top_k``, ``min_std``, ``max_std``, ``exploration_noise``, ``discount``,
+                ``smoothing``, ``proposal`` and ``sample_prior``; the others take the
+                constructor's defaults.
+
+        Raises:
+            ValueError: ``<argument>=<value!r>: <why>`` for the first bad one.
+
+        Examples:
+            >>> MSPPPlanner.check_arguments(num_candidates=32, top_k=64)
+            Traceback (most recent call last):
+            ...
+            ValueError: top_k=64: must be <= num_candidates (32)
+        """
+        import math
+        import re
+
+        names = ("planning_horizon", "optim_steps", "num_candidates", "top_k", "min_std",
+                 "max_std", "exploration_noise", "discount", "smoothing", "proposal",
+                 "sample_prior")
+        unknown = sorted(set(kwargs) - set(names))
+        if unknown:
+            raise TypeError(f"MSPPPlanner.check_arguments: unexpected argument(s) {unknown}")
+        args = dict(planning_horizon=8, optim_steps=10, num_candidates=1200, top_k=100,
+                    min_std=0.0, max_std=None, exploration_noise=0.3, discount=1.0,
+                    smoothing=1.0, proposal="broadcast")
+        args.update(kwargs)
+        try:
+            MSPPPlanner._validate(
+                args["planning_horizon"], args["optim_steps"], args["num_candidates"],
+                args["top_k"], args["min_std"], args["max_std"], args["exploration_noise"],
+                args["discount"], None,
+            )
+            _check_real("smoothing", args["smoothing"])
+            if not 0 < args["smoothing"] <= 1:
+                raise ValueError(f"smoothing must lie in (0, 1], got {args['smoothing']!r}")
+        except ValueError as err:
+            name, why = re.fullmatch(r"(\w+) (must .*), got .*", str(err)).groups()
+            raise ValueError(f"{name}={args[name]!r}: {why}") from None
+        for name in ("min_std", "exploration_noise"):
+            if not math.isfinite(args[name]):
+                raise ValueError(f"{name}={args[name]!r}: must be a finite number >= 0")
+        if args["proposal"] not in PROPOSALS:
+            raise ValueError(f"proposal={args['proposal']!r}: choose one of "
+                             f"{', '.join(PROPOSALS)}")
+
+    @staticmethod
     def _dreamer_index(actors) -> int:
         repeats = tuple(getattr(actors, "repeats", (1,) * int(actors.n)))
         if 1 not in repeats:
