@@ -13,12 +13,17 @@ from pathlib import Path
 import pytest
 
 from mspp_torchrl.config import (
+    COMPONENT_ARGUMENTS,
+    DEFAULT_PRESET,
+    FIELDS,
     PRESETS,
     RESUMABLE_OVERRIDES,
     ConfigError,
     TrainConfig,
+    component_kwargs,
     config_from_dict,
     config_to_dict,
+    help_text,
     make_config,
     parse_overrides,
     validate_config,
@@ -39,14 +44,33 @@ def test_every_field_is_documented():
     assert fields_markdown() in page, "regenerate the table with config.fields_markdown()"
 
 
-def test_paper_preset_is_the_dataclass_defaults():
+def test_the_defaults_are_what_runs_and_paper_holds_the_papers_values():
+    # TrainConfig() and --help show what a run without overrides runs: the default preset.
     defaults = TrainConfig()
-    for key, value in PRESETS["paper"].items():
-        assert getattr(defaults, key) == value, key
+    assert defaults.preset == DEFAULT_PRESET == "cpu"
+    assert defaults == make_config() == parse_overrides([]) == config_from_dict({})
+    text = help_text()
+    for f in dataclasses.fields(TrainConfig):
+        assert f"  {f.name}={getattr(defaults, f.name)!r}" in text, f.name
+    # Each preset holds every field the presets set (complete data); the others are the same
+    # in every preset.
+    names = {name for name, f in FIELDS.items() if "presets" in f.metadata}
+    assert all(set(values) == names for values in PRESETS.values())
+    same = set(FIELDS) - names - {"preset"}
+    for preset in PRESETS:
+        cfg = make_config(preset)
+        assert all(getattr(cfg, n) == getattr(defaults, n) for n in same), preset
     paper = make_config("paper")
     assert paper.from_pixels and (paper.batch_size, paper.seq_len) == (50, 50)
     assert (paper.num_candidates, paper.top_k, paper.optim_steps) == (1200, 100, 10)
     assert (paper.model_lr, paper.actor_lr, paper.adam_eps) == (1e-3, 8e-5, 1e-7)
+    assert (paper.collect_interval, paper.training_repeats) == (100, 5)
+
+
+def test_resumable_overrides_are_declared_on_the_fields():
+    assert set(RESUMABLE_OVERRIDES) == {
+        "total_env_steps", "stop_after_episodes", "progress", "num_threads", "compile",
+        "collector", "num_workers", "envs_per_worker", "ray_address"}
 
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))
@@ -308,3 +332,67 @@ def test_every_preset_resolves_to_the_values_it_always_had(preset):
     if preset == "cpu":  # the default preset: what a run without preset= gets
         assert config_to_dict(parse_overrides([])) == expected
         assert config_to_dict(config_from_dict({})) == expected
+
+
+# A bound each component checks itself (check_arguments), named by the config field: the
+# component's argument names in the reason are the config's too.
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"top_k": 64}, "top_k=64: must be <= num_candidates (32)"),
+        ({"top_k": 1}, "top_k=1: must be an int"),
+        ({"planning_horizon": 0}, "planning_horizon=0: must be"),
+        ({"cem_min_std": -1.0}, "cem_min_std=-1.0: must be >= 0"),
+        ({"planning_discount": 0.0}, "planning_discount=0.0: must be in (0, 1]"),
+        ({"cem_smoothing": 1.5}, "cem_smoothing=1.5: must lie in (0, 1]"),
+        ({"planner_proposals": "grid"}, "planner_proposals='grid': choose one of broadcast,"),
+        ({"actor_init_std": 1.0, "actor_min_std": 2.0},
+         "actor_min_std=2.0: must lie in [0, actor_init_std=1.0)"),
+        ({"actor_init_std": 0.0}, "actor_init_std=0.0: must be a finite number > 0"),
+        ({"actor_mean_scale": float("inf")}, "actor_mean_scale=inf: must be a finite number > 0"),
+        ({"actor_entropy": -0.1}, "actor_entropy=-0.1: must be a finite number >= 0"),
+        ({"imagination_horizon": 0}, "imagination_horizon=0: must be an integer >= 1"),
+        ({"actor_hidden": 0}, "actor_hidden=0: must be an integer >= 1"),
+        ({"gamma": 1.5}, "gamma=1.5: must lie in [0, 1]"),
+        ({"lmbda": -0.5}, "lmbda=-0.5: must lie in [0, 1]"),
+        ({"repeats": [1, 1]}, "repeats=[1, 1]: repeats must not contain duplicates"),
+        ({"kl_balance": 1.0}, "kl_balance=1.0: must be None or lie in (0, 1)"),
+        ({"free_nats": -1.0}, "free_nats=-1.0: must be a finite number >= 0"),
+        ({"reco_scale": 0.0}, "reco_scale=0.0: must be a finite number > 0"),
+        ({"reward_scale": -2.0}, "reward_scale=-2.0: must be a finite number > 0"),
+        ({"model_lr": 0.0}, "model_lr=0.0: must be a finite number > 0"),  # config-only
+        ({"batch_size": 0}, "batch_size=0: must be an integer >= 1"),  # config-only
+        ({"imagination_starts": 0}, "imagination_starts=0: must be an integer >= 1"),
+    ],
+)
+def test_component_bounds_are_named_by_the_config_field(overrides, message):
+    with pytest.raises(ConfigError) as info:
+        validate_config(make_config("debug", **overrides), check_env=False)
+    assert str(info.value).startswith(message), str(info.value)
+
+
+def test_component_arguments_is_the_one_table_of_names():
+    import inspect
+
+    from mspp_torchrl.objectives import PruningActorsLoss
+    from mspp_torchrl.runs import planner_kwargs
+    from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss
+
+    assert all(name in FIELDS for table in COMPONENT_ARGUMENTS.values() for name in table)
+    # Every argument is one of the component's constructor's (the planner's is checked once
+    # the planner takes `proposal`; see below).
+    for component, cls in (("world_model", RSSMWorldModel), ("world_model_loss", WorldModelLoss),
+                           ("agents", PruningActorsLoss)):
+        params = inspect.signature(cls.__init__).parameters
+        arguments = [a for args in COMPONENT_ARGUMENTS[component].values() for a in args]
+        assert set(arguments) <= set(params), component
+    # The table gives what the run is built with today.
+    for preset in PRESETS:
+        cfg = make_config(preset)
+        built = planner_kwargs(cfg, "cpu")
+        built.setdefault("proposal", built.get("proposals"))
+        table = component_kwargs(cfg, "planner")
+        assert table == {k: built[k] for k in table}, preset
+        agents = component_kwargs(cfg, "agents")
+        assert (agents["horizon"], agents["min_std"], agents["value_hidden"]) == (
+            cfg.imagination_horizon, cfg.actor_min_std, cfg.actor_hidden)
