@@ -20,12 +20,6 @@ from mspp_torchrl.config.fields import ConfigError, TrainConfig
 
 __all__ = ["COMPONENT_ARGUMENTS", "check_components", "component_kwargs"]
 
-#: For each component, config field -> the constructor argument(s) it becomes. Only what passes
-#: straight from the config (renamed or not) is here; what ``build_run`` derives (the ``algo``,
-#: which decides the components and the agents' ``repeats`` for ``dreamer``; ``precision``,
-#: resolved per device; ``compile``; the planner's value function) is not. ``frame_skip`` (the
-#: env's action repeat), ``repeats`` (the agents' I) and ``training_repeats`` (G, actor-critic
-#: updates per update step, read by the training loop) are three different things.
 COMPONENT_ARGUMENTS: dict[str, dict[str, tuple[str, ...]]] = {
     # mspp_torchrl.world_model.RSSMWorldModel
     "world_model": {
@@ -64,6 +58,15 @@ COMPONENT_ARGUMENTS: dict[str, dict[str, tuple[str, ...]]] = {
         "planner_sample_prior": ("sample_prior",),
     },
 }
+"""For each component, config field -> the constructor argument(s) it becomes.
+
+Only what passes straight from the config (renamed or not) is here; what ``build_run`` derives
+is not: the ``algo`` (which decides the components, and the agents' ``repeats`` for
+``dreamer``), ``precision`` (resolved per device), ``compile`` and the planner's value
+function. ``frame_skip`` (the env's action repeat), ``repeats`` (the agents' I) and
+``training_repeats`` (G, actor-critic updates per update step, read by the training loop) are
+three different things; ``actor_hidden`` sizes both the actor and the value networks.
+"""
 
 
 def _table(component: str) -> dict[str, tuple[str, ...]]:

@@ -7,6 +7,12 @@ field no preset sets (what to run, where, on which machine) is declared ``_field
 The dataclass default of every field is its value in the default preset
 ([`DEFAULT_PRESET`][mspp_torchrl.config.DEFAULT_PRESET], ``cpu``): ``TrainConfig()`` is what a run
 without overrides runs, and ``mspp-train --help`` shows it.
+
+Examples:
+    >>> PRESETS["paper"]["batch_size"], PRESETS["cpu"]["batch_size"], PRESETS["debug"]["top_k"]
+    (50, 16, 4)
+    >>> PRESETS["debug"]["imagination_starts"] is None  # debug is layered on paper, not cpu
+    True
 """
 
 from __future__ import annotations
@@ -43,8 +49,8 @@ PRECISION_CHOICES = ("auto", "fp32", "bf16")
 
 #: The presets, each layered on ``paper`` (a field a preset does not name takes paper's value).
 _LAYERED_ON = {"paper": None, "cpu": "paper", "debug": "paper"}
-#: The preset of a run that names none (the ``preset`` field's default).
 DEFAULT_PRESET = "cpu"
+"""The preset of a run that names none (the ``preset`` field's default)."""
 
 
 class ConfigError(ValueError):
@@ -333,19 +339,22 @@ class TrainConfig:
     )
 
 
-#: Every field of [`TrainConfig`][mspp_torchrl.config.TrainConfig] by name (``dataclasses.Field``).
 FIELDS: dict[str, dataclasses.Field] = {f.name: f for f in dataclasses.fields(TrainConfig)}
+"""Every field of [`TrainConfig`][mspp_torchrl.config.TrainConfig] by name (``dataclasses.Field``;
+its ``metadata`` holds the help text, the preset values and the checks)."""
 
-#: Fields that are part of a run's identity are all but these: ``resume=RUN_DIR`` may change
-#: only these (``resumable=True`` in their declaration).
 RESUMABLE_OVERRIDES = tuple(name for name, f in FIELDS.items() if f.metadata["resumable"])
+"""The fields ``resume=RUN_DIR`` may change (``resumable=True`` in their declaration); every
+other field is part of a run's identity."""
 
-#: Presets as data: each maps every field the presets set to its value in that preset.
-#: ``paper`` is the paper's setting (Sec. 4 and its reference code), ``cpu`` (the default) state
-#: observations sized for a 2-core CPU (100 episodes of cartpole-balance in about an hour),
-#: ``debug`` a few seconds; ``cpu`` and ``debug`` are layered on ``paper``.
 PRESETS: dict[str, dict[str, Any]] = {
     preset: {name: f.metadata["presets"][preset] for name, f in FIELDS.items()
              if "presets" in f.metadata}
     for preset in _LAYERED_ON
 }
+"""Presets as data: each maps every field the presets set to its value in that preset.
+
+``paper`` is the paper's setting (Sec. 4 and its reference code), ``cpu`` (the default) state
+observations sized for a 2-core CPU (100 episodes of cartpole-balance in about an hour),
+``debug`` a few seconds; ``cpu`` and ``debug`` are layered on ``paper``.
+"""
