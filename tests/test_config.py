@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 import typing
@@ -340,11 +341,11 @@ def test_every_preset_resolves_to_the_values_it_always_had(preset):
     ("overrides", "message"),
     [
         ({"top_k": 64}, "top_k=64: must be <= num_candidates (32)"),
-        ({"top_k": 1}, "top_k=1: must be an int"),
-        ({"planning_horizon": 0}, "planning_horizon=0: must be"),
-        ({"cem_min_std": -1.0}, "cem_min_std=-1.0: must be >= 0"),
-        ({"planning_discount": 0.0}, "planning_discount=0.0: must be in (0, 1]"),
-        ({"cem_smoothing": 1.5}, "cem_smoothing=1.5: must lie in (0, 1]"),
+        ({"top_k": 1}, "top_k=1: must be ... >= 2"),
+        ({"planning_horizon": 0}, "planning_horizon=0: must be ... >= 1"),
+        ({"cem_min_std": -1.0}, "cem_min_std=-1.0: must be ...>= 0"),
+        ({"planning_discount": 0.0}, "planning_discount=0.0: must ...(0, 1]"),
+        ({"cem_smoothing": 1.5}, "cem_smoothing=1.5: must ...(0, 1]"),
         ({"planner_proposals": "grid"}, "planner_proposals='grid': choose one of broadcast,"),
         ({"actor_init_std": 1.0, "actor_min_std": 2.0},
          "actor_min_std=2.0: must lie in [0, actor_init_std=1.0)"),
@@ -366,9 +367,12 @@ def test_every_preset_resolves_to_the_values_it_always_had(preset):
     ],
 )
 def test_component_bounds_are_named_by_the_config_field(overrides, message):
+    # "...": wording that is the component's own (e.g. "an int" or "an integer").
     with pytest.raises(ConfigError) as info:
         validate_config(make_config("debug", **overrides), check_env=False)
-    assert str(info.value).startswith(message), str(info.value)
+    pattern = ".*".join(re.escape(part) for part in message.split("..."))
+    assert re.match(pattern, str(info.value)), str(info.value)
+    assert "\n" not in str(info.value)
 
 
 def test_component_arguments_is_the_one_table_of_names():

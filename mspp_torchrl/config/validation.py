@@ -105,7 +105,7 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
         ... # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        mspp_torchrl.config.ConfigError: cem_min_std=-1.0: must be >= 0
+        mspp_torchrl.config.ConfigError: cem_min_std=-1.0: must ...>= 0
     """
     if cfg.algo not in ALGOS:
         raise _fail("algo", cfg.algo, f"unknown algorithm; choose one of {', '.join(ALGOS)}")
