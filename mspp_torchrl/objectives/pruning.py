@@ -188,8 +188,7 @@ class PruningActorsLoss(LossModule):
             float rounding.
 
     Raises:
-        ValueError: a bad argument, named with its value (see `check_arguments`), or an
-            unknown precision.
+        ValueError: a bad argument, named with its value (see `check_arguments`).
 
     Examples:
         >>> from mspp_torchrl.world_model import RSSMWorldModel
@@ -227,13 +226,14 @@ class PruningActorsLoss(LossModule):
         """Checks the constructor's arguments without building the agents (``__init__`` calls it).
 
         Args:
-            **kwargs: any of the constructor's keyword arguments but ``precision``: ``repeats``
+            **kwargs: any of the constructor's keyword arguments: ``repeats``
                 (see [`validate_repeats`][mspp_torchrl.objectives.validate_repeats]),
                 ``horizon``, ``actor_hidden``, ``actor_layers``, ``value_hidden``,
                 ``value_layers`` (integers >= 1), ``gamma``, ``lmbda`` (in [0, 1]),
                 ``init_std``, ``mean_scale`` (> 0), ``min_std`` (in [0, init_std)),
-                ``entropy_coef`` (>= 0), ``return_decay`` (in [0, 1)) and ``compile`` (a
-                boolean); the others take the constructor's defaults.
+                ``entropy_coef`` (>= 0), ``return_decay`` (in [0, 1)), ``precision`` (see
+                [`check_precision`][mspp_torchrl.precision.check_precision]) and ``compile``
+                (a boolean); the others take the constructor's defaults.
 
         Raises:
             ValueError: ``<argument>=<value!r>: <why>`` for the first bad one.
@@ -261,6 +261,7 @@ class PruningActorsLoss(LossModule):
                      below=("init_std", args["init_std"]))
         check_number("entropy_coef", args["entropy_coef"], at_least=0)
         check_number("return_decay", args["return_decay"], at_least=0, below=1)
+        check_precision(args["precision"])
         if not isinstance(args["compile"], bool):
             raise argument_error("compile", args["compile"], "must be True or False")
 
@@ -291,10 +292,10 @@ class PruningActorsLoss(LossModule):
             actor_hidden=actor_hidden, actor_layers=actor_layers, value_hidden=value_hidden,
             value_layers=value_layers, init_std=init_std, min_std=min_std,
             mean_scale=mean_scale, entropy_coef=entropy_coef, return_norm=return_norm,
-            return_decay=return_decay, compile=compile,
+            return_decay=return_decay, precision=precision, compile=compile,
         )
         self.repeats = validate_repeats(repeats)
-        self.precision = check_precision(precision)
+        self.precision = precision
         self.compile_steps = compile
         self._compiled = None
         self._schedules: dict[str, list] = {}

@@ -161,8 +161,9 @@ class WorldModelLoss(LossModule):
     ):
         super().__init__()
         self.check_arguments(free_nats=free_nats, kl_scale=kl_scale, kl_balance=kl_balance,
-                             reward_scale=reward_scale, reco_scale=reco_scale)
-        self.precision = check_precision(precision)
+                             reward_scale=reward_scale, reco_scale=reco_scale,
+                             precision=precision)
+        self.precision = precision
         self.world_model = world_model
         self.free_nats = float(free_nats)
         self.kl_scale = kl_scale
@@ -180,7 +181,9 @@ class WorldModelLoss(LossModule):
         Args:
             **kwargs: any of ``free_nats`` (finite, >= 0), ``kl_scale`` (finite, >= 0),
                 ``kl_balance`` (``None`` or in (0, 1)), ``reward_scale`` and ``reco_scale``
-                (finite, > 0); the others take the constructor's defaults.
+                (finite, > 0), ``precision`` (see
+                [`check_precision`][mspp_torchrl.precision.check_precision]); the others take
+                the constructor's defaults.
 
         Raises:
             ValueError: ``<argument>=<value!r>: <why>`` for the first bad one.
@@ -199,6 +202,7 @@ class WorldModelLoss(LossModule):
         check_number("kl_balance", args["kl_balance"], above=0, below=1, optional=True)
         check_number("reward_scale", args["reward_scale"], above=0)
         check_number("reco_scale", args["reco_scale"], above=0)
+        check_precision(args["precision"])
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
