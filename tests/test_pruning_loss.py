@@ -180,12 +180,16 @@ def test_per_agent_gradient_clipping(loss_fn):
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(repeats=(1, 1)), "duplicates"),
-        (dict(repeats=(0, 2)), "repeats"),
-        (dict(repeats=()), "repeats"),
-        (dict(horizon=0), "horizon"),
-        (dict(gamma=1.2), "gamma"),
-        (dict(lmbda=-0.5), "lmbda"),
+        (dict(repeats=(1, 1)), r"^repeats=\(1, 1\): .*duplicates"),
+        (dict(repeats=(0, 2)), r"^repeats=\(0, 2\): "),
+        (dict(repeats=()), r"^repeats=\(\): "),
+        (dict(horizon=0), r"^horizon=0: must be an integer >= 1$"),
+        (dict(gamma=1.2), r"^gamma=1\.2: must lie in \[0, 1\]$"),
+        (dict(lmbda=-0.5), r"^lmbda=-0\.5: must lie in \[0, 1\]$"),
+        (dict(init_std=1.0, min_std=2.0), r"^min_std=2\.0: must lie in \[0, init_std=1\.0\)$"),
+        (dict(actor_hidden=0), r"^actor_hidden=0: must be an integer >= 1$"),
+        (dict(mean_scale=float("nan")), r"^mean_scale=nan: must be a finite number > 0$"),
+        (dict(entropy_coef=-1.0), r"^entropy_coef=-1\.0: must be a finite number >= 0$"),
     ],
 )
 def test_bad_arguments_are_named(world_model, kwargs, match):

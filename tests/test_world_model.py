@@ -227,8 +227,12 @@ def test_kl_balance_splits_the_gradient_between_prior_and_posterior(monkeypatch,
 
 
 def test_negative_free_nats_rejected():
-    with pytest.raises(ValueError, match="free_nats"):
+    with pytest.raises(ValueError, match=r"^free_nats=-1\.0: must be a finite number >= 0$"):
         WorldModelLoss(_state_model(), free_nats=-1.0)
+    with pytest.raises(ValueError, match=r"^kl_balance=1\.0: must be None or lie in \(0, 1\)$"):
+        WorldModelLoss(_state_model(), kl_balance=1.0)
+    with pytest.raises(ValueError, match=r"^reco_scale=0\.0: must be a finite number > 0$"):
+        WorldModelLoss.check_arguments(reco_scale=0.0)
 
 
 # ------------------------------------------------------------------------------------------
