@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from mspp_torchrl.config import ConfigError, TrainConfig, config_from_dict
+from mspp_torchrl.config import ConfigError, TrainConfig, component_kwargs, config_from_dict
 
 __all__ = [
     "ALGORITHMS",
@@ -117,9 +117,10 @@ def agent_repeats(cfg: TrainConfig) -> tuple[int, ...] | None:
 def planner_kwargs(cfg: TrainConfig, device: str | torch.device | None = None) -> dict[str, Any]:
     """The keyword arguments of the run's [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner].
 
-    Everything but ``world_model``, ``agents`` and ``value_fn``, read from the config (the
-    proposal is the algorithm's, see [`ALGORITHMS`][mspp_torchrl.runs.ALGORITHMS]; the precision is the config's, ``"auto"``
-    resolved for the planner on ``device``, default the config's device).
+    Everything but ``world_model``, ``agents`` and ``value_fn``: the config's planner fields
+    through [`component_kwargs`][mspp_torchrl.config.component_kwargs], the proposal the
+    algorithm's ([`ALGORITHMS`][mspp_torchrl.runs.ALGORITHMS]), the precision the config's
+    (``"auto"`` resolved for the planner on ``device``, default the config's device).
 
     Examples:
         >>> from mspp_torchrl.config import make_config
@@ -132,16 +133,12 @@ def planner_kwargs(cfg: TrainConfig, device: str | torch.device | None = None) -
     from mspp_torchrl.precision import resolve_precision
 
     dev = resolve_device(cfg.device) if device is None else torch.device(device)
+    kwargs = component_kwargs(cfg, "planner")  # the config's planner fields, renamed once
     proposal = ALGORITHMS[cfg.algo].proposal
-    return dict(
-        proposal=cfg.planner_proposals if proposal == "config" else proposal,
-        planning_horizon=cfg.planning_horizon, optim_steps=cfg.optim_steps,
-        num_candidates=cfg.num_candidates, top_k=cfg.top_k,
-        exploration_noise=cfg.exploration_noise, min_std=cfg.cem_min_std,
-        smoothing=cfg.cem_smoothing, discount=cfg.planning_discount,
-        sample_prior=cfg.planner_sample_prior,
-        precision=resolve_precision(cfg.precision, dev, "planner"), compile=cfg.compile,
-    )
+    if proposal != "config":
+        kwargs["proposal"] = proposal
+    return dict(kwargs, precision=resolve_precision(cfg.precision, dev, "planner"),
+                compile=cfg.compile)
 
 
 @dataclass
@@ -288,29 +285,22 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
     specs = env_specs(cfg.env, from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip,
                       image_size=cfg.image_size)
 
-    world_model = RSSMWorldModel(
-        obs_shape=specs.obs_shape, action_dim=specs.action_dim, state_dim=cfg.state_dim,
-        belief_dim=cfg.belief_dim, hidden_dim=cfg.hidden_dim, embedding_dim=cfg.embedding_dim,
-    ).to(dev)
+    # Each component's arguments come from the config through one table of names
+    # (mspp_torchrl.config.COMPONENT_ARGUMENTS); precision, compile and the algorithm's
+    # choices are decided here.
+    world_model = RSSMWorldModel(obs_shape=specs.obs_shape, action_dim=specs.action_dim,
+                                 **component_kwargs(cfg, "world_model")).to(dev)
     precision = {part: resolve_precision(cfg.precision, dev, part)
                  for part in ("update", "planner")}
-    world_model_loss = WorldModelLoss(world_model, free_nats=cfg.free_nats,
-                                      kl_balance=cfg.kl_balance, reco_scale=cfg.reco_scale,
-                                      reward_scale=cfg.reward_scale,
+    world_model_loss = WorldModelLoss(world_model, **component_kwargs(cfg, "world_model_loss"),
                                       precision=precision["update"])
     # The algorithm's components (ALGORITHMS): the agents it trains, what acts.
     algorithm, repeats = ALGORITHMS[cfg.algo], agent_repeats(cfg)
     agents = None
     if repeats is not None:
-        agents = PruningActorsLoss(
-            world_model, repeats=repeats,
-            horizon=cfg.imagination_horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
-            actor_hidden=cfg.actor_hidden, value_hidden=cfg.actor_hidden,
-            init_std=cfg.actor_init_std, min_std=cfg.actor_min_std,
-            mean_scale=cfg.actor_mean_scale, entropy_coef=cfg.actor_entropy,
-            return_norm=cfg.return_norm,
-            precision=precision["update"], compile=cfg.compile,
-        ).to(dev)
+        kwargs = dict(component_kwargs(cfg, "agents"), repeats=repeats)
+        agents = PruningActorsLoss(world_model, **kwargs, precision=precision["update"],
+                                   compile=cfg.compile).to(dev)
     if algorithm.acts == "actor":
         # The action bounds of the world model's latent env, as the planner's.
         space = RSSMWorldModelEnv(world_model).action_spec.space

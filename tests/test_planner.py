@@ -332,11 +332,13 @@ BAD_INPUTS = [
     (dict(min_std=0.5, max_std=0.5), "max_std"),
     (dict(discount=0.0), "discount"),
     # Text (e.g. from a command line) is refused by name, not with a TypeError.
-    (dict(min_std="abc"), "min_std='abc': must be a real number"),
-    (dict(min_std=0.1, max_std="1"), "max_std='1': must be a real number"),
-    (dict(exploration_noise="x"), "exploration_noise='x': must be a real number"),
-    (dict(discount="y"), "discount='y': must be a real number"),
-    (dict(smoothing="y"), "smoothing='y': must be a real number"),
+    (dict(min_std="abc"), "min_std='abc': must be a finite number >= 0"),
+    (dict(min_std=float("inf")), "min_std=inf: must be a finite number >= 0"),
+    (dict(min_std=0.1, max_std="1"), "max_std='1': must be None or be a finite number > "
+                                     "min_std=0.1"),
+    (dict(exploration_noise="x"), "exploration_noise='x': must be a finite number >= 0"),
+    (dict(discount="y"), r"discount='y': must lie in \(0, 1\]"),
+    (dict(smoothing="y"), r"smoothing='y': must lie in \(0, 1\]"),
     (dict(value_fn=3), "value_fn"),
     (dict(fused=True), "fused"),
     (dict(env=_bad_spec_env(Unbounded(shape=(2,)))), "action_spec"),

@@ -16,7 +16,6 @@ bounds, so no candidate outside the training range enters the world model.
 
 from __future__ import annotations
 
-import numbers
 from typing import Any
 
 import torch
@@ -28,27 +27,14 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.planners.common import MPCPlannerBase
 
+from mspp_torchrl.arguments import argument_error as _fail
+from mspp_torchrl.arguments import check_int, check_number
 from mspp_torchrl.planners.common import ValueFn, eval_mode, resolve_actors, split_candidates
 from mspp_torchrl.planners.proposals import PROPOSALS, Proposal
 from mspp_torchrl.precision import check_precision
 from mspp_torchrl.world_model.rollout import FusedRSSM, PriorStep, repeat_rows, rollout
 
 __all__ = ["MSPPPlanner"]
-
-
-def _fail(name: str, value: Any, why: str) -> ValueError:
-    return ValueError(f"{name}={value!r}: {why}")
-
-
-def _check_int(name: str, value: Any, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise _fail(name, value, f"must be an integer >= {minimum}")
-
-
-def _check_real(name: str, value: Any) -> None:
-    """A number (not a bool, not text), so that the range checks can compare it."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise _fail(name, value, "must be a real number")
 
 
 class MSPPPlanner(MPCPlannerBase):
@@ -298,26 +284,17 @@ class MSPPPlanner(MPCPlannerBase):
         """
         if not isinstance(proposal, Proposal) and proposal not in PROPOSALS:
             raise _fail("proposal", proposal, f"choose one of {', '.join(PROPOSALS)}")
-        _check_int("planning_horizon", planning_horizon, 1)
-        _check_int("optim_steps", optim_steps, 1)
-        _check_int("num_candidates", num_candidates, 1)
-        _check_int("top_k", top_k, 2)
+        check_int("planning_horizon", planning_horizon, 1)
+        check_int("optim_steps", optim_steps, 1)
+        check_int("num_candidates", num_candidates, 1)
+        check_int("top_k", top_k, 2)
         if top_k > num_candidates:
             raise _fail("top_k", top_k, f"must be <= num_candidates ({num_candidates})")
-        for name, value in (("min_std", min_std), ("exploration_noise", exploration_noise),
-                            ("discount", discount), ("smoothing", smoothing)):
-            _check_real(name, value)
-        if max_std is not None:
-            _check_real("max_std", max_std)
-        if not min_std >= 0:
-            raise _fail("min_std", min_std, "must be >= 0")
-        if max_std is not None and not max_std > min_std:
-            raise _fail("max_std", max_std, f"must be None or > min_std ({min_std})")
-        if not exploration_noise >= 0:
-            raise _fail("exploration_noise", exploration_noise, "must be >= 0")
-        for name, value in (("discount", discount), ("smoothing", smoothing)):
-            if not 0 < value <= 1:
-                raise _fail(name, value, "must lie in (0, 1]")
+        check_number("min_std", min_std, at_least=0)
+        check_number("max_std", max_std, above=("min_std", min_std), optional=True)
+        check_number("exploration_noise", exploration_noise, at_least=0)
+        check_number("discount", discount, above=0, at_most=1)  # Algorithm 1: 1
+        check_number("smoothing", smoothing, above=0, at_most=1)  # Eq. 29's alpha
 
     @property
     def metric_keys(self) -> list[NestedKey]:
