@@ -202,40 +202,14 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # RNG states
 # numpy RNG states hold numpy arrays (the MT19937 key) and numpy scalars, which the weights-only
-# unpickler refuses. They are stored with every array as {"ndarray": nested python ints/floats,
-# "dtype": ..., "shape": ...}: python ints are exact at any width, so the round trip is
-# bit-exact for every numpy bit generator's state (uint32 and uint64 arrays alike).
-_NDARRAY = "ndarray"
-
-
-def _numpy_to_plain(obj: Any) -> Any:
-    """A numpy RNG state with its arrays and numpy scalars as plain python values."""
-    if isinstance(obj, np.ndarray):
-        return {_NDARRAY: obj.tolist(), "dtype": obj.dtype.str, "shape": list(obj.shape)}
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, dict):
-        return {key: _numpy_to_plain(value) for key, value in obj.items()}
-    if isinstance(obj, (tuple, list)):
-        return type(obj)(_numpy_to_plain(value) for value in obj)
-    return obj
-
-
-def _numpy_from_plain(obj: Any) -> Any:
-    """Inverse of ``_numpy_to_plain`` (states of older in-memory callers pass through)."""
-    if isinstance(obj, dict):
-        if set(obj) == {_NDARRAY, "dtype", "shape"}:
-            return np.array(obj[_NDARRAY], dtype=np.dtype(obj["dtype"])).reshape(obj["shape"])
-        return {key: _numpy_from_plain(value) for key, value in obj.items()}
-    if isinstance(obj, (tuple, list)):
-        return type(obj)(_numpy_from_plain(value) for value in obj)
-    return obj
+# unpickler refuses: they are stored as plain python values (mspp_torchrl.rng.to_plain), exactly.
+# The package is imported inside the functions: this file loads alone (tests/test_checkpoint.py).
 
 
 def env_rng_state(env: EnvBase) -> dict[str, Any]:
-    """The env's own random state ([`env_rng_state`][mspp_torchrl.envs.env_rng_state] of
-    ``envs``) with its numpy states stored as plain python values (no numpy arrays), so that
-    the result loads with ``torch.load(..., weights_only=True)``.
+    """The env's own random state as plain python values: the same function as
+    [`mspp_torchrl.envs.env_rng_state`][mspp_torchrl.envs.env_rng_state] (the base env's
+    ``get_rng_state()``), kept under this name for older callers.
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
@@ -249,15 +223,12 @@ def env_rng_state(env: EnvBase) -> dict[str, Any]:
     """
     from mspp_torchrl import envs
 
-    state = dict(envs.env_rng_state(env))
-    if state["state"] is not None:
-        state["state"] = _numpy_to_plain(state["state"])
-    return state
+    return envs.env_rng_state(env)
 
 
 def set_env_rng_state(env: EnvBase, state: dict[str, Any]) -> None:
-    """Restores [`env_rng_state`][mspp_torchrl.checkpoint.env_rng_state] output (the next reset
-    draws what it would have).
+    """Restores [`env_rng_state`][mspp_torchrl.checkpoint.env_rng_state] output: the same
+    function as [`mspp_torchrl.envs.set_env_rng_state`][mspp_torchrl.envs.set_env_rng_state].
 
     Args:
         env: an env of ``make_env`` of the same kind (DMC or Gymnasium) as the saved one.
@@ -265,9 +236,6 @@ def set_env_rng_state(env: EnvBase, state: dict[str, Any]) -> None:
     """
     from mspp_torchrl import envs
 
-    state = dict(state)
-    if state["state"] is not None:
-        state["state"] = _numpy_from_plain(state["state"])
     envs.set_env_rng_state(env, state)
 
 
@@ -290,10 +258,12 @@ def rng_state(envs: dict[str, EnvBase] | None = None) -> dict[str, Any]:
         >>> bool((a[0] == b[0]).all()) and a[1:] == b[1:]
         True
     """
+    from mspp_torchrl.rng import to_plain
+
     return {
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-        "numpy": _numpy_to_plain(np.random.get_state()),
+        "numpy": to_plain(np.random.get_state()),
         "random": random.getstate(),
         "envs": {name: env_rng_state(env) for name, env in (envs or {}).items()},
     }
@@ -307,10 +277,12 @@ def set_rng_state(state: dict[str, Any], envs: dict[str, EnvBase] | None = None)
         state: the saved state, as returned or as loaded from a checkpoint.
         envs: the envs to restore, under the names they were saved with.
     """
+    from mspp_torchrl.rng import from_plain
+
     torch.set_rng_state(state["torch"])
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-    np.random.set_state(_numpy_from_plain(state["numpy"]))
+    np.random.set_state(from_plain(state["numpy"]))
     random.setstate(state["random"])
     for name, env in (envs or {}).items():
         set_env_rng_state(env, state["envs"][name])

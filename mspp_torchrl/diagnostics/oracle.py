@@ -37,10 +37,10 @@ __all__ = ["OracleModel", "OraclePolicy", "rollout_value_fn"]
 
 
 def _dmc_parts(env: Any):
-    from mspp_torchrl.envs import _base, dm_control_env
+    from mspp_torchrl.envs import base_env
 
-    dm_env = dm_control_env(env)
-    return _base(env), dm_env
+    base = base_env(env)
+    return base, base.dm_control_env()
 
 
 def _cartpole_reward(task: Any) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
@@ -103,9 +103,9 @@ class OracleModel(nn.Module):
         self.action_dim = int(self._model.nu)
         self.frame_skip = int(base.frame_skip)
         self._n_sub = int(getattr(dm_env, "_n_sub_steps", 1))
-        self._scale = torch.as_tensor(base._act_scale, dtype=torch.float64)
-        self._offset = torch.as_tensor(base._act_offset, dtype=torch.float64)
-        self._rescale = bool(base._rescale)
+        self._scale = torch.as_tensor(base.action_scale, dtype=torch.float64)
+        self._offset = torch.as_tensor(base.action_offset, dtype=torch.float64)
+        self._rescale = bool(base.rescales_actions)
         nq, nv = self._model.nq, self._model.nv
         self._qpos = slice(1, 1 + nq)  # FULLPHYSICS layout: time, qpos, qvel, act, ...
         self._qvel = slice(1 + nq, 1 + nq + nv)
@@ -251,7 +251,7 @@ class OraclePolicy(TensorDictModuleBase):
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
-        >>> from mspp_torchrl.evaluate import evaluate_policy
+        >>> from mspp_torchrl.episodes import evaluate_policy
         >>> from mspp_torchrl.planners import MSPPPlanner
         >>> from mspp_torchrl.world_model import RSSMWorldModelEnv
         >>> env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
