@@ -54,6 +54,7 @@ nav:
       - mspp_torchrl.policy: api/policy.md
       - mspp_torchrl.pipeline: api/pipeline.md
       - mspp_torchrl.runs: api/runs.md
+      - mspp_torchrl.episodes: api/episodes.md
       - mspp_torchrl.diagnostics: api/diagnostics.md
       - mspp_torchrl.collect: api/collect.md
       - mspp_torchrl.tabular: api/tabular.md

@@ -1,11 +1,9 @@
 """Deterministic evaluation of an acting policy, and the ``mspp-eval RUN_DIR`` command.
 
-[`evaluate_policy`][mspp_torchrl.evaluate.evaluate_policy] runs whole episodes of a TorchRL
-policy on an env under ``ExplorationType.DETERMINISTIC``, from fixed initial states: the env is
-re-seeded with ``seed`` before the first episode and torch's RNG is forked and seeded with it
-(the CEM planner samples candidates even when it acts deterministically), so the same call
-gives the same returns, and every policy evaluated with the same ``seed`` meets the same
-initial states. Training evaluations, ``mspp-eval`` and the reference policies of
+[`evaluate_policy`][mspp_torchrl.episodes.evaluate_policy] (defined in
+[`mspp_torchrl.episodes`][mspp_torchrl.episodes] and re-exported here, as is
+``summarize_returns``) runs deterministic episodes of a policy from the fixed initial states of a
+seed. Training evaluations, ``mspp-eval`` and the reference policies of
 [`mspp_torchrl.diagnostics`][mspp_torchrl.diagnostics] all use it, on the run's evaluation
 seed: their numbers are on the same episodes.
 
@@ -27,96 +25,11 @@ from typing import Any
 
 import torch
 
+# The episode loop lives below the diagnostics that use it (mspp_torchrl.episodes); this module
+# (the mspp-eval command) sits above them and re-exports it under its documented name.
+from mspp_torchrl.episodes import evaluate_policy, summarize_returns
+
 __all__ = ["evaluate_policy", "main", "summarize_returns"]
-
-
-def summarize_returns(returns: list[float]) -> dict[str, Any]:
-    """Mean and (population) std of a list of episode returns.
-
-    Examples:
-        >>> summarize_returns([1.0, 3.0])
-        {'mean': 2.0, 'std': 1.0, 'returns': [1.0, 3.0]}
-    """
-    values = torch.tensor(returns, dtype=torch.float64)
-    return {"mean": float(values.mean()), "std": float(values.std(unbiased=False)),
-            "returns": [float(r) for r in returns]}
-
-
-def evaluate_policy(
-    env: Any,
-    policy: Any,
-    episodes: int,
-    *,
-    seed: int,
-    limit: int | None = None,
-    record: bool = False,
-) -> dict[str, Any]:
-    """Deterministic episodes of ``policy`` on ``env`` from the initial states of ``seed``.
-
-    Args:
-        env: an env of [`make_env`][mspp_torchrl.envs.make_env] (with the policy's primer
-            appended when the policy carries a belief).
-        policy: a TensorDict module writing ``"action"`` (e.g. the run's real-world policy, or
-            a reference policy).
-        episodes: number of episodes (>= 1).
-        seed: re-seeds the env before the first episode and seeds torch's RNG (forked: the
-            caller's RNG stream is left as it was).
-        limit: step limit per episode (default: the task's episode length).
-        record: also return the first episode's frames (``[T + 1, 3, 64, 64]`` uint8: the
-            observed pixels, or renders of a state env).
-
-    Returns:
-        ``{"mean", "std", "returns", "frames"}`` (``frames`` is ``None`` unless ``record``).
-
-    Raises:
-        ValueError: ``episodes`` is not an integer >= 1.
-
-    Examples:
-        >>> from mspp_torchrl.envs import make_env
-        >>> from mspp_torchrl.diagnostics import ZeroPolicy
-        >>> env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
-        >>> a = evaluate_policy(env, ZeroPolicy(env.action_spec), 2, seed=5)
-        >>> b = evaluate_policy(env, ZeroPolicy(env.action_spec), 2, seed=5)
-        >>> a["returns"] == b["returns"], len(a["returns"])
-        (True, 2)
-        >>> env.close()
-    """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from mspp_torchrl.envs import episode_limit
-    from mspp_torchrl.reporting import render_frame
-
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    limit = episode_limit(env) if limit is None else limit
-    pixels = getattr(env.base_env, "from_pixels", False)
-    obs_key = getattr(env.base_env, "obs_key", "observation")
-    returns, frames = [], []
-    devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
-    with torch.random.fork_rng(devices=devices), set_exploration_type(
-        ExplorationType.DETERMINISTIC
-    ), torch.no_grad():
-        torch.manual_seed(seed)
-        env.set_seed(seed)
-        for k in range(episodes):
-            keep = record and k == 0
-            td = env.reset()
-            if keep and not pixels:
-                frames.append(render_frame(env))
-
-            def on_step(*_args, _keep=keep):
-                if _keep and not pixels:
-                    frames.append(render_frame(env))
-
-            traj = env.rollout(limit, policy, tensordict=td, auto_reset=False,
-                               break_when_any_done=True, callback=on_step)
-            returns.append(float(traj.get(("next", "reward")).sum()))
-            if keep and pixels:
-                frames.extend(traj.get(obs_key).cpu().unbind(0))
-                frames.append(traj.get(("next", obs_key))[-1].cpu())
-    out = summarize_returns(returns)
-    out["frames"] = torch.stack(frames) if frames else None
-    return out
 
 
 # ---------------------------------------------------------------------------------------------

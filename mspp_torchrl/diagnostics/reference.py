@@ -7,7 +7,7 @@ uniform random actions score about 330 and a balancing controller about 1000.
 * [`ZeroPolicy`][mspp_torchrl.diagnostics.ZeroPolicy]: the all-zero action;
 * [`RandomPolicy`][mspp_torchrl.diagnostics.RandomPolicy]: uniform random actions in the
   action bounds (torch's RNG, seeded by
-  [`evaluate_policy`][mspp_torchrl.evaluate.evaluate_policy]);
+  [`evaluate_policy`][mspp_torchrl.episodes.evaluate_policy]);
 * [`CartpoleController`][mspp_torchrl.diagnostics.CartpoleController]: a scripted controller
   for the DMC cartpole tasks, from the state observation (a PD law on the pole angle and the
   cart near the top, an energy-pumping swing-up below).
@@ -101,7 +101,7 @@ class CartpoleController(_ActionPolicy):
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
-        >>> from mspp_torchrl.evaluate import evaluate_policy
+        >>> from mspp_torchrl.episodes import evaluate_policy
         >>> env = make_env("dmc:cartpole-balance", frame_skip=2, seed=0)
         >>> evaluate_policy(env, CartpoleController(env.action_spec), 1, seed=0)["mean"] > 990
         True
@@ -168,7 +168,7 @@ def reference_returns(env_name: str, *, frame_skip: int, episodes: int, seed: in
                       from_pixels: bool = False) -> dict[str, dict[str, Any]]:
     """Every reference policy's returns on the evaluation episodes of ``seed``.
 
-    The episodes are those [`evaluate_policy`][mspp_torchrl.evaluate.evaluate_policy] plays
+    The episodes are those [`evaluate_policy`][mspp_torchrl.episodes.evaluate_policy] plays
     with the same ``seed`` (a run's evaluation seed is
     [`eval_seed`][mspp_torchrl.runs.eval_seed] of its seed), so a learned policy and its
     references are compared on the same initial states.
@@ -190,7 +190,7 @@ def reference_returns(env_name: str, *, frame_skip: int, episodes: int, seed: in
         (['random', 'scripted', 'zero'], True)
     """
     from mspp_torchrl.envs import make_env
-    from mspp_torchrl.evaluate import evaluate_policy
+    from mspp_torchrl.episodes import evaluate_policy
 
     env = make_env(env_name, frame_skip=frame_skip, from_pixels=from_pixels, seed=0)
     try:
