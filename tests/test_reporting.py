@@ -488,10 +488,15 @@ def test_module_all_is_documented_on_the_api_page():
     import inspect
     import re
 
-    # __all__ is exactly the module's public functions.
+    # __all__ is exactly the package's public functions (defined in its modules, re-exported).
     public = {name for name, obj in vars(reporting).items()
-              if inspect.isfunction(obj) and obj.__module__ == reporting.__name__
+              if inspect.isfunction(obj) and obj.__module__.startswith(reporting.__name__ + ".")
               and not name.startswith("_")}
+    for module in (reporting.scalars, reporting.figures, reporting.video):
+        for name, obj in vars(module).items():
+            if (inspect.isfunction(obj) and obj.__module__ == module.__name__
+                    and not name.startswith("_")):
+                assert name in reporting.__all__, f"{module.__name__}.{name} not re-exported"
     assert set(reporting.__all__) == public
     page = (Path(__file__).resolve().parents[1] / "docs" / "api" / "reporting.md").read_text()
     assert "::: mspp_torchrl.reporting" in page  # the rendered reference of every docstring
