@@ -14,6 +14,12 @@ The public pieces, in the order data flows through them:
   ``MultiSyncCollector`` / ``RayCollector`` (``collector=multi|ray``).
 - [`mspp_torchrl.tabular`][mspp_torchrl.tabular]: the pruning-policy theory on finite MDPs (Sec.
   3.3.1-3.3.3).
+
+This package root is the top of the layer order drawn in ``CONTRIBUTING.md`` (and checked by
+``tests/test_layers.py``): it may import any module of the package, and no module of the
+package imports it (the version is in ``mspp_torchrl.version``).
+``train`` is imported on first use, so that ``import mspp_torchrl`` does not load Hydra and
+the training loop.
 """
 
 from mspp_torchrl.collect import (
@@ -29,9 +35,8 @@ from mspp_torchrl.planners import MSPPPlanner
 from mspp_torchrl.policy import RealWorldPolicy, make_real_world_policy
 from mspp_torchrl.replay import make_sequence_replay, sample_sequences
 from mspp_torchrl.transforms import ActionRepeat
+from mspp_torchrl.version import __version__ as __version__
 from mspp_torchrl.world_model import RSSMWorldModel, RSSMWorldModelEnv, WorldModelLoss
-
-__version__ = "0.1.0"
 
 __all__ = [
     "MIN_IMAGE_SIZE",
@@ -58,7 +63,8 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    # ``mspp_torchrl.train(cfg)`` without importing Hydra and the pipeline at package import.
+    # ``mspp_torchrl.train(cfg)`` without importing Hydra and the pipeline at package import
+    # (the root is the top layer: importing the pipeline from here is not an upward import).
     if name == "train":
         from mspp_torchrl.pipeline import train
 
