@@ -280,3 +280,45 @@ def test_replay_state_survives_a_checkpoint_file_and_samples_identically(tmp_pat
     # Every slice lies inside one stored episode.
     ids = b["collector", "traj_ids"]
     assert bool((ids == ids[:, :1]).all())
+
+
+def _holds_numpy(obj) -> bool:
+    if isinstance(obj, (np.ndarray, np.generic)):
+        return True
+    if isinstance(obj, dict):
+        return any(_holds_numpy(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return any(_holds_numpy(v) for v in obj)
+    return False
+
+
+def test_one_env_rng_state_api_in_the_checkpoint_format(tmp_path):
+    from mspp_torchrl import envs
+
+    # checkpoint's names are the envs functions, not a second format.
+    assert ckpt.env_rng_state.__module__ == "mspp_torchrl.checkpoint"
+    env = make_env("dmc:cartpole-balance", seed=4)
+    env.reset()
+    state = envs.env_rng_state(env)
+    assert state == ckpt.env_rng_state(env) == envs.base_env(env).get_rng_state()
+    # Plain python values only: the weights-only loader reads it back, exactly.
+    assert state["kind"] == "dmc" and not _holds_numpy(state)
+    ckpt.atomic_save({"env": state}, tmp_path / "c.pt")
+    loaded = ckpt.load_checkpoint(tmp_path / "c.pt")["env"]
+    assert loaded == state
+    first = env.reset()["observation"]
+    envs.set_env_rng_state(env, loaded)
+    assert torch.equal(env.reset()["observation"], first)
+    # The numpy form (RandomState.get_state() itself) is accepted as well.
+    raw = {"kind": "dmc", "state": envs.dm_control_env(env).task._random.get_state()}
+    second = env.reset()["observation"]
+    ckpt.set_env_rng_state(env, raw)
+    assert torch.equal(env.reset()["observation"], second)
+    env.close()
+
+
+def test_a_state_of_another_backend_is_refused():
+    env = make_env("dmc:cartpole-balance", seed=0)
+    with pytest.raises(ValueError, match="state is of a 'gym' env, env is a 'dmc' env"):
+        ckpt.set_env_rng_state(env, {"kind": "gym", "pending_seed": 0, "state": None})
+    env.close()

@@ -339,3 +339,76 @@ def test_dmc_pixel_episode_length(envs):
     td = env.rollout(1000, break_when_any_done=True)
     assert td.shape == (500,) and td["next", "truncated"][-1].item()
     assert td["next", "pixels"].shape == (500, 3, 64, 64)
+
+
+# -- the env's traits ---------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("name", "kind", "ends_early", "limit", "fps"),
+    [("dmc:cartpole-balance", "dmc", False, 500, 50.0),
+     ("gym:HalfCheetah-v5", "gym", True, 500, 10.0)],
+)
+def test_traits_are_methods_of_the_base_env(envs, name, kind, ends_early, limit, fps):
+    from mspp_torchrl.envs import (
+        BACKENDS,
+        FrameSkipEnv,
+        base_env,
+        episode_limit,
+        episodes_end_early,
+        video_fps,
+    )
+
+    if kind == "gym":
+        pytest.importorskip("gymnasium")
+    env = envs(name, frame_skip=2, seed=0)
+    base = base_env(env)
+    assert isinstance(base, FrameSkipEnv) and type(base) is BACKENDS[kind]
+    assert base.kind == kind and base.episodes_end_early is ends_early
+    # The name alone answers as the built env does (the loop asks before building one).
+    assert episodes_end_early(name) is ends_early
+    # HalfCheetah-v5: TimeLimit 1000, dt = 5 * 0.01 s, so 1 / (0.05 * 2) = 10 frames per second.
+    assert base.episode_limit() == episode_limit(env) == limit
+    assert base.video_fps() == video_fps(env) == fps
+
+
+def test_the_backend_table_names_the_prefixes():
+    from mspp_torchrl.envs import BACKENDS, backend, episodes_end_early
+
+    assert sorted(BACKENDS) == ["dmc", "gym"]
+    assert all(cls.kind == prefix for prefix, cls in BACKENDS.items())
+    for bad in ("atari:Pong", "cartpole-balance", 3):
+        with pytest.raises(ValueError, match="name"):
+            episodes_end_early(bad)
+    with pytest.raises(ValueError, match=r"name='atari:Pong': unknown suite prefix 'atari'"):
+        backend("atari:Pong")
+
+
+def test_base_env_and_dm_control_env_name_what_they_got(envs):
+    from mspp_torchrl.envs import base_env, dm_control_env
+
+    with pytest.raises(TypeError, match="made by mspp_torchrl.envs.make_env, got int"):
+        base_env(3)
+    env = envs("dmc:cartpole-balance", seed=0)
+    assert dm_control_env(env) is base_env(env).dm_control_env()
+    assert type(dm_control_env(env).task).__name__ == "Balance"
+    pytest.importorskip("gymnasium")
+    gym_env = envs("gym:HalfCheetah-v5", seed=0)
+    with pytest.raises(ValueError, match="must be a DMC env .* got a 'gym' env"):
+        dm_control_env(gym_env)
+
+
+def test_the_action_box_is_public(envs):
+    from mspp_torchrl.envs import base_env
+
+    base = base_env(envs("dmc:cartpole-balance", seed=0))
+    assert base.rescales_actions is False
+    np.testing.assert_array_equal(base.action_scale, [1.0])
+    np.testing.assert_array_equal(base.action_offset, [0.0])
+
+
+def test_old_private_names_still_resolve():
+    from mspp_torchrl import envs as envs_module
+
+    assert envs_module._FrameSkipEnv is envs_module.FrameSkipEnv
+    assert envs_module._DMCEnv is envs_module.DMCEnv
+    assert envs_module._GymEnv is envs_module.GymEnv
+    assert envs_module._base is envs_module.base_env

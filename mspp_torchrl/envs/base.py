@@ -63,11 +63,12 @@ class FrameSkipEnv(EnvBase):
         >>> base.close()
     """
 
-    #: The backend, also the prefix of its env names (``"dmc"`` or ``"gym"``).
     kind: ClassVar[str] = ""
-    #: Whether an episode may end (terminate) before the time limit: ``False`` for the DMC
-    #: suite's fixed-length tasks, ``True`` for Gymnasium MuJoCo (e.g. Hopper falling).
+    """The backend, also the prefix of its env names (``"dmc"`` or ``"gym"``)."""
+
     episodes_end_early: ClassVar[bool] = True
+    """Whether an episode may end (terminate) before the time limit: ``False`` for the DMC
+    suite's fixed-length tasks, ``True`` for Gymnasium MuJoCo (e.g. Hopper falling)."""
 
     # Tell EnvBase's metaclass not to wrap this env in a FrameSkipTransform.
     _has_frame_skip = True

@@ -26,10 +26,10 @@ __all__ = [
     "video_fps",
 ]
 
-#: The env backends by the prefix of their names (``"dmc:cartpole-balance"``,
-#: ``"gym:HalfCheetah-v5"``); each class's ``kind`` is its prefix. A new backend is a
-#: [`FrameSkipEnv`][mspp_torchrl.envs.FrameSkipEnv] subclass and one entry here.
 BACKENDS: dict[str, type[FrameSkipEnv]] = {cls.kind: cls for cls in (DMCEnv, GymEnv)}
+"""The env backends by the prefix of their names (``"dmc:cartpole-balance"``,
+``"gym:HalfCheetah-v5"``); each class's ``kind`` is its prefix. A new backend is a
+[`FrameSkipEnv`][mspp_torchrl.envs.FrameSkipEnv] subclass and one entry here."""
 
 
 def backend(name: str) -> type[FrameSkipEnv]:
