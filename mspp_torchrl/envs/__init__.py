@@ -23,6 +23,17 @@ One agent step, as returned by ``env.rand_step(env.reset())`` (state env; pixel 
             done, terminated, truncated   bool [1]
             is_init, step_count, episode_reward
 
+What the rest of the package reads of an env (its backend ``kind``, whether its episodes end
+early, its episode limit, video frame rate, RNG state, dm_control ``Environment``) are methods
+of the base class [`FrameSkipEnv`][mspp_torchrl.envs.FrameSkipEnv], found through the wrappers
+by [`base_env`][mspp_torchrl.envs.base_env].
+[`episodes_end_early`][mspp_torchrl.envs.episodes_end_early] answers from a task name alone,
+through the one table of backends, [`BACKENDS`][mspp_torchrl.envs.BACKENDS].
+
+The modules: ``envs.base`` (the base class), ``envs.dmc`` and ``envs.gym`` (the backends),
+``envs.factory`` (the table, ``make_env``, ``env_specs`` and the functions of an env's
+traits); every name is importable from ``mspp_torchrl.envs``.
+
 ``MUJOCO_GL`` defaults to ``egl`` (set when this module is imported, before MuJoCo or
 dm_control are loaded): on headless machines without a display ``glfw`` fails, and ``osmesa``
 may not be installed.
