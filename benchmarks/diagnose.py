@@ -43,6 +43,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
+from mspp_torchrl.envs import backend  # noqa: E402
+
 
 def _positive(name: str):
     def check(text: str) -> int:
@@ -236,7 +238,7 @@ def run_ablation(args) -> dict[str, Any]:
         out["acting"][name] = dict(result, seconds=time.time() - t0)
         print(_row(name, result, out["acting"][name]["seconds"]), flush=True)
     out["references"] = references(run.eval_env, args.episodes, seed)
-    if args.contrast_episodes > 0 and cfg.env.startswith("dmc:"):
+    if args.contrast_episodes > 0 and backend(cfg.env).kind == "dmc":
         t0 = time.time()
         check = action_contrast(run, episodes=args.contrast_episodes,
                                 horizon=args.contrast_horizon)
@@ -273,7 +275,11 @@ def main(argv: list[str] | None = None) -> int:
             if args.top_k < 2 or args.top_k > args.candidates:
                 parser.error(f"--top-k {args.top_k}: must lie in [2, --candidates "
                              f"({args.candidates})]")
-            if not args.env.startswith("dmc:"):
+            try:
+                kind = backend(args.env).kind
+            except ValueError as err:
+                parser.error(f"--env {args.env}: {err}")
+            if kind != "dmc":
                 parser.error(f"--env {args.env}: the oracle supports DMC tasks only")
     torch.set_num_threads(args.threads)
     if args.command == "references":

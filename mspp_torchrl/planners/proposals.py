@@ -21,17 +21,15 @@ one entry in ``PROPOSALS`` (see CONTRIBUTING.md).
 from __future__ import annotations
 
 import abc
-from typing import TYPE_CHECKING, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 import torch
 from torch.nn import functional as F
+from torchrl.modules.planners.common import MPCPlannerBase
 
 from mspp_torchrl.precision import autocast
 from mspp_torchrl.transforms import decides
 from mspp_torchrl.world_model.rollout import PriorStep, _full, repeat_rows, rollout
-
-if TYPE_CHECKING:
-    from mspp_torchrl.planners.mspp import MSPPPlanner
 
 __all__ = [
     "PROPOSALS",
@@ -61,7 +59,9 @@ class Candidates(NamedTuple):
 class Proposal(abc.ABC):
     """Base class: ``proposal(planner, s0, h0) -> Candidates`` for ``[N, dim]`` latents.
 
-    A proposal reads what it needs from the planner: its sizes (``planning_horizon``,
+    ``planner`` is the [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] that calls it (typed
+    as its TorchRL base: the planner module imports this one). A proposal reads what it needs
+    from the planner: its sizes (``planning_horizon``,
     ``num_candidates``, ``action_dim``), ``clip``, the agents (``actors``, ``agent_params``,
     ``agent_of_candidate``, ``n_agents``) and, to score while rolling out, ``world_model``,
     ``sample_prior``, ``discount``, ``precision`` and ``terminal_value``.
@@ -75,14 +75,14 @@ class Proposal(abc.ABC):
     needs_agents: ClassVar[bool] = False
 
     @abc.abstractmethod
-    def __call__(self, planner: MSPPPlanner, s0: torch.Tensor, h0: torch.Tensor) -> Candidates:
+    def __call__(self, planner: MPCPlannerBase, s0: torch.Tensor, h0: torch.Tensor) -> Candidates:
         """Iteration 0's candidates for ``[N, state_dim]`` / ``[N, belief_dim]`` latents."""
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
 
     @staticmethod
-    def agent_labels(planner: MSPPPlanner, n: int, dtype: torch.dtype) -> torch.Tensor:
+    def agent_labels(planner: MPCPlannerBase, n: int, dtype: torch.dtype) -> torch.Tensor:
         """``[N, J, n_agents]``: candidate j descends from agent ``agent_of_candidate[j]``."""
         agent = planner.agent_of_candidate
         return F.one_hot(agent, planner.n_agents).to(dtype).expand(n, agent.numel(),
