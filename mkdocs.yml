@@ -39,6 +39,7 @@ nav:
       - MSPP in your TorchRL pipeline: guides/compose.md
       - "Diagnostics: take learning apart": guides/diagnostics.md
       - How the paper maps to the code: guides/paper_map.md
+      - "Architecture: where each idea lives": guides/architecture.md
       - Examples: guides/examples.md
   - "Results: MSPP vs Dreamer vs PlaNet": results.md
   - Deviations from the paper: deviations.md

@@ -400,3 +400,19 @@ def test_component_arguments_is_the_one_table_of_names():
         agents = component_kwargs(cfg, "agents")
         assert (agents["horizon"], agents["min_std"], agents["value_hidden"]) == (
             cfg.imagination_horizon, cfg.actor_min_std, cfg.actor_hidden)
+
+
+def test_the_algorithms_of_the_config_are_the_runs_table():
+    """`algo` is mapped to components in runs.ALGORITHMS alone; the config lists its names."""
+    from mspp_torchrl.config import ALGOS
+    from mspp_torchrl.runs import ALGORITHMS, agent_repeats, build_run
+
+    assert ALGOS == tuple(ALGORITHMS)
+    for algo in ALGOS:
+        run = build_run(make_config("debug", algo=algo), envs=False)
+        repeats = agent_repeats(run.cfg)
+        assert (run.agents is None) == (repeats is None)
+        assert repeats is None or run.agents.repeats == repeats
+        acts = type(run.planner).__name__
+        assert acts == {"planner": "MSPPPlanner", "actor": "ActorPolicy"}[
+            ALGORITHMS[algo].acts], algo

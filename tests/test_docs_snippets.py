@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-PAGES = ["guides/pruning_agents.md"]
+PAGES = ["guides/pruning_agents.md", "guides/architecture.md"]
 
 
 def python_blocks(page: Path) -> list[str]:
