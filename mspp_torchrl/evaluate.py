@@ -27,7 +27,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["evaluate_policy", "main", "summarize_returns"]
+__all__ = ["evaluate_policy", "evaluate_run", "main", "summarize_returns"]
 
 
 def summarize_returns(returns: list[float]) -> dict[str, Any]:
@@ -117,6 +117,41 @@ def evaluate_policy(
     out = summarize_returns(returns)
     out["frames"] = torch.stack(frames) if frames else None
     return out
+
+
+def evaluate_run(run: Any, *, episodes: int | None = None, record: bool = False) -> dict[str, Any]:
+    """Deterministic episodes of a run's acting policy on its fixed evaluation episodes.
+
+    Every evaluation replays the same initial states (the eval env re-seeded with the run's
+    evaluation seed; see [`evaluate_policy`][mspp_torchrl.evaluate.evaluate_policy]), so the
+    learning curve compares like with like and the reference policies of ``mspp-eval`` and
+    ``benchmarks/`` meet the same episodes. Torch's RNG is forked: evaluating does not change
+    what training draws next. The training loop evaluates with it
+    ([`Session`][mspp_torchrl.session.Session]).
+
+    Args:
+        run: a [`Run`][mspp_torchrl.runs.Run] (its ``eval_env``, ``policy``, ``eval_seed``,
+            ``episode_limit`` and ``cfg.eval_episodes``).
+        episodes: number of episodes (default ``cfg.eval_episodes``).
+        record: also return the first episode's frames.
+
+    Returns:
+        ``{"mean", "std", "returns", "frames"}``.
+
+    Examples:
+        >>> from mspp_torchrl.config import make_config
+        >>> from mspp_torchrl.runs import build_run
+        >>> run = build_run(make_config("debug", algo="dreamer"))
+        >>> result = evaluate_run(run, episodes=1)
+        >>> len(result["returns"]), result["frames"] is None
+        (1, True)
+        >>> evaluate_run(run, episodes=1)["returns"] == result["returns"]  # same episodes
+        True
+        >>> run.close()
+    """
+    episodes = run.cfg.eval_episodes if episodes is None else episodes
+    return evaluate_policy(run.eval_env, run.policy, episodes, seed=run.eval_seed,
+                           limit=run.episode_limit, record=record)
 
 
 # ---------------------------------------------------------------------------------------------

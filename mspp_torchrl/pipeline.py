@@ -4,15 +4,16 @@
 ([`build_run`][mspp_torchrl.runs.build_run]), *collect* S random seed episodes, then repeat
 *update* (C update steps: world model, then imagination + actor-critic of every agent) and
 *collect* (one episode with the real-world policy: encoder -> posterior -> planner -> prior),
-with *log*, *evaluate* and *checkpoint* after every collection phase. The steps are
-module-level functions that can be called on their own:
-[`update_step`][mspp_torchrl.pipeline.update_step] (one update on one batch),
-[`evaluate`][mspp_torchrl.pipeline.evaluate] (deterministic episodes on the run's fixed
-evaluation episodes), [`collect_episode`][mspp_torchrl.pipeline.collect_episode] (``sync``) and
-[`collect_phase`][mspp_torchrl.pipeline.collect_phase] (``multi``/``ray``: TorchRL's
-``MultiSyncCollector`` / ``RayCollector``, see [`mspp_torchrl.collect`][mspp_torchrl.collect]);
-the loop counters are a [`LoopState`][mspp_torchrl.session.LoopState]. The three algorithms
-share the loop:
+with *log*, *evaluate* and *checkpoint* after every collection phase. Each step is one call to
+the part that does it: [`update_step`][mspp_torchrl.pipeline.update_step] (one update on one
+batch, every loss term the losses return), a
+[`Collection`][mspp_torchrl.collection.Collection] (``collection.collect(random_actions)``, the
+same call for ``sync``, ``multi`` and ``ray``; see
+[`mspp_torchrl.collection`][mspp_torchrl.collection]) and a
+[`Session`][mspp_torchrl.session.Session] (logs, evaluations with
+[`evaluate_run`][mspp_torchrl.evaluate.evaluate_run], checkpoints); the loop counters are a
+[`LoopState`][mspp_torchrl.session.LoopState]. This module imports those parts; none of them
+imports it. The three algorithms share the loop:
 
 * ``algo=mspp``: pruning agents ``repeats`` (I) trained in imagination, the fused CEM planner
   (Algorithm 1) acts;
@@ -37,7 +38,10 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from tqdm.auto import tqdm
 
+from mspp_torchrl import checkpoint as ckpt
+from mspp_torchrl.collection import make_collection
 from mspp_torchrl.config import (
     ConfigError,
     TrainConfig,
@@ -47,11 +51,11 @@ from mspp_torchrl.config import (
     parse_overrides,
     validate_config,
 )
+from mspp_torchrl.replay import make_sequence_replay, sample_sequences
 from mspp_torchrl.runs import CHECKPOINT_NAME, Run, build_run, resolve_device
 from mspp_torchrl.session import (
     Loggers,
     LoopState,
-    Phase,
     Session,
     Signals,
     atomic_json,
@@ -63,9 +67,6 @@ from mspp_torchrl.session import (
 __all__ = [
     "LoopState",
     "NonFiniteError",
-    "collect_episode",
-    "collect_phase",
-    "evaluate",
     "main",
     "make_optimizers",
     "train",
@@ -76,10 +77,6 @@ __all__ = [
 EXIT_NON_FINITE = 3
 #: Exit status of ``mspp-train`` for an invalid configuration.
 EXIT_CONFIG = 2
-
-#: What the replay keeps of a collected step (besides the observation).
-_REPLAY_KEYS = ("action", "is_init")
-_NEXT_KEYS = ("reward", "done", "terminated", "truncated")
 
 
 class NonFiniteError(RuntimeError):
@@ -119,6 +116,11 @@ def _check_finite(values: dict[str, torch.Tensor], what: str, step: int, episode
         )
 
 
+def _loss_terms(losses: TensorDictBase) -> dict[str, torch.Tensor]:
+    """The ``loss_*`` entries of a loss module's output, in its order."""
+    return {k: v for k, v in losses.items() if k.startswith("loss_")}
+
+
 def update_step(
     run: Run,
     optimizers: dict[str, torch.optim.Optimizer],
@@ -129,10 +131,12 @@ def update_step(
 ) -> dict[str, float]:
     """One update step on a ``[B, L]`` batch: the world model, then G actor-critic updates.
 
-    World model: the negative ELBO (Eq. 1), Adam, gradient-norm clip. Agents (if any): G =
-    ``training_repeats`` updates of every agent from the batch's posterior latents (written by
-    the world-model loss, detached; ``imagination_starts`` of them at random when set), world
-    model frozen; each agent's gradient is clipped on its own. Nothing is applied when a loss
+    World model: the negative ELBO (Eq. 1), i.e. the sum of every ``loss_*`` entry the
+    world-model loss returns (a new term is optimised, not only logged), Adam, gradient-norm
+    clip. Agents (if any): G = ``training_repeats`` updates of every agent from the batch's
+    posterior latents (written by the world-model loss, detached; ``imagination_starts`` of
+    them at random when set), world model frozen, on the sum of every ``loss_*`` entry of the
+    agents' loss; each agent's gradient is clipped on its own. Nothing is applied when a loss
     or gradient norm is not finite.
 
     Args:
@@ -153,9 +157,9 @@ def update_step(
     world_model, agents = run.world_model, run.agents
     # World model: negative ELBO, Adam, gradient clip.
     losses = run.world_model_loss(batch)
-    total = losses["loss_model_reco"] + losses["loss_model_reward"] + losses["loss_model_kl"]
-    _check_finite({k: v for k, v in losses.items() if k.startswith("loss_")}, "loss", step,
-                  episodes)
+    terms = _loss_terms(losses)
+    _check_finite(terms, "loss", step, episodes)
+    total = sum(terms.values())  # every term the loss returns is optimised (as DreamerV3)
     opt = optimizers["model"]
     opt.zero_grad(set_to_none=True)
     total.backward()
@@ -176,13 +180,13 @@ def update_step(
     sums: dict[str, float] = defaultdict(float)
     for _ in range(cfg.training_repeats):
         ac = agents(start)
-        actor_loss = sum(ac[f"loss_actor_{r}"] for r in repeats)
-        value_loss = sum(ac[f"loss_value_{r}"] for r in repeats)
-        _check_finite({k: v for k, v in ac.items() if k.startswith("loss_")}, "loss", step,
-                      episodes)
+        terms = _loss_terms(ac)
+        _check_finite(terms, "loss", step, episodes)
         optimizers["actor"].zero_grad(set_to_none=True)
         optimizers["value"].zero_grad(set_to_none=True)
-        (actor_loss + value_loss).backward()
+        # Every actor and value loss of every agent: each optimiser steps only its own
+        # parameters, and the gradient of a sum does not depend on the order of its terms.
+        sum(terms.values()).backward()
         norms = agents.clip_grad_norm_(cfg.grad_clip)
         _check_finite({f"agents ({'actor' if j == 0 else 'value'}, i={r})": norms[j, k]
                        for j in range(2) for k, r in enumerate(repeats)},
@@ -193,105 +197,6 @@ def update_step(
             sums[k] += float(v.detach())
     out.update({k: v / cfg.training_repeats for k, v in sums.items()})
     return out
-
-
-def evaluate(run: Run, *, episodes: int | None = None, record: bool = False) -> dict[str, Any]:
-    """Deterministic episodes of the run's acting policy on its fixed evaluation episodes.
-
-    Every evaluation replays the same initial states (the eval env re-seeded with the run's
-    evaluation seed; see [`evaluate_policy`][mspp_torchrl.evaluate.evaluate_policy]), so the
-    learning curve compares like with like and the reference policies of ``mspp-eval`` and
-    ``benchmarks/`` meet the same episodes. Torch's RNG is forked: evaluating does not change
-    what training draws next.
-
-    Args:
-        run: the run (its ``eval_env`` and ``policy``).
-        episodes: number of episodes (default ``cfg.eval_episodes``).
-        record: also return the first episode's frames.
-
-    Returns:
-        ``{"mean", "std", "returns", "frames"}``.
-    """
-    from mspp_torchrl.evaluate import evaluate_policy
-
-    episodes = run.cfg.eval_episodes if episodes is None else episodes
-    return evaluate_policy(run.eval_env, run.policy, episodes, seed=run.eval_seed,
-                           limit=run.episode_limit, record=record)
-
-
-def _planner_metrics(batch, repeats: tuple[int, ...]) -> dict[str, float]:
-    metrics = {}
-    if ("planner", "top_k_share") in batch.keys(True):
-        share = batch.get(("planner", "top_k_share")).float()
-        share = share.reshape(-1, share.shape[-1]).mean(0)
-        for k, r in enumerate(repeats):
-            metrics[f"plan/topk_share_{r}"] = float(share[k])
-    if ("planner", "return") in batch.keys(True):
-        metrics["plan/predicted_return"] = float(batch.get(("planner", "return")).mean())
-    return metrics
-
-
-def _replay_keys(obs_key: str) -> list:
-    return [obs_key, *_REPLAY_KEYS, *[("next", k) for k in (obs_key, *_NEXT_KEYS)]]
-
-
-def collect_episode(run: Run, replay, state: LoopState, *, random_actions: bool,
-                    stream_id: int | None = None) -> Phase:
-    """``sync`` collection: one whole episode in this process, written to the replay.
-
-    Random actions for the seed episodes, else the run's policy with exploration noise (a
-    fresh TorchRL ``Collector`` per episode; see
-    [`collect_sync_episode`][mspp_torchrl.collect.collect_sync_episode]). The episode gets the
-    next trajectory id of ``state`` (and ``stream_id``, for a ``cross_episodes`` replay).
-    """
-    from mspp_torchrl.collect import collect_sync_episode, episode_to_replay
-
-    batch = collect_sync_episode(run.env, None if random_actions else run.policy,
-                                 run.episode_limit)
-    # Episode ids unique across collectors (each new collector restarts at 0).
-    data = episode_to_replay(batch, state.next_traj_id, keys=_replay_keys(run.obs_key),
-                             stream_id=stream_id)
-    state.next_traj_id += 1
-    replay.extend(data)
-    ret, length = float(batch.get(("next", "reward")).sum()), int(batch.shape[0])
-    repeats = run.agents.repeats if run.cfg.algo == "mspp" else ()
-    return Phase([(ret, length)], length, _planner_metrics(batch, repeats), random_actions)
-
-
-def collect_phase(run: Run, collection, writer, replay, state: LoopState, *,
-                  random_actions: bool) -> Phase:
-    """``multi``/``ray`` collection: one synchronous batch of every env, whole episodes kept.
-
-    An unfinished episode is held back by the ``writer`` (a
-    [`ReplayWriter`][mspp_torchrl.collect.ReplayWriter]) until it ends; the frame count covers
-    every collected frame, held back or not.
-    """
-    from mspp_torchrl.collect import completed_episodes
-
-    batch = collection.next()
-    data, state.next_traj_id = writer.write(batch, state.next_traj_id)
-    if data.numel():
-        replay.extend(data)
-    repeats = run.agents.repeats if run.cfg.algo == "mspp" else ()
-    metrics = {} if random_actions else _planner_metrics(batch, repeats)
-    return Phase(completed_episodes(batch), int(batch.numel()), metrics, random_actions)
-
-
-def _start_collection(run: Run, state: LoopState, seed_frames: int):
-    from mspp_torchrl import collect as engines
-
-    cfg = run.cfg
-    factories = engines.make_env_factories(
-        cfg.env, num_workers=cfg.num_workers, envs_per_worker=cfg.envs_per_worker,
-        seed=cfg.seed, primer=run.policy.make_tensordict_primer(), phase=state.phases,
-        from_pixels=cfg.from_pixels, frame_skip=cfg.frame_skip, image_size=cfg.image_size,
-        deterministic=cfg.deterministic,
-    )
-    return engines.ParallelCollector(
-        cfg.collector, factories, run.policy, frames_per_env=run.episode_limit,
-        init_random_frames=max(seed_frames - state.env_steps, 0),
-        ray_address=cfg.ray_address, num_threads=torch.get_num_threads(),
-    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -323,10 +228,6 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
         ConfigError: invalid configuration (before any work).
         NonFiniteError: a non-finite loss or gradient norm.
     """
-    from mspp_torchrl import checkpoint as ckpt
-    from mspp_torchrl.collect import ReplayWriter
-    from mspp_torchrl.replay import make_sequence_replay, sample_sequences
-
     # -- build: config, run directory, seeds, run (envs, models, planner, policy), optimisers,
     # replay, loggers; or all of it restored from the checkpoint of resume=RUN_DIR.
     cfg = cfg if isinstance(cfg, TrainConfig) else config_from_dict(cfg)
@@ -348,38 +249,11 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     else:
         state = LoopState()
         ckpt.truncate_logs(run_dir / "metrics", {})  # a restart in place drops partial logs
-    session = Session(cfg, run, run_dir, state, optimizers, replay, Loggers(cfg, run_dir),
-                      evaluate)
+    session = Session(cfg, run, run_dir, state, optimizers, replay, Loggers(cfg, run_dir))
     # Collection phases: sync, one episode each; multi/ray, one batch of limit frames from
-    # each of the n_envs envs, with C * n_envs update steps before it (Algorithm 2's ratio).
-    sync = cfg.collector == "sync"
-    n_envs = cfg.num_workers * cfg.envs_per_worker
-    seed_frames = -(-cfg.seed_episodes // n_envs) * n_envs * run.episode_limit
-    # Stream ids (cross_episodes): sync's one env is one stream over sessions (its episodes
-    # follow each other in the replay); multi/ray envs get a new range every session.
-    stream = None
-    if cross and not sync:
-        stream, state.next_stream_id = state.next_stream_id, state.next_stream_id + n_envs
-    elif cross:
-        stream = 0
-    collection = None
-    writer = ReplayWriter(_replay_keys(run.obs_key), first_stream_id=None if sync else stream)
-
-    def collect(random_actions: bool) -> Phase:
-        if sync:
-            return collect_episode(run, replay, state, random_actions=random_actions,
-                                   stream_id=stream)
-        if not random_actions:
-            collection.push_weights(run.policy)  # the new weights to the workers first
-        return collect_phase(run, collection, writer, replay, state,
-                             random_actions=random_actions)
-
-    def seeding() -> bool:
-        if cross and not replay.can_sample():  # tasks that end early: until seq_len steps
-            return True
-        return state.episodes < cfg.seed_episodes if sync else state.env_steps < seed_frames
-
-    from tqdm.auto import tqdm
+    # each of the num_envs envs, with C * num_envs update steps before it (Algorithm 2's
+    # ratio). The collection keeps the replay's trajectory and stream ids.
+    collection = make_collection(run, replay, state, cross_episodes=cross)
 
     bar = tqdm(total=cfg.total_env_steps, initial=min(state.env_steps, cfg.total_env_steps),
                unit="step", disable=not cfg.progress, dynamic_ncols=True, file=sys.stderr,
@@ -399,18 +273,18 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
             bar.update(min(state.env_steps, cfg.total_env_steps) - bar.n)
 
         try:
-            if not sync and state.env_steps < cfg.total_env_steps:
-                collection = _start_collection(run, state, seed_frames)
+            if state.env_steps < cfg.total_env_steps:
+                collection.start()  # multi/ray: spawn the workers (not timed as collection)
             # -- collect: S random seed episodes.
-            while seeding() and not stop():
+            while collection.seeding() and not stop():
                 t0 = time.perf_counter()
-                phase = collect(random_actions=True)
+                phase = collection.collect(random_actions=True)
                 session.after_phase(phase, {"collect": time.perf_counter() - t0})
                 tick()
             while state.env_steps < cfg.total_env_steps and not stop():
                 # -- update: C steps of world model + imagination + actor-critic per episode
                 # to collect (plus pretrain_updates before the first trained episode).
-                target = cfg.collect_interval * n_envs
+                target = cfg.collect_interval * collection.num_envs
                 if state.trained_episodes == 0:
                     target += cfg.pretrain_updates
                 t0 = time.perf_counter()
@@ -423,7 +297,7 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
                     break
                 t1 = time.perf_counter()
                 # -- plan + collect: the real-world policy with exploration noise.
-                phase = collect(random_actions=False)
+                phase = collection.collect(random_actions=False)
                 t2 = time.perf_counter()
                 session.after_phase(phase, {"update": t1 - t0, "collect": t2 - t1})
                 tick()
@@ -437,13 +311,12 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
                 status = "interrupted" if signals.received else "stopped"
                 session.save_checkpoint()
         finally:
-            if collection is not None:
-                collection.shutdown()
+            collection.shutdown()
             bar.close()
             session.loggers.close()
             run.close()
 
-    summary = session.summary(status, run.device, collection)
+    summary = session.summary(status, run.device, collection.startup_s)
     if status == "finished":
         atomic_json(summary, run_dir / "summary.json")
     else:

@@ -68,9 +68,42 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 
-__all__ = ["make_sequence_replay", "sample_sequences"]
+__all__ = ["make_sequence_replay", "replay_keys", "sample_sequences"]
+
+#: What the replay keeps of a collected step besides the observation: the action taken and
+#: the episode-start flag (the world model restarts its latent there).
+STEP_KEYS = ("action", "is_init")
+#: What it keeps of the step's ``"next"`` entry besides the next observation.
+NEXT_KEYS = ("reward", "done", "terminated", "truncated")
 
 _SCRATCH_PREFIX = "mspp_replay_"
+
+
+def replay_keys(obs_key: str = "observation") -> list[NestedKey]:
+    """The entries of a collected step that the training replay stores.
+
+    The observation under ``obs_key`` and the next one, the action, the episode-start flag,
+    the reward and the end flags: what [`WorldModelLoss`][mspp_torchrl.world_model.WorldModelLoss]
+    reads. Everything else a collector writes (the policy's belief, the planner's metrics,
+    TorchRL's counters) is left out; the collection writers add the trajectory and stream ids.
+
+    Args:
+        obs_key: the observation's key, ``"observation"`` or ``"pixels"``.
+
+    Returns:
+        The keys, in the order they are selected.
+
+    Raises:
+        ValueError: ``obs_key`` is not a non-empty string.
+
+    Examples:
+        >>> replay_keys("pixels")  # doctest: +NORMALIZE_WHITESPACE
+        ['pixels', 'action', 'is_init', ('next', 'pixels'), ('next', 'reward'),
+         ('next', 'done'), ('next', 'terminated'), ('next', 'truncated')]
+    """
+    if not isinstance(obs_key, str) or not obs_key:
+        raise ValueError(f"obs_key must be a non-empty string, got {obs_key!r}")
+    return [obs_key, *STEP_KEYS, *[("next", k) for k in (obs_key, *NEXT_KEYS)]]
 
 
 def _check_positive_int(name: str, value: Any) -> int:

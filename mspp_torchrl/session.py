@@ -19,7 +19,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -29,6 +28,7 @@ import numpy as np
 import torch
 
 from mspp_torchrl.config import ConfigError, TrainConfig, config_to_dict, default_run_name
+from mspp_torchrl.evaluate import evaluate_run
 from mspp_torchrl.runs import CHECKPOINT_NAME, Run
 
 __all__ = ["LoopState", "Phase", "Session", "open_run_dir", "restore", "seed_everything"]
@@ -264,15 +264,15 @@ class Session:
         optimizers: the optimisers (checkpointed).
         replay: the replay buffer (checkpointed).
         loggers: the TorchRL loggers.
-        evaluate: ``evaluate(run, record=...) -> {"mean", "std", "returns", "frames"}``.
+
+    Evaluations are [`evaluate_run`][mspp_torchrl.evaluate.evaluate_run]'s deterministic
+    episodes on the run's fixed evaluation episodes.
     """
 
     def __init__(self, cfg: TrainConfig, run: Run, run_dir: Path, state: LoopState,
-                 optimizers: dict, replay: Any, loggers: Loggers,
-                 evaluate: Callable[..., dict[str, Any]]):
+                 optimizers: dict, replay: Any, loggers: Loggers):
         self.cfg, self.run, self.run_dir, self.state = cfg, run, run_dir, state
         self.optimizers, self.replay, self.loggers = optimizers, replay, loggers
-        self.evaluate = evaluate  # pipeline.evaluate: deterministic episodes of the run
         self.t_start = time.time()
         self.steps_at_start = state.env_steps
         self.postfix: dict[str, str] = {}
@@ -283,7 +283,9 @@ class Session:
         state.phase_updates += 1
         for name, value in values.items():
             state.phase_sums[name] = state.phase_sums.get(name, 0.0) + value
-        self.postfix["wm"] = f"{values['loss_model_reco'] + values['loss_model_reward']:.3g}"
+        # The progress bar's world-model loss: what its optimiser minimises, every term.
+        model_loss = sum(v for k, v in values.items() if k.startswith("loss_model_"))
+        self.postfix["wm"] = f"{model_loss:.3g}"
 
     def save_checkpoint(self) -> None:
         """Atomic checkpoint of everything the loop needs to continue exactly."""
@@ -312,7 +314,7 @@ class Session:
         from mspp_torchrl.envs import video_fps
 
         state, t0 = self.state, time.perf_counter()
-        result = self.evaluate(self.run, record=self.cfg.video)
+        result = evaluate_run(self.run, record=self.cfg.video)
         frames = result.pop("frames")
         result.update(step=state.env_steps, episodes=state.episodes, video=None)
         if frames is not None:
@@ -371,7 +373,9 @@ class Session:
         if phase.episodes:
             self.postfix["ret"] = f"{sum(r for r, _ in phase.episodes) / len(phase.episodes):.1f}"
 
-    def summary(self, status: str, device: torch.device, collection) -> dict[str, Any]:
+    def summary(self, status: str, device: torch.device,
+                startup_s: float | None = None) -> dict[str, Any]:
+        """The run's summary (``summary.json``); ``startup_s``: the collection engine's start."""
         state = self.state
         state.wall_time += time.time() - self.t_start
         last = state.last_eval or {}
@@ -395,7 +399,7 @@ class Session:
             "collection": {
                 "collector": self.cfg.collector, "num_workers": self.cfg.num_workers,
                 "envs_per_worker": self.cfg.envs_per_worker,
-                "startup_s": None if collection is None else collection.startup_s,
+                "startup_s": startup_s,
             },
             "final_eval": {"return_mean": last.get("mean"), "return_std": last.get("std"),
                            "returns": last.get("returns"), "env_steps": last.get("step")},

@@ -491,6 +491,72 @@ def test_workers_act_with_pushed_weights_only(engine):
 
 
 # ---------------------------------------------------------------------------------------------
+# The training loop's collection object
+def test_planner_metrics_summarise_what_the_planner_declares():
+    from mspp_torchrl.collection import planner_metrics
+    from mspp_torchrl.runs import build_run
+
+    run = build_run(make_config("debug", algo="mspp"), envs=False)
+    declared = run.planner.metric_keys
+    assert ("planner", "top_k_share") in declared and ("planner", "return") in declared
+    n = len(run.agents.repeats)
+    share = torch.arange(1.0, n + 1).expand(4, 3, n) / n
+    batch = TensorDict({("planner", "top_k_share"): share,
+                        ("planner", "return"): torch.full((4, 3), 2.5),
+                        ("planner", "elite_return"): torch.zeros(4, 3)}, [4, 3])
+    metrics = planner_metrics(batch, declared, run.agents.repeats)
+    assert metrics == {"plan/predicted_return": 2.5, **{
+        f"plan/topk_share_{r}": (k + 1) / n for k, r in enumerate(run.agents.repeats)}}
+    # Keys come from the declaration, not from fixed names: another metrics key works, and a
+    # key the planner does not declare is not summarised.
+    moved = TensorDict({("diag", "return"): torch.ones(3)}, [3])
+    assert planner_metrics(moved, [("diag", "return")]) == {"plan/predicted_return": 1.0}
+    assert planner_metrics(batch, [("planner", "return")]) == {"plan/predicted_return": 2.5}
+    assert planner_metrics(batch, []) == {}
+    with pytest.raises(ValueError, match="repeats"):
+        planner_metrics(batch, declared, repeats=(1,) * (n + 1))
+    dreamer = build_run(make_config("debug", algo="dreamer"), envs=False)
+    assert planner_metrics(batch, dreamer.planner.metric_keys, (1,)) == {}
+
+
+def test_collections_keep_the_stream_ids_and_the_seed_budget():
+    from mspp_torchrl.collection import ParallelCollection, SyncCollection, make_collection
+    from mspp_torchrl.runs import build_run
+    from mspp_torchrl.session import LoopState
+
+    run = build_run(make_config("debug", collector="multi", num_workers=2, envs_per_worker=2,
+                                seed_episodes=5), envs=False)
+    state = LoopState(next_stream_id=4)
+    collection = make_collection(run, None, state, cross_episodes=True)
+    assert isinstance(collection, ParallelCollection) and collection.num_envs == 4
+    # A fresh range of 4 stream ids per session: 4..7 now, 8.. for the next session.
+    assert collection.writer.first_stream_id == 4 and state.next_stream_id == 8
+    assert make_collection(run, None, state, cross_episodes=False).writer.first_stream_id is None
+    assert state.next_stream_id == 8
+    # 5 seed episodes from 4 envs: 2 phases of 4 x episode_limit frames.
+    assert collection.seed_frames == 8 * run.episode_limit
+    state.env_steps = 8 * run.episode_limit - 1
+    assert collection._seeding()
+    state.env_steps += 1
+    assert not collection._seeding()
+    with pytest.raises(RuntimeError, match="start"):
+        collection.collect(random_actions=True)
+    collection.shutdown()  # nothing started: nothing to stop
+
+    sync_run = build_run(make_config("debug", seed_episodes=3), envs=False)
+    state = LoopState(next_stream_id=4, episodes=2)
+    sync = make_collection(sync_run, None, state, cross_episodes=True)
+    assert isinstance(sync, SyncCollection) and sync.num_envs == 1
+    assert sync.stream_id == 0 and state.next_stream_id == 4  # one env: one stream, always 0
+    assert sync._seeding() and sync.startup_s is None
+    state.episodes = 3
+    assert not sync._seeding()
+    with pytest.raises(ValueError, match="collector"):
+        make_collection(build_run(make_config("debug", collector="dask"), envs=False), None,
+                        state, cross_episodes=False)
+
+
+# ---------------------------------------------------------------------------------------------
 # train(...) with multi and ray
 def run(tmp_path, name, **overrides):
     from mspp_torchrl.checkpoint import load_checkpoint

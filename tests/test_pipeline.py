@@ -320,6 +320,56 @@ def test_update_step_imagines_from_a_subset_of_start_states(monkeypatch):
             expected)
 
 
+def test_update_step_optimises_every_world_model_loss_term():
+    """A new ``loss_model_*`` term of the world-model loss is optimised, not only logged: its
+    gradient (d/dp 0.5 * ||p||^2 = p) is added to the parameter's, and it is logged."""
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.pipeline import make_optimizers, update_step
+    from mspp_torchrl.runs import build_run
+
+    class WithExtraTerm(torch.nn.Module):
+        def __init__(self, loss, param):
+            super().__init__()
+            self.loss, self.param = loss, param
+
+        def forward(self, batch):
+            out = self.loss(batch)
+            out["loss_model_extra"] = 0.5 * self.param.pow(2).sum()
+            return out
+
+    def one_update(extra: bool):
+        torch.manual_seed(0)  # the same weights, batch and posterior samples in both updates
+        # planet: no agents; an unreachable clip: the gradients are not rescaled.
+        run = build_run(make_config("debug", algo="planet", grad_clip=1e9), envs=False)
+        batch = _random_batch(run)
+        param = next(run.world_model.parameters())
+        before = param.detach().clone()
+        if extra:
+            run.world_model_loss = WithExtraTerm(run.world_model_loss, param)
+        out = update_step(run, make_optimizers(run), batch)
+        grad = torch.zeros_like(param) if param.grad is None else param.grad.clone()
+        return before, grad, out
+
+    before, grad, out = one_update(extra=False)
+    before_x, grad_x, out_x = one_update(extra=True)
+    assert torch.equal(before, before_x)
+    assert "loss_model_extra" not in out
+    assert out_x["loss_model_extra"] == pytest.approx(0.5 * float(before.pow(2).sum()))
+    torch.testing.assert_close(grad_x - grad, before)
+    assert {k: v for k, v in out_x.items() if k != "loss_model_extra"}.keys() == out.keys()
+
+
+def test_progress_bar_shows_the_sum_of_every_model_loss_term(tmp_path):
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.session import LoopState, Session
+
+    session = Session(make_config("debug"), None, tmp_path, LoopState(), {}, None, None)
+    session.record_update({"loss_model_reco": 1.0, "loss_model_kl": 2.0,
+                           "loss_model_extra": 4.0, "loss_actor_1": 100.0})
+    assert session.postfix["wm"] == "7"
+    assert session.state.phase_sums["loss_model_extra"] == 4.0
+
+
 def _random_batch(run):
     from tensordict import TensorDict
 

@@ -455,3 +455,14 @@ def test_default_replay_still_samples_per_episode():
         assert (batch["ep_check"] == 2).all()
         assert torch.equal(batch["is_init"].squeeze(-1), torch.tensor([[True, False, False]] * 4))
     assert rb.sampler.init_key == "is_init"  # the slice-start marker
+
+
+def test_replay_keys_declare_what_the_world_model_reads():
+    from mspp_torchrl.replay import replay_keys
+
+    keys = replay_keys("pixels")
+    assert keys[:3] == ["pixels", "action", "is_init"]
+    assert {("next", "pixels"), ("next", "reward"), ("next", "done")} <= set(keys)
+    assert replay_keys() == replay_keys("observation")
+    with pytest.raises(ValueError, match="obs_key"):
+        replay_keys("")
