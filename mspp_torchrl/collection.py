@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -64,7 +65,7 @@ def planner_metrics(
     """The phase averages of the planner metrics in ``batch``, under their CSV names.
 
     Of the keys the planner declares (``metric_keys``, e.g. ``("planner", "return")``) those
-    named in [`PLANNER_METRICS`][mspp_torchrl.collection.PLANNER_METRICS] that ``batch`` holds
+    named in ``PLANNER_METRICS`` that ``batch`` holds
     are averaged over every collected step; a per-agent metric (``top_k_share``, last dim one
     entry per agent) gets one column per agent, named by its repeat.
 
@@ -134,7 +135,7 @@ class Collection(abc.ABC):
 
     num_envs: int = 1
 
-    def __init__(self, run: Run, replay, state: LoopState, *, cross_episodes: bool) -> None:
+    def __init__(self, run: Run, replay: Any, state: LoopState, *, cross_episodes: bool) -> None:
         self.run, self.replay, self.state = run, replay, state
         self.cross_episodes = cross_episodes
         self.keys = replay_keys(run.obs_key)
@@ -202,7 +203,7 @@ class SyncCollection(Collection):
         >>> run.close()
     """
 
-    def __init__(self, run: Run, replay, state: LoopState, *, cross_episodes: bool) -> None:
+    def __init__(self, run: Run, replay: Any, state: LoopState, *, cross_episodes: bool) -> None:
         super().__init__(run, replay, state, cross_episodes=cross_episodes)
         self.stream_id = 0 if cross_episodes else None
 
@@ -246,7 +247,7 @@ class ParallelCollection(Collection):
         ``collection.collect(random_actions=True)``, ``collection.shutdown()``.
     """
 
-    def __init__(self, run: Run, replay, state: LoopState, *, cross_episodes: bool) -> None:
+    def __init__(self, run: Run, replay: Any, state: LoopState, *, cross_episodes: bool) -> None:
         super().__init__(run, replay, state, cross_episodes=cross_episodes)
         cfg = run.cfg
         self.num_envs = cfg.num_workers * cfg.envs_per_worker
@@ -296,7 +297,7 @@ class ParallelCollection(Collection):
             collector.shutdown()
 
 
-def make_collection(run: Run, replay, state: LoopState, *, cross_episodes: bool) -> Collection:
+def make_collection(run: Run, replay: Any, state: LoopState, *, cross_episodes: bool) -> Collection:
     """The collection of ``run.cfg.collector`` for one training session.
 
     Args:
