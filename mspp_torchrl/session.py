@@ -27,7 +27,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from mspp_torchrl import checkpoint as ckpt
 from mspp_torchrl.config import ConfigError, TrainConfig, config_to_dict, default_run_name
+from mspp_torchrl.envs import video_fps
 from mspp_torchrl.evaluate import evaluate_run
 from mspp_torchrl.runs import CHECKPOINT_NAME, Run
 
@@ -289,8 +291,6 @@ class Session:
 
     def save_checkpoint(self) -> None:
         """Atomic checkpoint of everything the loop needs to continue exactly."""
-        from mspp_torchrl import checkpoint as ckpt
-
         run, state = self.run, self.state
         saved_state = dataclasses.asdict(state)
         saved_state["wall_time"] = state.wall_time + time.time() - self.t_start
@@ -310,8 +310,7 @@ class Session:
         )
 
     def evaluate_and_log(self) -> None:
-        from mspp_torchrl import reporting
-        from mspp_torchrl.envs import video_fps
+        from mspp_torchrl import reporting  # pandas and the plotting: on first evaluation
 
         state, t0 = self.state, time.perf_counter()
         result = evaluate_run(self.run, record=self.cfg.video)
@@ -417,8 +416,6 @@ def restore(run: Run, saved: dict[str, Any], optimizers, replay, run_dir: Path) 
 
     Rows the CSV logs gained after the checkpoint are cut back; returns the loop counters.
     """
-    from mspp_torchrl import checkpoint as ckpt
-
     run.world_model.load_state_dict(saved["world_model"])
     if run.agents is not None:
         run.agents.load_state_dict(saved["agents"])
