@@ -19,7 +19,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -28,7 +27,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from mspp_torchrl import checkpoint as ckpt
 from mspp_torchrl.config import ConfigError, TrainConfig, config_to_dict, default_run_name
+from mspp_torchrl.envs import video_fps
+from mspp_torchrl.evaluate import evaluate_run
 from mspp_torchrl.runs import CHECKPOINT_NAME, Run
 
 __all__ = ["LoopState", "Phase", "Session", "open_run_dir", "restore", "seed_everything"]
@@ -197,14 +199,14 @@ def _versions() -> dict[str, str]:
     import tensordict
     import torchrl
 
-    import mspp_torchrl
+    from mspp_torchrl.version import __version__
 
     return {
         "python": sys.version.split()[0],
         "torch": torch.__version__,
         "torchrl": torchrl.__version__,
         "tensordict": tensordict.__version__,
-        "mspp_torchrl": mspp_torchrl.__version__,
+        "mspp_torchrl": __version__,
     }
 
 
@@ -264,15 +266,15 @@ class Session:
         optimizers: the optimisers (checkpointed).
         replay: the replay buffer (checkpointed).
         loggers: the TorchRL loggers.
-        evaluate: ``evaluate(run, record=...) -> {"mean", "std", "returns", "frames"}``.
+
+    Evaluations are [`evaluate_run`][mspp_torchrl.evaluate.evaluate_run]'s deterministic
+    episodes on the run's fixed evaluation episodes.
     """
 
     def __init__(self, cfg: TrainConfig, run: Run, run_dir: Path, state: LoopState,
-                 optimizers: dict, replay: Any, loggers: Loggers,
-                 evaluate: Callable[..., dict[str, Any]]):
+                 optimizers: dict, replay: Any, loggers: Loggers):
         self.cfg, self.run, self.run_dir, self.state = cfg, run, run_dir, state
         self.optimizers, self.replay, self.loggers = optimizers, replay, loggers
-        self.evaluate = evaluate  # pipeline.evaluate: deterministic episodes of the run
         self.t_start = time.time()
         self.steps_at_start = state.env_steps
         self.postfix: dict[str, str] = {}
@@ -283,12 +285,12 @@ class Session:
         state.phase_updates += 1
         for name, value in values.items():
             state.phase_sums[name] = state.phase_sums.get(name, 0.0) + value
-        self.postfix["wm"] = f"{values['loss_model_reco'] + values['loss_model_reward']:.3g}"
+        # The progress bar's world-model loss: what its optimiser minimises, every term.
+        model_loss = sum(v for k, v in values.items() if k.startswith("loss_model_"))
+        self.postfix["wm"] = f"{model_loss:.3g}"
 
     def save_checkpoint(self) -> None:
         """Atomic checkpoint of everything the loop needs to continue exactly."""
-        from mspp_torchrl import checkpoint as ckpt
-
         run, state = self.run, self.state
         saved_state = dataclasses.asdict(state)
         saved_state["wall_time"] = state.wall_time + time.time() - self.t_start
@@ -308,11 +310,10 @@ class Session:
         )
 
     def evaluate_and_log(self) -> None:
-        from mspp_torchrl import reporting
-        from mspp_torchrl.envs import video_fps
+        from mspp_torchrl import reporting  # pandas and the plotting: on first evaluation
 
         state, t0 = self.state, time.perf_counter()
-        result = self.evaluate(self.run, record=self.cfg.video)
+        result = evaluate_run(self.run, record=self.cfg.video)
         frames = result.pop("frames")
         result.update(step=state.env_steps, episodes=state.episodes, video=None)
         if frames is not None:
@@ -371,7 +372,9 @@ class Session:
         if phase.episodes:
             self.postfix["ret"] = f"{sum(r for r, _ in phase.episodes) / len(phase.episodes):.1f}"
 
-    def summary(self, status: str, device: torch.device, collection) -> dict[str, Any]:
+    def summary(self, status: str, device: torch.device,
+                startup_s: float | None = None) -> dict[str, Any]:
+        """The run's summary (``summary.json``); ``startup_s``: the collection engine's start."""
         state = self.state
         state.wall_time += time.time() - self.t_start
         last = state.last_eval or {}
@@ -395,7 +398,7 @@ class Session:
             "collection": {
                 "collector": self.cfg.collector, "num_workers": self.cfg.num_workers,
                 "envs_per_worker": self.cfg.envs_per_worker,
-                "startup_s": None if collection is None else collection.startup_s,
+                "startup_s": startup_s,
             },
             "final_eval": {"return_mean": last.get("mean"), "return_std": last.get("std"),
                            "returns": last.get("returns"), "env_steps": last.get("step")},
@@ -413,8 +416,6 @@ def restore(run: Run, saved: dict[str, Any], optimizers, replay, run_dir: Path) 
 
     Rows the CSV logs gained after the checkpoint are cut back; returns the loop counters.
     """
-    from mspp_torchrl import checkpoint as ckpt
-
     run.world_model.load_state_dict(saved["world_model"])
     if run.agents is not None:
         run.agents.load_state_dict(saved["agents"])

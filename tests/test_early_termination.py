@@ -24,12 +24,11 @@ from mspp_torchrl.collect import (
 )
 from mspp_torchrl.config import make_config
 from mspp_torchrl.envs import episode_limit, make_env
-from mspp_torchrl.replay import make_sequence_replay, sample_sequences
+from mspp_torchrl.replay import make_sequence_replay, replay_keys, sample_sequences
 from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss
 
 #: The entries train() keeps in the replay (its observation key is "observation" here).
-KEEP = ["observation", "action", "is_init",
-        *[("next", k) for k in ("observation", "reward", "done", "terminated", "truncated")]]
+KEEP = replay_keys("observation")
 
 
 @pytest.fixture(autouse=True)

@@ -17,8 +17,6 @@ import ast
 import re
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "mspp_torchrl"
 
@@ -37,21 +35,10 @@ LAYERS: list[tuple[str, ...]] = [
     ("config",),
     ("runs",),
     ("diagnostics",),
-    ("evaluate", "session"),
+    ("evaluate", "session", "collection"),
     ("pipeline",),
     ("demo", "plotting", "mspp_torchrl"),
 ]
-
-#: Imports that break the rules today, in files owned by the other parts of issue 20 (the
-#: lead removes each entry when its file is switched; ``test_allowed_violations_still_exist``
-#: fails on an entry whose import is gone). (importer, imported) -> what to change.
-ALLOWED: dict[tuple[str, str], str] = {
-    ("mspp_torchrl.session", "mspp_torchrl"): (
-        "mspp_torchrl/session.py `_versions`: `import mspp_torchrl` for `__version__` imports "
-        "the package root (top layer; cycle root -> pipeline -> session -> root); use "
-        "`from mspp_torchrl.version import __version__`"
-    ),
-}
 
 
 def _modules() -> dict[str, Path]:
@@ -140,10 +127,6 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
-def _allowed_graph() -> dict[str, set[str]]:
-    return {m: {t for t in targets if (m, t) not in ALLOWED} for m, targets in GRAPH.items()}
-
-
 def test_the_parser_sees_module_and_function_level_imports():
     # envs.factory imports envs.base at module level; checkpoint imports envs inside functions.
     assert "mspp_torchrl.envs.base" in GRAPH["mspp_torchrl.envs.factory"]
@@ -164,25 +147,18 @@ def test_every_module_has_a_layer():
 
 
 def test_no_import_cycle():
-    cycles = _cycles(_allowed_graph())
+    cycles = _cycles(GRAPH)
     assert not cycles, f"import cycles among mspp_torchrl modules: {cycles}"
 
 
 def test_no_module_imports_a_higher_layer():
     upward = sorted(
-        (m, t) for m, targets in _allowed_graph().items() for t in targets
+        (m, t) for m, targets in GRAPH.items() for t in targets
         if LAYER_OF[_unit(t)] > LAYER_OF[_unit(m)]
     )
     lines = [f"{m} (layer {LAYER_OF[_unit(m)]}) imports {t} (layer {LAYER_OF[_unit(t)]})"
              for m, t in upward]
     assert not upward, "imports of a higher layer:\n" + "\n".join(lines)
-
-
-@pytest.mark.parametrize("edge", sorted(ALLOWED))
-def test_allowed_violations_still_exist(edge):
-    importer, imported = edge
-    assert imported in GRAPH[importer], (
-        f"{importer} no longer imports {imported}: remove the entry from ALLOWED")
 
 
 def test_contributing_draws_the_same_layer_table():
