@@ -14,6 +14,8 @@ for pixel envs built with TorchRL's own wrappers (TorchRL's ``Resize`` needs tor
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -21,7 +23,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import ObservationTransform
 
-__all__ = ["ActionRepeat", "ResizePixels", "decides", "decision_table"]
+__all__ = ["ActionRepeat", "ResizePixels", "decides", "decision_table", "validate_repeats"]
 
 
 def decides(step: torch.Tensor | int, repeat: torch.Tensor | int) -> torch.Tensor:
@@ -37,6 +39,31 @@ def decides(step: torch.Tensor | int, repeat: torch.Tensor | int) -> torch.Tenso
         [True, True, False, True]
     """
     return torch.as_tensor(step) % torch.as_tensor(repeat) == 0
+
+
+def validate_repeats(repeats: Sequence[int]) -> tuple[int, ...]:
+    """Checks a set of repeats: non-empty, integers >= 1, no duplicates.
+
+    Examples:
+        >>> validate_repeats([1, 2, 3, 4])
+        (1, 2, 3, 4)
+        >>> validate_repeats((1, 1))
+        Traceback (most recent call last):
+        ...
+        ValueError: repeats must not contain duplicates, got (1, 1)
+    """
+    try:
+        values = tuple(repeats)
+    except TypeError:
+        raise ValueError(f"repeats must be a sequence of integers >= 1, got {repeats!r}") from None
+    if not values:
+        raise ValueError("repeats must not be empty")
+    for r in values:
+        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+            raise ValueError(f"repeats must be integers >= 1, got {values!r}")
+    if len(set(values)) != len(values):
+        raise ValueError(f"repeats must not contain duplicates, got {values!r}")
+    return values
 
 
 def decision_table(repeats, horizon: int, device: torch.device | str | None = None

@@ -13,7 +13,38 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["StackedMLP", "PruningActors", "PruningValues"]
+__all__ = ["StackedMLP", "PruningActors", "PruningValues", "squashed_entropy"]
+
+_HALF_LOG_2PI_E = 0.5 * math.log(2 * math.pi * math.e)
+_LOG_2 = math.log(2.0)
+
+
+def squashed_entropy(loc: torch.Tensor, scale: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """One-sample estimate of the entropy of ``a = tanh(u)``, ``u ~ N(loc, scale^2)``.
+
+    ``H(a) = H(u) + E[log(1 - tanh(u)^2)]`` (change of variables), summed over the action
+    dims; ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` is exact and stays finite
+    for saturated ``u``, where ``1 - tanh(u)^2`` underflows. Differentiable in ``loc`` and
+    ``scale`` through the reparameterised sample ``u = loc + scale * eps``.
+
+    Args:
+        loc: pre-tanh mean ``[..., A]``.
+        scale: pre-tanh std ``[..., A]``.
+        u: the pre-tanh sample ``[..., A]``.
+
+    Returns:
+        ``[...]`` entropy estimates (nats).
+
+    Examples:
+        >>> loc, scale = torch.zeros(1), torch.full((1,), 1e-3)
+        >>> h = squashed_entropy(loc, scale, loc)  # tiny std at 0: tanh is the identity
+        >>> torch.allclose(h, torch.log(scale) + _HALF_LOG_2PI_E)
+        True
+        >>> bool(squashed_entropy(loc + 20, scale, loc + 20) < -30)  # saturated: finite, very low
+        True
+    """
+    log_det = 2.0 * (_LOG_2 - u - F.softplus(-2.0 * u))
+    return (torch.log(scale) + _HALF_LOG_2PI_E + log_det).sum(-1)
 
 
 class StackedMLP(nn.Module):

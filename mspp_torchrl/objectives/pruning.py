@@ -9,7 +9,6 @@ on that target (Eq. 21).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -17,15 +16,14 @@ from typing import Any, NamedTuple
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torch.nn import functional as F
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import hold_out_net
 
 from mspp_torchrl.arguments import argument_error, check_int, check_number, with_defaults
 from mspp_torchrl.functional import lambda_return
-from mspp_torchrl.objectives.networks import PruningActors, PruningValues
+from mspp_torchrl.objectives.networks import PruningActors, PruningValues, squashed_entropy
 from mspp_torchrl.precision import autocast, check_precision, maybe_compile
-from mspp_torchrl.transforms import decision_table
+from mspp_torchrl.transforms import decision_table, validate_repeats
 from mspp_torchrl.world_model.rssm import RSSMWorldModel
 
 __all__ = [
@@ -36,66 +34,11 @@ __all__ = [
     "validate_repeats",
 ]
 
-_HALF_LOG_2PI_E = 0.5 * math.log(2 * math.pi * math.e)
-_LOG_2 = math.log(2.0)
 #: |a| above which an action counts as saturated in the actor-health metrics.
 SATURATION = 0.99
 #: Names of the actor-health metrics (``<name>_<i>`` in the loss output), in
 #: ``Imagination.health`` order.
 HEALTH_METRICS = ("actor_loc", "actor_std", "action_abs", "action_saturated")
-
-
-def squashed_entropy(loc: torch.Tensor, scale: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """One-sample estimate of the entropy of ``a = tanh(u)``, ``u ~ N(loc, scale^2)``.
-
-    ``H(a) = H(u) + E[log(1 - tanh(u)^2)]`` (change of variables), summed over the action
-    dims; ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` is exact and stays finite
-    for saturated ``u``, where ``1 - tanh(u)^2`` underflows. Differentiable in ``loc`` and
-    ``scale`` through the reparameterised sample ``u = loc + scale * eps``.
-
-    Args:
-        loc: pre-tanh mean ``[..., A]``.
-        scale: pre-tanh std ``[..., A]``.
-        u: the pre-tanh sample ``[..., A]``.
-
-    Returns:
-        ``[...]`` entropy estimates (nats).
-
-    Examples:
-        >>> loc, scale = torch.zeros(1), torch.full((1,), 1e-3)
-        >>> h = squashed_entropy(loc, scale, loc)  # tiny std at 0: tanh is the identity
-        >>> torch.allclose(h, torch.log(scale) + _HALF_LOG_2PI_E)
-        True
-        >>> bool(squashed_entropy(loc + 20, scale, loc + 20) < -30)  # saturated: finite, very low
-        True
-    """
-    log_det = 2.0 * (_LOG_2 - u - F.softplus(-2.0 * u))
-    return (torch.log(scale) + _HALF_LOG_2PI_E + log_det).sum(-1)
-
-
-def validate_repeats(repeats: Sequence[int]) -> tuple[int, ...]:
-    """Checks a set of repeats: non-empty, integers >= 1, no duplicates.
-
-    Examples:
-        >>> validate_repeats([1, 2, 3, 4])
-        (1, 2, 3, 4)
-        >>> validate_repeats((1, 1))
-        Traceback (most recent call last):
-        ...
-        ValueError: repeats must not contain duplicates, got (1, 1)
-    """
-    try:
-        values = tuple(repeats)
-    except TypeError:
-        raise ValueError(f"repeats must be a sequence of integers >= 1, got {repeats!r}") from None
-    if not values:
-        raise ValueError("repeats must not be empty")
-    for r in values:
-        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
-            raise ValueError(f"repeats must be integers >= 1, got {values!r}")
-    if len(set(values)) != len(values):
-        raise ValueError(f"repeats must not contain duplicates, got {values!r}")
-    return values
 
 
 class Imagination(NamedTuple):
