@@ -63,7 +63,9 @@ def evaluate_policy(
         ``{"mean", "std", "returns", "frames"}`` (``frames`` is ``None`` unless ``record``).
 
     Raises:
-        ValueError: ``episodes`` is not an integer >= 1.
+        ValueError: ``episodes`` is not an integer >= 1; or a policy with a ``check_env`` (the
+            [`RealWorldPolicy`][mspp_torchrl.policy.RealWorldPolicy]) refuses ``env`` (another
+            frame skip, observation shape or action size; the message names both values).
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
@@ -82,6 +84,9 @@ def evaluate_policy(
 
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    check_env = getattr(policy, "check_env", None)
+    if callable(check_env):
+        check_env(env)  # e.g. a policy trained at another frame skip: an error, not a score
     limit = base_env(env).episode_limit() if limit is None else limit
     pixels = getattr(env.base_env, "from_pixels", False)
     obs_key = getattr(env.base_env, "obs_key", "observation")

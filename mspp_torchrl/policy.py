@@ -22,9 +22,17 @@ append
 [`make_tensordict_primer`][mspp_torchrl.policy.RealWorldPolicy.make_tensordict_primer]'s
 primer to it (as for TorchRL's ``LSTMModule``), and an ``InitTracker`` so that the policy sees
 episode starts.
+
+The policy refuses an env it was not built for, with a ``ValueError`` naming both values: the
+primer checks the env it is appended to (its frame skip, when the policy knows the one it was
+trained at, its observation shape and its action size), ``forward`` checks each observation's
+shape, and [`check_env`][mspp_torchrl.policy.RealWorldPolicy.check_env] checks an env on demand
+(``evaluate_policy`` calls it).
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -32,12 +40,166 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.data import Composite, Unbounded
-from torchrl.envs.transforms import TensorDictPrimer
+from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Compose, FrameSkipTransform, TensorDictPrimer, TransformedEnv
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from mspp_torchrl.planners.common import eval_mode, resolve_actors
 
-__all__ = ["ActorPolicy", "RealWorldPolicy", "make_real_world_policy"]
+__all__ = ["ActorPolicy", "BeliefPrimer", "RealWorldPolicy", "make_real_world_policy"]
+
+
+def _latent(tensordict: TensorDictBase, key: NestedKey, who: str) -> torch.Tensor:
+    """``tensordict[key]``, or a one-line ``KeyError`` saying how to get latents from a real env."""
+    value = tensordict.get(key, None)
+    if value is None:
+        keys = sorted(str(k) for k in tensordict.keys())
+        raise KeyError(
+            f"{who}: {key!r} is missing from the tensordict (keys: {keys}): it acts on the "
+            "latents state/belief; on a real env wrap it with "
+            "make_real_world_policy(world_model, planner), which filters them from the "
+            "observations"
+        )
+    return value
+
+
+def _env_frame_skip(env: Any) -> int | None:
+    """Simulator steps per agent step of a ``make_env`` env (times any TorchRL
+    ``FrameSkipTransform``), or ``None`` for other envs (unknown)."""
+    factor, base = 1, env
+    for _ in range(32):
+        if not isinstance(base, TransformedEnv):
+            break
+        transforms = base.transform if isinstance(base.transform, Compose) else [base.transform]
+        for t in transforms:
+            if isinstance(t, FrameSkipTransform):
+                factor *= int(t.frame_skip)
+        base = base.base_env
+    own = getattr(base, "frame_skip", None) if getattr(base, "_has_frame_skip", False) else None
+    return None if own is None else int(own) * factor
+
+
+def _check_env_matches(
+    env: EnvBase,
+    *,
+    frame_skip: int | None,
+    frame_skip_env: EnvBase | None = None,
+    observation_key: NestedKey,
+    obs_shape: tuple[int, ...] | None,
+    action_dim: int | None,
+) -> None:
+    """Raises a one-line ``ValueError`` naming both values where ``env`` is not the policy's.
+
+    ``env``'s specs give the observation and action sizes (entries it lacks are not checked);
+    ``frame_skip_env`` (default ``env``) gives the frame skip; ``None`` values are not checked.
+    """
+    if frame_skip is not None:
+        steps = _env_frame_skip(env if frame_skip_env is None else frame_skip_env)
+        if steps is not None and steps != frame_skip:
+            raise ValueError(
+                f"frame_skip: the policy was trained at {frame_skip}, the env steps {steps} "
+                f"(build the env with make_env(..., frame_skip={frame_skip}))"
+            )
+    if obs_shape is not None:
+        spec = env.observation_spec
+        if observation_key in spec.keys(True):
+            shape = tuple(spec[observation_key].shape)
+            tail = shape[max(len(shape) - len(obs_shape), 0):]
+            if tail != tuple(obs_shape):
+                raise ValueError(
+                    f"observation {observation_key!r}: the policy's world model takes "
+                    f"{tuple(obs_shape)}, the env gives {tail}"
+                )
+    if action_dim is not None:
+        shape = tuple(env.action_spec.shape)
+        if shape[-1:] != (action_dim,):
+            raise ValueError(
+                f"action: the policy's world model acts with {action_dim} dims, the env's "
+                f"action spec has shape {shape}"
+            )
+
+
+class BeliefPrimer(TensorDictPrimer):
+    """TorchRL's ``TensorDictPrimer`` of the belief that also checks the env it joins.
+
+    Built by
+    [`RealWorldPolicy.make_tensordict_primer`][mspp_torchrl.policy.RealWorldPolicy.make_tensordict_primer].
+    When appended to an env (``env.append_transform``, ``TransformedEnv(env, primer)`` or a
+    collector's ``auto_register_policy_transforms=True``), it compares the env with the policy:
+    the frame skip of a ``make_env`` env (when the policy knows the one it was trained at), the
+    shape of ``observation_key`` and the action size, and raises a ``ValueError`` naming both
+    values on a mismatch. It primes exactly as ``TensorDictPrimer`` does.
+
+    Args:
+        primers: the belief spec (as for ``TensorDictPrimer``).
+        frame_skip: the policy's frame skip (``None``: not checked).
+        observation_key: the observation entry the policy reads.
+        obs_shape: the world model's observation shape (``None``: not checked).
+        action_dim: the world model's action size (``None``: not checked).
+        **kwargs: ``TensorDictPrimer``'s other arguments (``default_value``, ...).
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> spec = Composite(belief=Unbounded(shape=(8,)))
+        >>> primer = BeliefPrimer(spec, frame_skip=8, observation_key="observation",
+        ...                       obs_shape=(5,), action_dim=1, default_value=0.0)
+        >>> env = make_env("dmc:cartpole-balance", frame_skip=2, seed=0)
+        >>> env.append_transform(primer)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: frame_skip: the policy was trained at 8, the env steps 2 ...
+        >>> env.close()
+    """
+
+    def __init__(
+        self,
+        primers: Composite,
+        *,
+        frame_skip: int | None = None,
+        observation_key: NestedKey = "observation",
+        obs_shape: tuple[int, ...] | None = None,
+        action_dim: int | None = None,
+        **kwargs: Any,
+    ):
+        super().__init__(primers, **kwargs)
+        self.policy_frame_skip = None if frame_skip is None else int(frame_skip)
+        self.policy_observation_key = unravel_key(observation_key)
+        self.policy_obs_shape = None if obs_shape is None else tuple(int(s) for s in obs_shape)
+        self.policy_action_dim = None if action_dim is None else int(action_dim)
+
+    def set_container(self, container: Any) -> None:
+        super().set_container(container)
+        # The env the transform now belongs to (through Compose containers), if any yet:
+        # TransformedEnv(env, Compose(..., primer)) attaches the Compose later, and calls this
+        # again then.
+        env = container
+        for _ in range(32):
+            if env is None or isinstance(env, EnvBase):
+                break
+            ref = env.__dict__.get("_container") if isinstance(env, Compose) else None
+            env = ref() if ref is not None else None
+        if not isinstance(env, EnvBase):
+            return
+        try:
+            _check_env_matches(
+                self.parent,  # the env up to this transform: what the policy sees
+                frame_skip=self.policy_frame_skip,
+                frame_skip_env=env,
+                observation_key=self.policy_observation_key,
+                obs_shape=self.policy_obs_shape,
+                action_dim=self.policy_action_dim,
+            )
+        except ValueError:
+            # env.append_transform(primer) refused: leave the env as it was before the call.
+            if isinstance(container, Compose) and getattr(env, "transform", None) is container:
+                kept = [t for t in container.transforms if t is not self]
+                if len(kept) < len(container.transforms):
+                    container.transforms = nn.ModuleList(kept)
+                    env.empty_cache()
+            self.reset_parent()
+            raise
+        finally:
+            self.__dict__["_parent"] = None  # rebuilt lazily by TorchRL when needed
 
 
 class ActorPolicy(TensorDictModuleBase):
@@ -130,7 +292,8 @@ class ActorPolicy(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes the action for the latents in ``tensordict``."""
-        action, _ = self.plan(tensordict.get(self.state_key), tensordict.get(self.belief_key))
+        action, _ = self.plan(_latent(tensordict, self.state_key, "ActorPolicy"),
+                              _latent(tensordict, self.belief_key, "ActorPolicy"))
         return tensordict.set(self.action_key, action)
 
 
@@ -147,11 +310,20 @@ class RealWorldPolicy(TensorDictModuleBase):
         planner: a module with ``plan(state, belief) -> (action, metrics)`` (an
             [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner]); its ``metric_keys`` are
             written too.
-        observation_key: key of o_t (``"pixels"`` for pixel envs).
+        observation_key: key of o_t (default: ``"pixels"`` for a pixel world model,
+            ``from_pixels``, else ``"observation"``).
         is_init_key: key of the episode-start flag (TorchRL's ``InitTracker``).
         state_key: output key of s_t.
         belief_key: key of the carried belief h_t.
         action_key: output key of a_t.
+        frame_skip: the frame skip the world model was trained at (simulator steps per agent
+            step); the primer then refuses an env of another frame skip. ``None``: unknown,
+            not checked.
+
+    Raises:
+        ValueError: (at the primer's append, in ``forward`` or ``check_env``) an env of another
+            frame skip, observation shape or action size; the message names both values.
+        KeyError: (in ``forward``) the observation entry is missing; the message names it.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -176,13 +348,22 @@ class RealWorldPolicy(TensorDictModuleBase):
         world_model: nn.Module,
         planner: nn.Module,
         *,
-        observation_key: NestedKey = "observation",
+        observation_key: NestedKey | None = None,
         is_init_key: NestedKey = "is_init",
         state_key: NestedKey = "state",
         belief_key: NestedKey = "belief",
         action_key: NestedKey = "action",
+        frame_skip: int | None = None,
     ):
         super().__init__()
+        if frame_skip is not None and (
+            isinstance(frame_skip, bool) or not isinstance(frame_skip, int) or frame_skip < 1
+        ):
+            raise ValueError(f"frame_skip must be an integer >= 1 or None, got {frame_skip!r}")
+        if observation_key is None:
+            # As WorldModelLoss: a pixel world model reads the env's pixels.
+            observation_key = "pixels" if getattr(world_model, "from_pixels", False) else (
+                "observation")
         if not callable(getattr(planner, "plan", None)):
             raise ValueError(
                 "planner must have a plan(state, belief) method (e.g. MSPPPlanner), got "
@@ -190,6 +371,11 @@ class RealWorldPolicy(TensorDictModuleBase):
             )
         self.world_model = world_model
         self.planner = planner
+        self.frame_skip = frame_skip
+        obs_shape = getattr(world_model, "obs_shape", None)
+        self.obs_shape = None if obs_shape is None else tuple(int(d) for d in obs_shape)
+        action_dim = getattr(world_model, "action_dim", None)
+        self.action_dim = None if action_dim is None else int(action_dim)
         self.observation_key = unravel_key(observation_key)
         self.is_init_key = unravel_key(is_init_key)
         self.state_key = unravel_key(state_key)
@@ -206,10 +392,12 @@ class RealWorldPolicy(TensorDictModuleBase):
         ]
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
-        """A `TensorDictPrimer` that zero-fills ``belief``.
+        """A `TensorDictPrimer` that zero-fills ``belief`` (a
+        [`BeliefPrimer`][mspp_torchrl.policy.BeliefPrimer]).
 
         Append it to the env (or pass it to a collector's env) so that resets allocate and
         zero the belief and ``step_mdp`` carries ``("next", "belief")`` to the next step.
+        Appended, it checks the env against the policy (see ``check_env``).
 
         Examples:
             >>> from mspp_torchrl.planners import MSPPPlanner
@@ -223,7 +411,35 @@ class RealWorldPolicy(TensorDictModuleBase):
             torch.Size([8])
         """
         spec = Unbounded(shape=(int(self.world_model.belief_dim),), dtype=torch.float32)
-        return TensorDictPrimer(Composite({self.belief_key: spec}), default_value=0.0)
+        return BeliefPrimer(Composite({self.belief_key: spec}), default_value=0.0,
+                            frame_skip=self.frame_skip, observation_key=self.observation_key,
+                            obs_shape=self.obs_shape, action_dim=self.action_dim)
+
+    def check_env(self, env: EnvBase) -> None:
+        """Raises a one-line ``ValueError`` naming both values if ``env`` is not this policy's.
+
+        Compares the frame skip of a ``make_env`` env with ``frame_skip`` (when known), the
+        shape of the env's ``observation_key`` entry with the world model's ``obs_shape`` and
+        the env's action size with its ``action_dim``.
+
+        Examples:
+            >>> from mspp_torchrl.envs import make_env
+            >>> from mspp_torchrl.planners import MSPPPlanner
+            >>> from mspp_torchrl.world_model import RSSMWorldModel
+            >>> wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4,
+            ...                     belief_dim=8, hidden_dim=16, embedding_dim=16)
+            >>> planner = MSPPPlanner(world_model=wm, proposal="gaussian", num_candidates=8,
+            ...                       top_k=2)
+            >>> policy = RealWorldPolicy(wm, planner, frame_skip=8)
+            >>> policy.check_env(make_env("dmc:cartpole-balance", frame_skip=8, seed=0))
+            >>> policy.check_env(make_env("dmc:cartpole-balance", seed=0))  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+            ...
+            ValueError: frame_skip: the policy was trained at 8, the env steps 2 ...
+        """
+        _check_env_matches(env, frame_skip=self.frame_skip,
+                           observation_key=self.observation_key, obs_shape=self.obs_shape,
+                           action_dim=self.action_dim)
 
     def _carried_belief(self, tensordict: TensorDictBase, batch, device) -> torch.Tensor:
         belief = tensordict.get(self.belief_key, None)
@@ -248,7 +464,21 @@ class RealWorldPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes ``state``, ``belief``, ``action``, ``("next", "belief")`` and metrics."""
         wm = self.world_model
-        obs = tensordict.get(self.observation_key)
+        obs = tensordict.get(self.observation_key, None)
+        if obs is None:
+            keys = sorted(str(k) for k in tensordict.keys())
+            raise KeyError(
+                f"observation_key={self.observation_key!r} is missing from the tensordict "
+                f"(keys: {keys}): pass the env's observation entry as "
+                "make_real_world_policy(..., observation_key=...)"
+            )
+        if self.obs_shape is not None:
+            tail = tuple(obs.shape[max(obs.ndim - len(self.obs_shape), 0):])
+            if tail != self.obs_shape:
+                raise ValueError(
+                    f"observation {self.observation_key!r}: the policy's world model takes "
+                    f"{self.obs_shape}, the env gives {tail}"
+                )
         batch = tensordict.batch_size
         exploring = exploration_type() is ExplorationType.RANDOM
         with torch.no_grad(), eval_mode(wm, self.planner):
@@ -277,11 +507,12 @@ def make_real_world_policy(
     world_model: nn.Module,
     planner: nn.Module,
     *,
-    observation_key: NestedKey = "observation",
+    observation_key: NestedKey | None = None,
     is_init_key: NestedKey = "is_init",
     state_key: NestedKey = "state",
     belief_key: NestedKey = "belief",
     action_key: NestedKey = "action",
+    frame_skip: int | None = None,
 ) -> RealWorldPolicy:
     """Builds the acting policy for a real env (see
     [`RealWorldPolicy`][mspp_torchrl.policy.RealWorldPolicy]).
@@ -289,11 +520,14 @@ def make_real_world_policy(
     Args:
         world_model: the [`RSSMWorldModel`][mspp_torchrl.world_model.RSSMWorldModel].
         planner: the planner (an [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner]).
-        observation_key: key of o_t (``"pixels"`` for pixel envs).
+        observation_key: key of o_t (default: ``"pixels"`` for a pixel world model, else
+            ``"observation"``).
         is_init_key: key of the episode-start flag.
         state_key: output key of s_t.
         belief_key: key of the carried belief.
         action_key: output key of the action.
+        frame_skip: the frame skip the world model was trained at (``None``: not checked);
+            the primer refuses an env of another frame skip.
 
     Returns:
         The policy; append ``policy.make_tensordict_primer()`` to the env.
@@ -322,4 +556,5 @@ def make_real_world_policy(
         state_key=state_key,
         belief_key=belief_key,
         action_key=action_key,
+        frame_skip=frame_skip,
     )

@@ -225,7 +225,8 @@ class Run:
         """A real-world policy like ``self.policy`` around another planner."""
         from mspp_torchrl.policy import make_real_world_policy
 
-        return make_real_world_policy(self.world_model, planner, observation_key=self.obs_key)
+        return make_real_world_policy(self.world_model, planner, observation_key=self.obs_key,
+                                      frame_skip=self.cfg.frame_skip)
 
     def make_env(self, seed: int, *, primer: bool = True) -> Any:
         """A new env of the run's task (seeded), with the belief primer appended."""
@@ -312,7 +313,8 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
             value_fn = agents_value_fn(agents.values, reduce=cfg.planner_value)
         planner = MSPPPlanner(world_model=world_model, agents=agents, value_fn=value_fn,
                               **planner_kwargs(cfg, dev)).to(dev)
-    policy = make_real_world_policy(world_model, planner, observation_key=specs.obs_key)
+    policy = make_real_world_policy(world_model, planner, observation_key=specs.obs_key,
+                                    frame_skip=cfg.frame_skip)
 
     env = eval_env = None
     if envs:

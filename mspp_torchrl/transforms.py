@@ -67,7 +67,11 @@ class ActionRepeat(TensorDictModuleBase):
     TorchRL's ``step_mdp`` carries these root entries to the next step. The schedule restarts
     where the entries are absent (a fresh rollout) and where ``init_key`` is ``True`` (an
     episode start marked by TorchRL's `InitTracker`; attach
-    one to real envs, since collectors keep root entries across resets). The policy is called
+    one to real envs, since collectors keep root entries across resets: a tensordict with a
+    ``truncated`` entry, a real env's, whose episodes end and reset inside a rollout, but no
+    ``init_key`` is an error for ``repeat > 1``; imagination in
+    [`RSSMWorldModelEnv`][mspp_torchrl.world_model.RSSMWorldModelEnv], which never resets
+    inside a rollout, needs none). The policy is called
     only when some batch entry decides; entries that do not decide get the cached outputs.
     ``repeat=1`` calls the policy at every step and returns its outputs unchanged.
 
@@ -81,7 +85,8 @@ class ActionRepeat(TensorDictModuleBase):
     Raises:
         ValueError: for a ``repeat`` that is not an integer >= 1, or a ``policy`` that is not
             a TensorDict module (``in_keys``/``out_keys``) declaring ``action_key`` among its
-            out_keys.
+            out_keys; or (at a call) a real env's tensordict (it has ``truncated``) without
+            ``init_key``, whose schedule would run straight across resets.
 
     Examples:
         >>> import torch
@@ -141,6 +146,15 @@ class ActionRepeat(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
+        if self.repeat > 1 and "truncated" in tensordict.keys() and (
+            self.init_key not in tensordict.keys(include_nested=True)
+        ):
+            # A real env (its episodes end) that does not mark episode starts.
+            raise ValueError(
+                f"ActionRepeat(repeat={self.repeat}): the env's tensordict has 'truncated' but "
+                f"no init_key={self.init_key!r}, so the schedule would run across resets: "
+                "append TorchRL's InitTracker to the env (env.append_transform(InitTracker()))"
+            )
         prev_phase = tensordict.get(self.phase_key, None)
         if prev_phase is None:
             # Fresh rollout: step 0 for every entry.

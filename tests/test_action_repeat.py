@@ -202,3 +202,20 @@ def test_one_schedule_for_wrapping_imagination_and_planning(world_model):
         decided = traj["action_repeat", "phase"].squeeze(-1) == 0
         assert torch.equal(decided, loss.decision[k])
         torch.testing.assert_close(traj["action"], planned[:, k], atol=1e-6, rtol=1e-5)
+
+
+def test_real_env_without_init_tracker_is_an_error():
+    """Issue 23: without InitTracker the schedule would run straight across resets."""
+    from mspp_torchrl.envs import base_env
+
+    env = base_env(make_env("dmc:cartpole-balance", from_pixels=False, seed=0))  # no InitTracker
+    policy = ActionRepeat(CountingRandomPolicy(1, "observation"), 3)
+    with pytest.raises(ValueError) as err:
+        env.rollout(5, policy)
+    assert str(err.value) == (
+        "ActionRepeat(repeat=3): the env's tensordict has 'truncated' but no "
+        "init_key='is_init', so the schedule would run across resets: append TorchRL's "
+        "InitTracker to the env (env.append_transform(InitTracker()))")
+    # repeat=1 has no schedule: the wrapped policy acts at every step, as before.
+    assert env.rollout(3, ActionRepeat(CountingRandomPolicy(1, "observation"), 1)).shape == (3,)
+    env.close()

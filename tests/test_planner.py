@@ -439,3 +439,29 @@ def test_rollout_proposals_follow_each_agents_repeat_schedule():
     assert (planner(_latents())["action"] - A_STAR).abs().max() < 0.05
     with pytest.raises(ValueError, match="proposal='sequence': choose one of"):
         _planner(agents=actors, proposal="sequence")
+
+
+def test_planner_on_a_real_env_names_the_missing_latent_and_the_wrapper():
+    from mspp_torchrl.envs import make_env
+
+    wm = RSSMWorldModel(obs_shape=(5,), action_dim=1, state_dim=4, belief_dim=8,
+                        hidden_dim=16, embedding_dim=16)
+    planner = MSPPPlanner(world_model=wm, proposal="gaussian", planning_horizon=3,
+                          optim_steps=2, num_candidates=16, top_k=4)
+    env = make_env("dmc:cartpole-balance", seed=0)
+    keys = sorted(str(k) for k in env.reset().keys())
+    expected = (f"MSPPPlanner: 'state' is missing from the tensordict (keys: {keys}): it plans "
+                "from the latents state/belief; on a real env wrap it with "
+                "make_real_world_policy(world_model, planner), which filters them from the "
+                "observations")
+    with pytest.raises(KeyError) as err:
+        env.rollout(3, planner)
+    assert err.value.args[0] == expected
+    with pytest.raises(KeyError) as err:
+        planner.planning(env.reset())
+    assert err.value.args[0] == expected
+    # Only the belief missing: it is the one named.
+    td = TensorDict({"state": torch.zeros(2, 4)}, [2])
+    with pytest.raises(KeyError, match=r"^\"?MSPPPlanner: 'belief' is missing"):
+        planner(td)
+    env.close()

@@ -242,3 +242,124 @@ def test_collector_adds_the_primer_itself_when_asked():
     belief = batch["belief"].reshape(-1, BELIEF)
     assert (belief[0] == 0).all() and (belief[1:].abs().sum(-1) > 0).all()
     torch.testing.assert_close(belief[1:], batch["next", "belief"].reshape(-1, BELIEF)[:-1])
+
+
+# ------------------------------------------------------------------------------------------
+# Issue 23: an env the policy was not built for is an error naming both values
+def _fs8_policy(wm=None):
+    """A policy that knows it was trained at frame skip 8."""
+    wm = wm if wm is not None else _world_model()
+    planner = MSPPPlanner(world_model=wm, proposal="gaussian", planning_horizon=3,
+                          optim_steps=2, num_candidates=16, top_k=4)
+    return make_real_world_policy(wm, planner, frame_skip=8)
+
+
+FRAME_SKIP_ERROR = ("frame_skip: the policy was trained at 8, the env steps 2 "
+                    "(build the env with make_env(..., frame_skip=8))")
+
+
+def test_primer_refuses_an_env_of_another_frame_skip():
+    from torchrl.envs import TransformedEnv
+
+    policy = _fs8_policy()
+    assert policy.frame_skip == 8
+    env = make_env("dmc:cartpole-balance", seed=0)  # the default frame_skip=2
+    with pytest.raises(ValueError) as err:
+        env.append_transform(policy.make_tensordict_primer())
+    assert str(err.value) == FRAME_SKIP_ERROR
+    # The refused primer is not left in the env: it works as before the call.
+    assert "belief" not in env.reset().keys() and env.rollout(2).shape == (2,)
+    with pytest.raises(ValueError) as err:
+        TransformedEnv(make_env("dmc:cartpole-balance", seed=0), policy.make_tensordict_primer())
+    assert str(err.value) == FRAME_SKIP_ERROR
+    # A collector that registers the primer itself checks too.
+    with pytest.raises(ValueError) as err:
+        Collector(make_env("dmc:cartpole-balance", seed=0), policy, frames_per_batch=4,
+                  total_frames=4, auto_register_policy_transforms=True)
+    assert str(err.value) == FRAME_SKIP_ERROR
+    # The env it was trained on is accepted, and acts as before.
+    good = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
+    good.append_transform(policy.make_tensordict_primer())
+    assert good.rollout(3, policy)["action"].shape == (3, ACT)
+    # evaluate_policy checks it too (no primer needed for the check).
+    from mspp_torchrl.episodes import evaluate_policy
+
+    with pytest.raises(ValueError) as err:
+        evaluate_policy(make_env("dmc:cartpole-balance", seed=0), policy, 1, seed=0, limit=2)
+    assert str(err.value) == FRAME_SKIP_ERROR
+    # Unknown frame skip (the default): not checked, as before.
+    _short_env(_policy().make_tensordict_primer()).close()
+
+
+def test_primer_and_forward_refuse_another_observation_size():
+    policy = _fs8_policy(wm=_world_model(obs_shape=(4,)))
+    env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)  # 5 observations
+    message = "observation 'observation': the policy's world model takes (4,), the env gives (5,)"
+    with pytest.raises(ValueError) as err:
+        env.append_transform(policy.make_tensordict_primer())
+    assert str(err.value) == message
+    # Without the primer: the first forward says the same.
+    td = TensorDict({"observation": torch.randn(2, 5), "belief": torch.zeros(2, BELIEF),
+                     "is_init": torch.ones(2, 1, dtype=torch.bool)}, [2])
+    with pytest.raises(ValueError) as err:
+        policy(td)
+    assert str(err.value) == message
+
+
+def test_primer_refuses_another_action_size():
+    wm = RSSMWorldModel(obs_shape=(OBS,), action_dim=2, state_dim=STATE, belief_dim=BELIEF,
+                        hidden_dim=16, embedding_dim=16)
+    policy = _fs8_policy(wm=wm)
+    env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)  # 1 action
+    with pytest.raises(ValueError) as err:
+        env.append_transform(policy.make_tensordict_primer())
+    assert str(err.value) == ("action: the policy's world model acts with 2 dims, the env's "
+                              "action spec has shape (1,)")
+
+
+def test_a_run_policy_knows_its_frame_skip():
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.runs import build_run
+
+    run = build_run(make_config("debug", algo="planet", frame_skip=4), envs=False)
+    assert run.policy.frame_skip == 4
+    assert run.make_policy(run.planner).frame_skip == 4
+    env = make_env(run.cfg.env, frame_skip=2, seed=0)
+    with pytest.raises(ValueError, match=r"^frame_skip: the policy was trained at 4, the env "
+                                         r"steps 2 "):
+        env.append_transform(run.policy.make_tensordict_primer())
+
+
+def test_pixel_world_model_reads_pixels_by_default_and_a_missing_key_is_named():
+    wm = RSSMWorldModel(obs_shape=(3, 64, 64), action_dim=ACT, state_dim=STATE,
+                        belief_dim=BELIEF, hidden_dim=16)
+    planner = _policy("actor", wm=wm).planner
+    policy = make_real_world_policy(wm, planner)
+    assert policy.observation_key == "pixels"
+    assert policy.in_keys == ["pixels", "is_init", "belief"]
+    # Its pixels give the same values as with the key given explicitly.
+    pixels = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    explicit = make_real_world_policy(wm, planner, observation_key="pixels")
+    torch.testing.assert_close(policy(TensorDict({"pixels": pixels}, [2]))["state"],
+                               explicit(TensorDict({"pixels": pixels}, [2]))["state"])
+    # A state model still reads "observation"; a missing key is named.
+    state_policy = _policy("actor")
+    assert state_policy.observation_key == "observation"
+    with pytest.raises(KeyError) as err:
+        state_policy(TensorDict({"pixels": pixels}, [2]))
+    assert err.value.args[0] == (
+        "observation_key='observation' is missing from the tensordict (keys: ['pixels']): "
+        "pass the env's observation entry as make_real_world_policy(..., observation_key=...)")
+
+
+def test_actor_policy_on_a_real_env_names_the_missing_latent():
+    actor = _policy("actor").planner
+    env = make_env("dmc:cartpole-balance", seed=0)
+    with pytest.raises(KeyError) as err:
+        env.rollout(3, actor)
+    message = err.value.args[0]
+    assert message.startswith("ActorPolicy: 'state' is missing from the tensordict (keys: [")
+    assert message.endswith("on a real env wrap it with make_real_world_policy(world_model, "
+                            "planner), which filters them from the observations")
+    assert "\n" not in message
+    env.close()

@@ -860,3 +860,22 @@ def test_api_pages_list_every_settable_key_with_its_default():
         for f in dataclasses.fields(loss._AcceptedKeys):
             default = f"`{f.default!r}`".replace("'", '"') if f.default is not None else "`None`"
             assert f"| `{f.name}` | {default}" in text, (page, f.name)
+
+
+def test_wrong_obs_shape_is_named():
+    """Issue 23: not `shape '[-1, 4]' is invalid for input of size 5`."""
+    wm = RSSMWorldModel(obs_shape=(4,), action_dim=ACT_DIM, **SIZES)
+    with pytest.raises(ValueError) as err:
+        wm.encode(torch.randn(2, 3, 5))
+    assert str(err.value) == ("obs_shape (4,) does not match observation (5,) "
+                              "(observations of shape (2, 3, 5))")
+    pixel = RSSMWorldModel(obs_shape=PIXELS, action_dim=ACT_DIM, **SIZES)
+    with pytest.raises(ValueError, match=r"^obs_shape \(3, 64, 64\) does not match observation "
+                                         r"\(3, 32, 32\) "):
+        pixel.encode(torch.zeros(2, 3, 32, 32, dtype=torch.uint8))
+    # The loss path (embed of preprocessed frames) says the same.
+    batch = TensorDict({"observation": torch.randn(2, 3, 5), "action": torch.zeros(2, 3, 1),
+                        ("next", "observation"): torch.randn(2, 3, 5),
+                        ("next", "reward"): torch.zeros(2, 3, 1)}, [2, 3])
+    with pytest.raises(ValueError, match=r"^obs_shape \(4,\) does not match observation \(5,\)"):
+        WorldModelLoss(wm)(batch)

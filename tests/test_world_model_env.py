@@ -248,3 +248,48 @@ def test_rollout_gradients_flow_to_start_latents_and_model(wm):
     traj["next", "reward"].sum().backward()
     assert start["state"].grad is not None and start["state"].grad.abs().sum() > 0
     assert wm.prior.rnn.weight_ih.grad.abs().sum() > 0
+
+
+# ------------------------------------------------------------------------------------------
+# Issue 23: a start that is not the latents is an error, not the zero latent
+def test_reset_with_a_wrong_shaped_latent_names_the_key_and_both_shapes(wm):
+    env = RSSMWorldModelEnv(wm)
+    bad = TensorDict({"state": torch.randn(7, STATE + 1), "belief": torch.randn(7, BELIEF)}, [7])
+    with pytest.raises(ValueError) as err:
+        env.reset(bad)
+    assert str(err.value) == ("reset(td): td['state'] has shape (7, 5), expected (7, 4) (the "
+                              "world model's state_dim is 4)")
+    bad = TensorDict({"state": torch.randn(7, STATE), "belief": torch.randn(7, 3)}, [7])
+    with pytest.raises(ValueError) as err:
+        env.reset(bad)
+    assert str(err.value) == ("reset(td): td['belief'] has shape (7, 3), expected (7, 8) (the "
+                              "world model's belief_dim is 8)")
+
+
+def test_reset_with_one_latent_or_other_keys_names_the_expected_keys(wm):
+    env = RSSMWorldModelEnv(wm)
+    with pytest.raises(KeyError) as err:
+        env.reset(TensorDict({"state": torch.randn(3, STATE)}, [3]))
+    assert err.value.args[0] == ("reset(td): td has no 'belief' (it has ['state']): "
+                                 "RSSMWorldModelEnv starts from both td['state'] and "
+                                 "td['belief']")
+    with pytest.raises(KeyError) as err:
+        env.reset(TensorDict({"observation": torch.randn(3, 5)}, [3]))
+    assert err.value.args[0] == ("reset(td): td has ['observation'] but neither 'state' nor "
+                                 "'belief': RSSMWorldModelEnv starts from td['state'] and "
+                                 "td['belief'] (reset() without a td starts from the zero "
+                                 "latent)")
+
+
+def test_reset_with_no_or_an_empty_td_is_the_zero_latent(wm):
+    env = RSSMWorldModelEnv(wm)
+    for td in (None, TensorDict({}, [3]), TensorDict({"done": torch.zeros(3, 1, dtype=bool)},
+                                                     [3])):
+        out = env.reset(td)
+        assert (out["state"] == 0).all() and (out["belief"] == 0).all()
+    assert env.reset(TensorDict({}, [3]))["state"].shape == (3, STATE)
+    # A reset output starts the rollout it is given to, as before.
+    start = _start((7,))
+    traj = env.rollout(3, auto_reset=False, tensordict=env.reset(start.clone()))
+    torch.testing.assert_close(traj["state"][:, 0], start["state"])
+    check_env_specs(env)

@@ -308,18 +308,36 @@ class MSPPPlanner(MPCPlannerBase):
 
     # ----------------------------------------------------------------------------------------
     # TorchRL module API
+    def _latents(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(state, belief)`` of ``td``, or a one-line ``KeyError`` naming the missing key (a
+        real env's tensordict holds observations, not latents)."""
+        state, belief = td.get(self.state_key, None), td.get(self.belief_key, None)
+        for key, value in ((self.state_key, state), (self.belief_key, belief)):
+            if value is None:
+                keys = sorted(str(k) for k in td.keys())
+                raise KeyError(
+                    f"MSPPPlanner: {key!r} is missing from the tensordict (keys: {keys}): it "
+                    "plans from the latents state/belief; on a real env wrap it with "
+                    "make_real_world_policy(world_model, planner), which filters them from the "
+                    "observations"
+                )
+        return state, belief
+
     def planning(self, td: TensorDictBase) -> torch.Tensor:
         """The action for the latents in ``td`` (MPCPlannerBase's abstract method)."""
-        action, _ = self.plan(td.get(self.state_key), td.get(self.belief_key))
+        action, _ = self.plan(*self._latents(td))
         return action
 
     def forward(
         self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs
     ) -> TensorDictBase:
-        """Writes the action (and the diagnostics) for the latents in ``tensordict``."""
-        action, metrics = self.plan(
-            tensordict.get(self.state_key), tensordict.get(self.belief_key)
-        )
+        """Writes the action (and the diagnostics) for the latents in ``tensordict``.
+
+        Raises:
+            KeyError: ``state`` or ``belief`` is missing (e.g. a real env's tensordict: wrap
+                the planner with ``make_real_world_policy(world_model, planner)``).
+        """
+        action, metrics = self.plan(*self._latents(tensordict))
         out = tensordict if tensordict_out is None else tensordict_out
         out.set(self.action_key, action)
         if self.metrics_key is not None:

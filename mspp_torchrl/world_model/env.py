@@ -19,7 +19,9 @@ class RSSMWorldModelEnv(ModelBasedEnvBase):
     The observation (and state) spec holds only what imagination needs: ``state`` and
     ``belief``. ``reset(td)`` starts from the latents in ``td`` (e.g. the posterior states of
     a training batch, any batch shape: the env is batch-unlocked); ``reset()`` without a
-    tensordict starts from the zero latent. Imagined episodes never terminate.
+    tensordict (or an empty one) starts from the zero latent. A ``td`` with a ``state`` or
+    ``belief`` of another last dim, with only one of them, or with other entries but neither
+    is an error naming the key (and both shapes). Imagined episodes never terminate.
 
     As every TorchRL env, ``reset(td)`` and ``rollout(..., tensordict=td)`` write into ``td``
     (``done``/``terminated``, ``action``, ``next``): pass
@@ -74,13 +76,43 @@ class RSSMWorldModelEnv(ModelBasedEnvBase):
     def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict
 
+    def _start_latents(self, tensordict: TensorDictBase | None
+                       ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(state, belief)`` of ``reset(td)``'s ``td``; ``None`` (the zero latent) for no
+        ``td`` or one without entries but the reset/done flags; a one-line error otherwise."""
+        if tensordict is None:
+            return None
+        keys = set(tensordict.keys())
+        if not keys & {"state", "belief"}:
+            flags = {k for k in (*self.done_keys, *self.reset_keys) if isinstance(k, str)}
+            others = sorted(str(k) for k in keys - flags)
+            if others:
+                raise KeyError(
+                    f"reset(td): td has {others} but neither 'state' nor 'belief': "
+                    "RSSMWorldModelEnv starts from td['state'] and td['belief'] (reset() "
+                    "without a td starts from the zero latent)"
+                )
+            return None
+        wm: RSSMWorldModel = self.world_model
+        latents = []
+        for key, dim in (("state", wm.state_dim), ("belief", wm.belief_dim)):
+            if key not in keys:
+                raise KeyError(f"reset(td): td has no {key!r} (it has {sorted(map(str, keys))}): "
+                               "RSSMWorldModelEnv starts from both td['state'] and td['belief']")
+            value = tensordict.get(key)
+            if value.shape[-1:] != (dim,):
+                expected = (*tensordict.batch_size, dim)
+                raise ValueError(f"reset(td): td[{key!r}] has shape {tuple(value.shape)}, "
+                                 f"expected {expected} (the world model's {key}_dim is {dim})")
+            latents.append(value)
+        return latents[0], latents[1]
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         wm: RSSMWorldModel = self.world_model
-        if tensordict is not None and "state" in tensordict.keys() and (
-            "belief" in tensordict.keys()
-        ):
+        latents = self._start_latents(tensordict)
+        if latents is not None:
             batch = tensordict.batch_size
-            state, belief = tensordict.get("state"), tensordict.get("belief")
+            state, belief = latents
         else:
             batch = tensordict.batch_size if tensordict is not None else self.batch_size
             state, belief = wm.initial(tuple(batch), self.device)

@@ -218,7 +218,15 @@ class RSSMWorldModel(nn.Module):
     def embed(self, x: torch.Tensor) -> torch.Tensor:
         """Embedding of already preprocessed observations (see
         [`preprocess`][mspp_torchrl.world_model.RSSMWorldModel.preprocess]).
+
+        Raises:
+            ValueError: the observations' trailing dims are not ``obs_shape`` (e.g.
+                ``obs_shape (4,) does not match observation (5,)``).
         """
+        tail = tuple(x.shape[max(x.ndim - len(self.obs_shape), 0):])
+        if tail != self.obs_shape:
+            raise ValueError(f"obs_shape {self.obs_shape} does not match observation {tail} "
+                             f"(observations of shape {tuple(x.shape)})")
         batch = x.shape[: x.ndim - len(self.obs_shape)]
         emb = self.encoder(x.reshape(-1, *self.obs_shape))
         return emb.reshape(*batch, self.embedding_dim)
