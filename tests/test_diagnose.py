@@ -62,8 +62,9 @@ def test_run_ablation_reproduces_the_runs_final_evaluation(diagnose, dreamer_run
     # The run's policy on its fixed evaluation episodes: exactly its own final evaluation.
     assert acting["as trained"]["returns"] == summary["final_eval"]["returns"]
     assert acting["actor i=1 alone"]["returns"] == summary["final_eval"]["returns"]  # dreamer
-    # Dreamer acts with its actor: the search size does not change its actions.
-    assert acting["planner, J8/K4"]["returns"] == summary["final_eval"]["returns"]
+    # A Dreamer run acts with its actor; its planner variants plan with CEM from N(0, I)
+    # (runs.ALGORITHMS), so a search of another size acts differently from the actor.
+    assert acting["planner, J8/K4"]["returns"] != summary["final_eval"]["returns"]
     assert set(result["references"]) == {"zero", "random", "scripted"}
     assert result["references"]["scripted"]["mean"] > result["references"]["random"]["mean"]
     check = result["contrast"]
