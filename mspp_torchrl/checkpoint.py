@@ -129,27 +129,66 @@ _REFUSED_GLOBAL = (
     re.compile(r"GLOBAL (\S+) was not an allowed global"),
     re.compile(r"unsupported GLOBAL (\S+) whose module"),
 )
+# A global a pickler writes: a dotted python name (module.qualname). Random bytes that happen to
+# start with the GLOBAL opcode name something else.
+_PYTHON_NAME = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)+")
+# What the weights-only unpickler says when a well-formed pickle asks for an object it does not
+# allow (besides a refused GLOBAL): a class it may not instantiate or build, a function it may
+# not call. Any other failure of the unpickler is bytes that are no pickle (a damaged file).
+_DISALLOWED_OBJECT = ("Can only create new object", "Can only build", "Trying to call reduce")
 
 
-def _refusal(path: Path, error: pickle.UnpicklingError) -> CheckpointError:
+def _unpickler_reason(error: pickle.UnpicklingError) -> str:
+    # torch's own wording wraps the unpickler's reason in advice to load unsafely; keep the
+    # reason only.
+    inner = error.__context__
+    reason = str(inner) if isinstance(inner, pickle.UnpicklingError) else str(error)
+    return reason.strip().splitlines()[-1] if reason.strip() else type(error).__name__
+
+
+def _refused_global(error: pickle.UnpicklingError) -> str | None:
     message = str(error)
     for pattern in _REFUSED_GLOBAL:
         found = pattern.search(message)
         if found:
-            what = f"here `{found.group(1)}`"
-            break
-    else:
-        # torch's own wording wraps the unpickler's reason in advice to load unsafely; keep the
-        # reason only.
-        inner = error.__context__
-        reason = str(inner) if isinstance(inner, pickle.UnpicklingError) else message
-        what = f"the weights-only unpickler said: {reason.strip().splitlines()[-1]}"
+            return found.group(1)
+    return None
+
+
+def _refusal(path: Path, error: pickle.UnpicklingError) -> CheckpointError:
+    found = _refused_global(error)
+    what = (f"here `{found}`" if found is not None
+            else f"the weights-only unpickler said: {_unpickler_reason(error)}")
     return CheckpointError(
         f"refused to load checkpoint {path}: it holds objects other than tensors and plain "
         f"python types (numbers, strings, None, lists, tuples, dicts) ({what}), so it was not "
         "loaded and nothing in it was executed. Checkpoints of mspp_torchrl versions that "
         "stored numpy RNG states as numpy arrays are refused the same way."
     )
+
+
+def _is_damaged(error: pickle.UnpicklingError) -> bool:
+    """Whether the unpickler failed on bytes that are no pickle (rather than on a well-formed
+    pickle that names a class or function it does not allow)."""
+    found = _refused_global(error)
+    if found is not None:
+        return _PYTHON_NAME.fullmatch(found) is None
+    return not _unpickler_reason(error).startswith(_DISALLOWED_OBJECT)
+
+
+def _damaged(path: Path, reason: str) -> CheckpointError:
+    try:
+        size = f"{path.stat().st_size:,} bytes"
+    except OSError:
+        size = "size unknown"
+    return CheckpointError(f"{path}: damaged or not a checkpoint ({size}; torch.load: {reason}); "
+                           "nothing was loaded")
+
+
+def _first_sentence(error: BaseException) -> str:
+    text = " ".join(str(error).split())
+    text = text.split(". ")[0].rstrip(".")
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
@@ -164,6 +203,10 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     an unsafe load. (The only other globals torch accepts are those the loading process itself
     registered with ``torch.serialization.add_safe_globals``; ``mspp_torchrl`` registers none.)
 
+    A file that is no ``torch.save`` output at all (truncated, overwritten, another format) is
+    reported as damaged, in one line naming it, its size and torch's reason; the refusal above
+    is kept for well-formed files that name a disallowed class or function.
+
     Args:
         path: the checkpoint file.
 
@@ -174,8 +217,10 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     Raises:
         CheckpointError: the file holds anything else, e.g. a pickled python object of another
             program, or numpy arrays (checkpoints of older versions, with numpy RNG states);
-            the message names the path and the refused global.
-        FileNotFoundError: ``path`` does not exist.
+            the message names the path and the refused global. Or the file is damaged or no
+            checkpoint (``<path>: damaged or not a checkpoint (...)``).
+        FileNotFoundError: ``path`` does not exist (``IsADirectoryError``,
+            ``PermissionError``: it cannot be opened).
 
     Examples:
         >>> import tempfile
@@ -190,13 +235,27 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         ... except CheckpointError as e:
         ...     print("old.pt" in str(e), "numpy" in str(e), "not loaded" in str(e))
         True True True
+        >>> _ = (d / "cut.pt").write_bytes((d / "ckpt.pt").read_bytes()[:100])  # truncated
+        >>> try:
+        ...     load_checkpoint(d / "cut.pt")
+        ... except CheckpointError as e:
+        ...     print(str(e).split(" (")[0].endswith("cut.pt: damaged or not a checkpoint"))
+        True
     """
     path = Path(path)
     try:
         # weights_only passed explicitly: TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD cannot override it.
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
+        if _is_damaged(e):
+            raise _damaged(path, _unpickler_reason(e)) from None
         raise _refusal(path, e) from None
+    except (FileNotFoundError, IsADirectoryError, PermissionError):
+        raise
+    except Exception as e:  # a damaged file fails anywhere in torch's reader
+        # Seen: RuntimeError (PytorchStreamReader: no zip central directory), OSError (Errno
+        # 22, a zip cut inside a record), EOFError (empty), KeyError / ValueError (text).
+        raise _damaged(path, _first_sentence(e)) from None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -212,6 +212,60 @@ def test_a_checkpoint_with_numpy_arrays_inside_is_refused(tmp_path):
         ckpt.load_checkpoint(path)
 
 
+def _good_checkpoint_bytes(tmp_path) -> bytes:
+    state = {"step": 1, "w": torch.arange(20_000.0), "rng": ckpt.rng_state()}
+    return ckpt.atomic_save(state, tmp_path / "good.pt").read_bytes()
+
+
+# Damaged files: each is one line naming the file, "damaged or not a checkpoint", its size and
+# torch's reason; never the security refusal (which is for well-formed foreign objects).
+@pytest.mark.parametrize(
+    ("damage", "reason"),
+    [
+        (lambda b: b[: len(b) // 2], "torch.load: "),
+        (lambda b: b[:-30], "RuntimeError: PytorchStreamReader failed reading zip archive: "
+                            "failed finding central directory"),
+        (lambda b: b[:10], "not a ZIP archive"),
+        (lambda b: b"", "0 bytes; torch.load: EOFError"),
+        (lambda b: np.random.default_rng(0).bytes(len(b)), "torch.load: "),
+        (lambda b: b"PK\x03\x04" + np.random.default_rng(1).bytes(4000), "torch.load: "),
+        (lambda b: b"not a checkpoint\n" * 40, "torch.load: "),
+    ],
+    ids=["truncated-half", "truncated-end", "truncated-10-bytes", "empty", "random-bytes",
+         "random-zip-magic", "text"],
+)
+def test_a_damaged_checkpoint_is_named_as_damaged_in_one_line(tmp_path, damage, reason):
+    path = tmp_path / "checkpoint.pt"
+    path.write_bytes(damage(_good_checkpoint_bytes(tmp_path)))
+    with pytest.raises(ckpt.CheckpointError) as info:
+        ckpt.load_checkpoint(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: damaged or not a checkpoint ({path.stat().st_size:,} "
+                              "bytes; torch.load: "), message
+    assert reason in message and message.endswith("); nothing was loaded")
+    assert "\n" not in message and "refused" not in message
+
+
+def test_every_cut_of_a_checkpoint_is_reported_as_damaged(tmp_path):
+    # The cuts that gave "OSError: [Errno 22] Invalid argument" (inside a zip record) too.
+    data = _good_checkpoint_bytes(tmp_path)
+    path = tmp_path / "checkpoint.pt"
+    reasons = set()
+    for cut in [*range(0, 4000, 97), *range(4000, len(data), 3001), len(data) - 1]:
+        path.write_bytes(data[:cut])
+        with pytest.raises(ckpt.CheckpointError, match="damaged or not a checkpoint") as info:
+            ckpt.load_checkpoint(path)
+        reasons.add(str(info.value).split("torch.load: ")[1].split(":")[0])
+    assert {"RuntimeError", "OSError"} <= reasons, reasons
+    path.write_bytes(data)
+    assert ckpt.load_checkpoint(path)["step"] == 1  # the whole file still loads
+
+
+def test_a_missing_checkpoint_is_still_file_not_found(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        ckpt.load_checkpoint(tmp_path / "nope.pt")
+
+
 def _draws(envs):
     return (torch.rand(4), np.random.rand(3), np.random.standard_normal(), random.random(),
             *(env.reset()["observation"] for env in envs.values()))
