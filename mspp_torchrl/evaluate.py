@@ -74,7 +74,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="mspp-eval",
         description="Evaluate a saved mspp-train run (deterministic episodes on its evaluation "
         "seed) beside reference policies on the same episodes.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     parser.add_argument("run_dir", type=Path, help="a run directory written by mspp-train")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
@@ -88,13 +88,44 @@ def _parser() -> argparse.ArgumentParser:
                         help="write the results as JSON here (an existing file is kept)")
     parser.add_argument("--no-reference", action="store_true",
                         help="skip the reference policies")
-    parser.add_argument("--device", default="cpu", help="torch device to evaluate on")
+    parser.add_argument("--device", default="cpu",
+                        help="torch device to evaluate on: auto, cpu, cuda or cuda:<n>")
     return parser
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds ``(default: ...)`` to an option's help, unless the help says it already, the
+    default is ``None`` (the help says what happens without the option) or it is a flag."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        flag = action.nargs == 0 and action.default is False
+        if flag or action.default is None or "(default:" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
+def _fail(message: str) -> int:
+    print(f"mspp-eval: {' '.join(message.split())}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
-    """The ``mspp-eval`` console script (see the module docstring); returns the exit status."""
+    """The ``mspp-eval`` console script (see the module docstring); returns the exit status.
+
+    A bad ``--device``, a directory that is not a run, a damaged or foreign ``checkpoint.pt``,
+    or a ``config.json`` that does not fit the checkpoint is one ``mspp-eval: ...`` line on
+    stderr and exit status 2 (usage errors are argparse's, also status 2).
+
+    Examples:
+        >>> import contextlib, io, tempfile
+        >>> with contextlib.redirect_stderr(io.StringIO()) as err:
+        ...     status = main([tempfile.mkdtemp(), "--device", "gpu0"])
+        >>> status, err.getvalue()
+        (2, "mspp-eval: --device='gpu0': expected 'auto', 'cpu', 'cuda' or 'cuda:<n>'\\n")
+    """
+    from mspp_torchrl.checkpoint import CheckpointError
     from mspp_torchrl.config import ConfigError
+    from mspp_torchrl.config.validation import _check_device
 
     parser = _parser()
     args = parser.parse_args(argv)
@@ -105,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     for flag, path in (("--video", args.video), ("--json", args.json)):
         if path is not None and path.exists():
             parser.error(f"{flag}={str(path)!r}: already exists (not overwritten)")
+    try:
+        _check_device(args.device)  # before loading: "--device=<value>: <why>"
+    except ConfigError as err:
+        return _fail(f"--{err}")
 
     from mspp_torchrl.diagnostics import reference_policies
     from mspp_torchrl.envs import video_fps
@@ -113,9 +148,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         run = load_run(args.run_dir, device=args.device)
-    except ConfigError as err:
-        print(f"mspp-eval: {err}", file=sys.stderr)
-        return 2
+    except (ConfigError, CheckpointError) as err:
+        return _fail(str(err))
     cfg = run.cfg
     if args.act == "actor" and run.agents is None:
         parser.error(f"--act=actor: the run {str(args.run_dir)!r} (algo=planet) has no actor")

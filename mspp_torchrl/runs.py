@@ -24,7 +24,14 @@ from typing import Any
 import torch
 from torch import nn
 
-from mspp_torchrl.config import ConfigError, TrainConfig, component_kwargs, config_from_dict
+from mspp_torchrl.config import (
+    RESUMABLE_OVERRIDES,
+    ConfigError,
+    TrainConfig,
+    component_kwargs,
+    config_from_dict,
+    config_to_dict,
+)
 
 __all__ = [
     "ALGORITHMS",
@@ -36,6 +43,7 @@ __all__ = [
     "build_run",
     "eval_seed",
     "load_run",
+    "load_weights",
     "planner_kwargs",
     "read_run_config",
     "resolve_device",
@@ -332,7 +340,18 @@ def read_run_config(run_dir: str | Path) -> TrainConfig:
     """The config saved in ``RUN_DIR/config.json``.
 
     Raises:
-        ConfigError: no readable ``config.json`` there (the message names ``run_dir``).
+        ConfigError: no readable ``config.json`` there, or one that is not a JSON object of
+            config fields (the message names ``run_dir``).
+
+    Examples:
+        >>> import tempfile
+        >>> run_dir = Path(tempfile.mkdtemp())
+        >>> _ = (run_dir / "config.json").write_text('["preset", "debug"]')
+        >>> try:
+        ...     read_run_config(run_dir)
+        ... except ConfigError as err:
+        ...     print(str(err).split(": ", 1)[1])
+        config.json is not a JSON object (it holds a list): not a config written by mspp-train
     """
     path = Path(run_dir) / "config.json"
     if not path.is_file():
@@ -341,7 +360,93 @@ def read_run_config(run_dir: str | Path) -> TrainConfig:
         values = json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise ConfigError(f"run_dir={str(run_dir)!r}: unreadable config.json: {err}") from None
+    if not isinstance(values, dict):
+        kind = {list: "a list", str: "a string", type(None): "null", bool: "a boolean"}.get(
+            type(values), "a number")
+        raise ConfigError(f"run_dir={str(run_dir)!r}: config.json is not a JSON object (it "
+                          f"holds {kind}): not a config written by mspp-train")
     return config_from_dict(values)
+
+
+#: Fields a run's checkpoint may record differently from its ``config.json`` without its weights
+#: changing shape: what ``resume=`` may change, and ``resume`` itself.
+_NOT_ARCHITECTURE = frozenset({*RESUMABLE_OVERRIDES, "resume"})
+
+
+def _shape_mismatch(module: nn.Module, state: dict[str, Any], prefix: str) -> str | None:
+    """The first parameter whose saved shape differs from the model's, or that one side lacks."""
+    own = module.state_dict()
+    for key, value in state.items():
+        if key not in own:
+            return f"{prefix}.{key} is in the checkpoint but not in the model"
+        if hasattr(value, "shape") and tuple(value.shape) != tuple(own[key].shape):
+            return (f"{prefix}.{key} has shape {list(value.shape)} in the checkpoint, "
+                    f"{list(own[key].shape)} in the model")
+    missing = [key for key in own if key not in state]
+    return f"{prefix}.{missing[0]} is missing from the checkpoint" if missing else None
+
+
+def load_weights(run: Run, saved: dict[str, Any], run_dir: str | Path) -> None:
+    """Loads a checkpoint's world model and agents into a run built from the run's config.
+
+    When the weights do not fit the model that ``config.json`` builds (e.g. an edited
+    ``hidden_dim``), the error is one line that names the run directory, the config fields that
+    differ from the config saved in the checkpoint, and the first parameter whose shape
+    differs.
+
+    Args:
+        run: the run, built with [`build_run`][mspp_torchrl.runs.build_run] from
+            ``RUN_DIR/config.json``.
+        saved: the checkpoint (from [`load_checkpoint`][mspp_torchrl.checkpoint.load_checkpoint]).
+        run_dir: the run directory (for the message).
+
+    Raises:
+        ConfigError: the checkpoint holds no weights of ``mspp-train``, or they do not fit the
+            model (``run_dir=...: config.json does not match checkpoint.pt: ...``).
+
+    Examples:
+        >>> from mspp_torchrl.config import make_config
+        >>> trained = build_run(make_config("debug"), envs=False)
+        >>> saved = {"world_model": trained.world_model.state_dict(),
+        ...          "agents": trained.agents.state_dict(),
+        ...          "config": config_to_dict(trained.cfg)}
+        >>> load_weights(build_run(make_config("debug"), envs=False), saved, "runs/r")
+        >>> edited = build_run(make_config("debug", hidden_dim=64), envs=False)
+        >>> try:
+        ...     load_weights(edited, saved, "runs/r")
+        ... except ConfigError as err:
+        ...     print(str(err).split(": ", 1)[0], "|", str(err).split(": ")[2].split(" (")[0])
+        run_dir='runs/r' | hidden_dim=64 in config.json, 32 in the checkpoint
+    """
+    where = f"run_dir={str(run_dir)!r}"
+    parts = [("world_model", run.world_model)]
+    if run.agents is not None:
+        parts.append(("agents", run.agents))
+    for name, _ in parts:
+        if not isinstance(saved, dict) or not isinstance(saved.get(name), dict):
+            raise ConfigError(f"{where}: {CHECKPOINT_NAME} holds no {name!r} weights: not a "
+                              "checkpoint written by mspp-train")
+    try:
+        for name, module in parts:
+            module.load_state_dict(saved[name])
+    except RuntimeError:
+        pass
+    else:
+        return
+    # Which config fields disagree (the checkpoint saves its run's config), and where.
+    differ = []
+    recorded = saved.get("config")
+    if isinstance(recorded, dict):
+        current = config_to_dict(run.cfg)
+        differ = [f"{key}={current[key]!r} in config.json, {recorded[key]!r} in the checkpoint"
+                  for key in current
+                  if key not in _NOT_ARCHITECTURE and key in recorded
+                  and current[key] != recorded[key]]
+    shape = next((found for name, module in parts
+                  if (found := _shape_mismatch(module, saved[name], name)) is not None), None)
+    what = "; ".join(differ) or "the weights do not fit the model config.json builds"
+    raise ConfigError(f"{where}: config.json does not match {CHECKPOINT_NAME}: {what}"
+                      + (f" ({shape})" if shape else ""))
 
 
 def load_run(run_dir: str | Path, *, envs: bool = True,
@@ -364,8 +469,13 @@ def load_run(run_dir: str | Path, *, envs: bool = True,
         The [`Run`][mspp_torchrl.runs.Run], with ``run_dir`` and ``checkpoint`` set.
 
     Raises:
-        ConfigError: not a run directory, or no checkpoint in it (the message names
-            ``run_dir``).
+        ConfigError: not a run directory, no checkpoint in it, a ``config.json`` whose model
+            does not fit the checkpoint's weights (see
+            [`load_weights`][mspp_torchrl.runs.load_weights]), or a ``device`` that is no
+            torch device here (the message names ``run_dir`` or ``device``).
+        CheckpointError: a damaged ``checkpoint.pt``, or one holding objects other than
+            tensors and plain data (the message names the file; see
+            [`load_checkpoint`][mspp_torchrl.checkpoint.load_checkpoint]).
 
     Examples:
         >>> import tempfile
@@ -380,7 +490,11 @@ def load_run(run_dir: str | Path, *, envs: bool = True,
         (250, 250)
     """
     from mspp_torchrl.checkpoint import load_checkpoint
+    from mspp_torchrl.config.validation import _check_device
 
+    if device is not None:
+        _check_device(str(device))  # "device=<value>: <why>" before anything is read
+        device = resolve_device(str(device))
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
     path = run_dir / CHECKPOINT_NAME
@@ -389,9 +503,11 @@ def load_run(run_dir: str | Path, *, envs: bool = True,
                           "stopped before its first checkpoint)")
     saved = load_checkpoint(path)
     run = build_run(cfg, envs=envs, device=device)
-    run.world_model.load_state_dict(saved["world_model"])
-    if run.agents is not None:
-        run.agents.load_state_dict(saved["agents"])
+    try:
+        load_weights(run, saved, run_dir)
+    except ConfigError:
+        run.close()
+        raise
     run.world_model.eval()
     if run.agents is not None:
         run.agents.eval()
