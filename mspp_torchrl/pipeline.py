@@ -372,6 +372,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"mspp-train: invalid configuration: {err}", file=sys.stderr)
         return EXIT_CONFIG
+    except ckpt.CheckpointError as err:  # resume=RUN_DIR: a damaged or foreign checkpoint.pt
+        print(f"mspp-train: {err}", file=sys.stderr)
+        return EXIT_CONFIG
     except NonFiniteError as err:
         print(f"mspp-train: {err}", file=sys.stderr)
         return EXIT_NON_FINITE

@@ -31,7 +31,7 @@ from mspp_torchrl import checkpoint as ckpt
 from mspp_torchrl.config import ConfigError, TrainConfig, config_to_dict, default_run_name
 from mspp_torchrl.envs import video_fps
 from mspp_torchrl.evaluate import evaluate_run
-from mspp_torchrl.runs import CHECKPOINT_NAME, Run
+from mspp_torchrl.runs import CHECKPOINT_NAME, Run, load_weights
 
 __all__ = ["LoopState", "Phase", "Session", "open_run_dir", "restore", "seed_everything"]
 
@@ -416,9 +416,7 @@ def restore(run: Run, saved: dict[str, Any], optimizers, replay, run_dir: Path) 
 
     Rows the CSV logs gained after the checkpoint are cut back; returns the loop counters.
     """
-    run.world_model.load_state_dict(saved["world_model"])
-    if run.agents is not None:
-        run.agents.load_state_dict(saved["agents"])
+    load_weights(run, saved, run_dir)  # a config.json that does not fit: one line, exit 2
     for name, opt in optimizers.items():
         opt.load_state_dict(saved["optimizers"][name])
     ckpt.load_replay_state(replay, saved["replay"], root=run_dir)

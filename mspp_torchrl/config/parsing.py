@@ -208,6 +208,9 @@ def _resume_config(explicit: dict[str, Any]) -> TrainConfig:
         saved = json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise _fail("resume", str(run_dir), f"unreadable config.json: {_first_line(err)}") from None
+    if not isinstance(saved, dict):
+        raise _fail("resume", str(run_dir), f"config.json is not a JSON object (it holds a "
+                    f"{type(saved).__name__}): not a config written by mspp-train")
     # Overrides that repeat the saved value are harmless; any other change is refused.
     extra = sorted(
         k for k in set(explicit) - {"resume", *RESUMABLE_OVERRIDES}
