@@ -5,9 +5,14 @@ Usage::
     mspp-plot RUN_DIR [RUN_DIR ...] [-o OUT.png] [--metric NAME] [--title T] [--grid K]
 
 Each ``RUN_DIR`` is a run directory (with ``metrics/scalars/*.csv``) or a folder whose
-immediate sub-folders are run directories (e.g. ``runs/``). Exit status: 0 on success, 2 on
-bad input (a missing directory, a directory without scalars, a metric no run has), reported
-as one ``mspp-plot: error: ...`` line on stderr.
+immediate sub-folders are run directories (e.g. ``runs/``). Runs are grouped by everything that
+makes them comparable: algo, env and every config field but the bookkeeping ones (seed, name,
+device, ...; see [`aggregate_runs`][mspp_torchrl.reporting.aggregate_runs]), so a debug-preset
+run and a cpu-preset run never share a curve. The grouping is printed, one line per curve (its
+label, as in the legend, its runs and seeds, and its preset, frame skip and budget), then the
+output path. Exit status: 0 on success, 2 on bad input (a missing directory, a directory
+without scalars, a metric no run has), reported as one ``mspp-plot: error: ...`` line on
+stderr.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from mspp_torchrl.reporting import EVAL_MEAN, find_scalars_dir, plot_runs
+from mspp_torchrl.reporting import EVAL_MEAN, aggregate_runs, find_scalars_dir, plot_runs
 
 __all__ = ["main"]
 
@@ -32,9 +37,11 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,
         description=(
-            "Overlay training runs as mean +- std (population std across seeds) per algorithm, "
-            "x = environment steps. Runs are grouped by the algo (and env) recorded in "
-            "summary.json / config.json, or parsed from <env>_<algo>_seed<seed>_<stamp>."
+            "Overlay training runs as mean +- std (population std across seeds) per group of "
+            "comparable runs, x = environment steps. Runs are grouped by algo, env and every "
+            "config field but bookkeeping ones such as seed (from summary.json / config.json; "
+            "algo, env and seed also from <env>_<algo>_seed<seed>_<stamp>); the grouping is "
+            "printed."
         ),
     )
     parser.add_argument(
@@ -103,8 +110,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         ...         logger.log_scalar("eval/return_mean", step + seed, step=step)
         >>> with contextlib.redirect_stdout(io.StringIO()) as printed:
         ...     status = main([str(root), "-o", str(root / "fig.png")])
-        >>> status, printed.getvalue().strip() == str(root / "fig.png")
+        >>> lines = printed.getvalue().splitlines()
+        >>> status, lines[-1] == str(root / "fig.png")
         (0, True)
+        >>> print("\\n".join(lines[:-1]))
+        mspp-plot: 2 runs in 1 curve of eval/return_mean (grouped by algo, env and config):
+          mspp: 2 runs (seeds 0, 1); preset=?, frame_skip=?, total_env_steps=?
         >>> with contextlib.redirect_stderr(io.StringIO()) as errors:
         ...     status = main([str(root / "missing")])
         >>> status, errors.getvalue().count("\\n")
@@ -124,8 +135,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = " ".join(str(err).split())
         print(f"{PROG}: error: {message}", file=sys.stderr)
         return 2
+    print(_grouping(runs, args.metric, args.grid))
     print(out)
     return 0
+
+
+def _grouping(runs: Sequence[Path], metric: str, grid: int | None) -> str:
+    """What was grouped: a header, then one line per curve (its label, runs, settings)."""
+    curves = aggregate_runs(runs, name=metric, grid=grid)
+    used = sum(len(curve.attrs["runs"]) for curve in curves.values())
+    left = len(runs) - used
+    header = (f"{PROG}: {used} run{'s' if used != 1 else ''} in {len(curves)} "
+              f"curve{'s' if len(curves) != 1 else ''} of {metric} (grouped by algo, env and "
+              "config)" + (f"; {left} without {metric} left out" if left else "") + ":")
+    return "\n".join([header, *(f"  {curve.attrs['description']}" for curve in curves.values())])
 
 
 if __name__ == "__main__":

@@ -438,7 +438,12 @@ def test_cli_good_input(tmp_path, capsys):
     out = tmp_path / "fig.png"
     runs = [str(p) for p in sorted(root.iterdir())]
     assert plot_main([*runs, "-o", str(out), "--title", "T"]) == 0
-    assert capsys.readouterr().out.strip() == str(out)
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[-1] == str(out) and printed[0].startswith("mspp-plot: 4 runs in 2 curves")
+    assert printed[1:3] == ["  dreamer: 2 runs (seeds 0, 1); preset=?, frame_skip=?, "
+                            "total_env_steps=?",
+                            "  mspp: 2 runs (seeds 0, 1); preset=?, frame_skip=?, "
+                            "total_env_steps=?"]
     _assert_png(out)
     # a parent folder expands to its run sub-folders; --metric and --grid
     out2 = tmp_path / "train.png"
@@ -530,3 +535,81 @@ def test_aggregate_by_labels_and_plot_with_references(tmp_path):
     path = reporting.plot_runs(runs, tmp_path / "fig.png", labels=["p", "p", "t", "t"],
                                references={"zero action": 15.0, "random": 5.0})
     _assert_png(path)
+
+
+# -- grouping: runs are grouped by everything that makes them comparable -------------------------
+def _configured_run(root: Path, dirname: str, values: list[float], **config) -> Path:
+    from mspp_torchrl.config import config_to_dict, make_config
+
+    run = _make_run(root, dirname, {"eval/return_mean": list(zip([0, 100], values))})
+    preset = config.pop("preset", "debug")
+    (run / "config.json").write_text(json.dumps(config_to_dict(make_config(preset, **config))))
+    return run
+
+
+def test_runs_that_differ_only_in_seed_and_bookkeeping_form_one_group(tmp_path):
+    a = _configured_run(tmp_path, "a", [1.0, 1.0], seed=0, name="a", device="cpu")
+    b = _configured_run(tmp_path, "b", [3.0, 5.0], seed=1, name="b", num_threads=2,
+                        progress=True, eval_every=5, runs_root="elsewhere")
+    curves = aggregate_runs([a, b])
+    assert list(curves) == ["mspp"]
+    curve = curves["mspp"]
+    assert curve["mean"].tolist() == [2.0, 3.0] and curve["std"].tolist() == [1.0, 2.0]
+    assert curve["n"].tolist() == [2, 2]
+    assert curve.attrs["runs"] == [a, b] and curve.attrs["seeds"] == [0, 1]
+    assert curve.attrs["fields"] == {}
+    assert curve.attrs["description"] == (
+        "mspp: 2 runs (seeds 0, 1); preset=debug, frame_skip=8, total_env_steps=750")
+
+
+def test_a_debug_run_and_a_cpu_run_of_one_algo_never_merge(tmp_path):
+    # The case: one "mspp (n=1)" curve from 184 to 948 that no run produced.
+    debug = _configured_run(tmp_path, "debug", [184.0, 200.0], preset="debug")
+    demo = _configured_run(tmp_path, "demo", [900.0, 948.0], preset="cpu")
+    curves = aggregate_runs([debug, demo])
+    # The fields that only follow the preset (batch size, budget, ...) are said by it.
+    assert list(curves) == ["mspp, preset=cpu", "mspp, preset=debug"]
+    assert curves["mspp, preset=debug"]["mean"].tolist() == [184.0, 200.0]
+    assert curves["mspp, preset=cpu"]["mean"].tolist() == [900.0, 948.0]
+    assert [c["n"].tolist() for c in curves.values()] == [[1, 1], [1, 1]]
+    assert curves["mspp, preset=cpu"].attrs["fields"] == {"preset": "cpu"}
+    # Another seed of the debug run joins its group only.
+    again = _configured_run(tmp_path, "debug1", [186.0, 204.0], preset="debug", seed=1)
+    curves = aggregate_runs([debug, demo, again])
+    assert curves["mspp, preset=debug"]["mean"].tolist() == [185.0, 202.0]
+    assert curves["mspp, preset=cpu"]["mean"].tolist() == [900.0, 948.0]
+
+
+def test_a_field_changed_within_a_preset_splits_and_names_itself(tmp_path):
+    runs = [_configured_run(tmp_path, "a", [1.0, 2.0]),
+            _configured_run(tmp_path, "b", [3.0, 4.0], hidden_dim=64),
+            _configured_run(tmp_path, "c", [5.0, 6.0], frame_skip=2, total_env_steps=500),
+            _configured_run(tmp_path, "d", [7.0, 8.0], algo="dreamer")]
+    curves = aggregate_runs(runs)
+    assert sorted(curves) == [
+        "dreamer, frame_skip=8, total_env_steps=750, hidden_dim=32",
+        "mspp, frame_skip=2, total_env_steps=500, hidden_dim=32",
+        "mspp, frame_skip=8, total_env_steps=750, hidden_dim=32",
+        "mspp, frame_skip=8, total_env_steps=750, hidden_dim=64",
+    ]
+    assert curves["mspp, frame_skip=8, total_env_steps=750, hidden_dim=64"]["mean"].tolist() == [
+        3.0, 4.0]
+    # labels= still overrides the grouping.
+    assert list(aggregate_runs(runs, labels=["x"] * 4)) == ["x"]
+
+
+def test_mspp_plot_prints_what_it_grouped(tmp_path, capsys):
+    debug = [_configured_run(tmp_path, f"d{s}", [1.0 + s, 2.0], seed=s) for s in (0, 1)]
+    cpu = _configured_run(tmp_path, "cpu", [900.0, 948.0], preset="cpu")
+    no_eval = _make_run(tmp_path, "no_eval", {"train/episode_return": [(0, 1.0)]})
+    out = tmp_path / "fig.png"
+    assert plot_main([*map(str, [*debug, cpu, no_eval]), "-o", str(out)]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "mspp-plot: 3 runs in 2 curves of eval/return_mean (grouped by algo, env and config); "
+        "1 without eval/return_mean left out:",
+        "  mspp, preset=cpu: 1 run (seed 0); preset=cpu, frame_skip=8, total_env_steps=12500",
+        "  mspp, preset=debug: 2 runs (seeds 0, 1); preset=debug, frame_skip=8, "
+        "total_env_steps=750",
+        str(out),
+    ]
+    _assert_png(out)

@@ -17,6 +17,7 @@ import pandas as pd
 __all__ = [
     "EVAL_MEAN",
     "EVAL_STD",
+    "NOT_GROUPED",
     "TOPK_PREFIX",
     "TRAIN_RETURN",
     "PathLike",
@@ -33,6 +34,20 @@ TRAIN_RETURN = "train/episode_return"
 EVAL_MEAN = "eval/return_mean"
 EVAL_STD = "eval/return_std"
 TOPK_PREFIX = "plan/topk_share_"
+
+#: Config fields that never split runs into groups: bookkeeping (where and how a run was run, and
+#: how often it was evaluated or saved), not what was trained. Every other field of a run's
+#: config (``summary.json``'s, else ``config.json``) does.
+NOT_GROUPED = frozenset({
+    "seed", "name", "runs_root", "resume", "stop_after_episodes", "progress", "num_threads",
+    "device", "logger", "video", "checkpoint_every", "eval_every", "eval_episodes", "compile",
+    "deterministic", "collector", "num_workers", "envs_per_worker", "ray_address",
+})
+# Shown first in a group's label, in this order, when they tell groups apart.
+_FIRST_FIELDS = ("preset", "frame_skip", "total_env_steps", "from_pixels")
+# What a group's description always states (the rest of the config is what the preset sets).
+_DESCRIBED = ("preset", "frame_skip", "total_env_steps")
+_MISSING = "?"
 
 _RUN_NAME = re.compile(r"^(?P<env>.+)_(?P<algo>[^_]+)_seed(?P<seed>\d+)(?:_(?P<stamp>.*))?$")
 
@@ -263,6 +278,93 @@ def _group_key(algo: str, env: str, single_env: bool) -> str:
     return algo if single_env else f"{algo} [{env}]"
 
 
+def _run_config(run_dir: Path) -> dict[str, Any]:
+    """A run's config: ``summary.json``'s (the last session's), else ``config.json``."""
+    for name in ("summary.json", "config.json"):
+        data = _read_json(run_dir / name)
+        if isinstance(data, Mapping):
+            config = data.get("config") if isinstance(data.get("config"), Mapping) else data
+            if name == "config.json" or config is not data:
+                return dict(config)
+    return {}
+
+
+def _show(value: Any) -> str:
+    """A config value as on the ``mspp-train`` command line (``true``, ``[1,2]``, ``debug``)."""
+    if isinstance(value, str):
+        return value
+    return json.dumps(value, separators=(",", ":"))
+
+
+def _frozen(value: Any) -> Any:
+    return json.dumps(value, sort_keys=True) if isinstance(value, list | dict) else value
+
+
+def _group_runs(run_dirs: Sequence[PathLike]) -> list[dict[str, Any]]:
+    """Runs grouped by algo, env and every config field outside `NOT_GROUPED`, with labels.
+
+    Returns one ``{"label", "algo", "env", "runs", "seeds", "index", "fields", "settings"}`` per
+    group, in first-seen order (``index``: the positions of its runs in ``run_dirs``;
+    ``fields``: the config fields that tell it from the other groups, its label;
+    ``settings``: its ``preset``, ``frame_skip`` and ``total_env_steps``, ``"?"`` where a run
+    has no config).
+    """
+    entries = []
+    for run_dir in run_dirs:
+        info = run_info(run_dir)
+        config = {k: v for k, v in _run_config(Path(run_dir)).items()
+                  if k not in NOT_GROUPED and k not in ("algo", "env")}
+        entries.append((Path(run_dir), info, config))
+    order: list[str] = []  # field names, first-seen order, the usual ones first
+    for _, _, config in entries:
+        order += [k for k in config if k not in order]
+    order = [k for k in _FIRST_FIELDS if k in order] + [k for k in order if k not in _FIRST_FIELDS]
+    groups: dict[tuple, dict[str, Any]] = {}
+    for i, (run_dir, info, config) in enumerate(entries):
+        values = tuple(_frozen(config.get(k, _MISSING)) for k in order)
+        group = groups.setdefault((info["algo"], info["env"], values), {
+            "algo": info["algo"], "env": info["env"], "runs": [], "seeds": [], "index": [],
+            "values": dict(zip(order, (config.get(k, _MISSING) for k in order))),
+        })
+        group["runs"].append(run_dir)
+        group["seeds"].append(info["seed"])
+        group["index"].append(i)
+    found = list(groups.values())
+    # The fields that tell groups apart; those that only follow the preset (one value per
+    # preset among these groups) are said by the preset alone.
+    differ = [k for k in order if len({_frozen(g["values"][k]) for g in found}) > 1]
+    if "preset" in differ:
+        def follows_preset(key: str) -> bool:
+            per_preset: dict[Any, set] = {}
+            for g in found:
+                per_preset.setdefault(_frozen(g["values"]["preset"]), set()).add(
+                    _frozen(g["values"][key]))
+            return all(len(v) == 1 for v in per_preset.values())
+
+        differ = ["preset", *(k for k in differ if k != "preset" and not follows_preset(k))]
+    single_env = len({g["env"] for g in found}) <= 1
+    for g in found:
+        g["fields"] = {k: g["values"][k] for k in differ}
+        g["settings"] = {k: g["values"].get(k, _MISSING) for k in _DESCRIBED}
+        label = _group_key(g["algo"], g["env"], single_env)
+        g["label"] = ", ".join([label, *(f"{k}={_show(v)}" for k, v in g["fields"].items())])
+        del g["values"]
+    seen: dict[str, int] = {}
+    for g in found:  # labels stay unique (e.g. a field some runs lack, shown as "?")
+        seen[g["label"]] = seen.get(g["label"], 0) + 1
+        if seen[g["label"]] > 1:
+            g["label"] += f" #{seen[g['label']]}"
+    return found
+
+
+def _describe(label: str, curve: pd.DataFrame) -> str:
+    runs, seeds = curve.attrs["runs"], curve.attrs["seeds"]
+    seen = ", ".join("?" if s is None else str(s) for s in seeds)
+    settings = ", ".join(f"{k}={_show(v)}" for k, v in curve.attrs["settings"].items())
+    return (f"{label}: {len(runs)} run{'s' if len(runs) != 1 else ''} "
+            f"(seed{'s' if len(seeds) != 1 else ''} {seen}); {settings}")
+
+
 def _resolve_grid(grid: int | Sequence[float] | np.ndarray | None, steps: list[np.ndarray]):
     if grid is None:
         return np.unique(np.concatenate(steps))
@@ -285,10 +387,18 @@ def aggregate_runs(
     grid: int | Sequence[float] | np.ndarray | None = None,
     labels: Sequence[str] | None = None,
 ) -> dict[str, pd.DataFrame]:
-    """Mean and standard deviation of one scalar across seeds, per algorithm (and env).
+    """Mean and standard deviation of one scalar across seeds, per group of comparable runs.
 
-    Runs are grouped by ``algo`` (from [`run_info`][mspp_torchrl.reporting.run_info]); when the
-    runs cover more than one env, by algo and env. In each group every run's curve is linearly
+    Runs are grouped by everything that makes them comparable: ``algo`` and ``env`` (from
+    [`run_info`][mspp_torchrl.reporting.run_info]) and every field of their config
+    (``summary.json``'s, else ``config.json``) but the bookkeeping ones of
+    ``mspp_torchrl.reporting.scalars.NOT_GROUPED`` (seed, name, device, ...): runs
+    that differ only in their seed form one group, a ``preset=debug`` run never joins a
+    ``preset=cpu`` one, nor a run with another ``frame_skip`` or ``total_env_steps``. A
+    group's key is its algo (``"<algo> [<env>]"`` when the runs cover several envs), then the
+    fields that tell it from the other groups, e.g. ``"mspp, preset=debug"`` (fields that only
+    follow the preset are not repeated). Runs without a config group by algo and env alone.
+    In each group every run's curve is linearly
     interpolated (``numpy.interp``) onto a common step grid, **only within that run's own step
     range** (no extrapolation: a run that stopped early does not count past its last step),
     then ``mean``, ``std`` and ``n`` are taken over the runs covering each grid point.
@@ -305,12 +415,16 @@ def aggregate_runs(
             steps themselves (sorted and deduplicated). Grid points that no run covers are
             dropped.
         labels: one group label per run directory (e.g. an ablation's variant names) instead
-            of the algo; runs with the same label are aggregated together.
+            of the grouping above; runs with the same label are aggregated together.
 
     Returns:
-        ``{key: DataFrame(step, mean, std, n)}`` in sorted key order, where ``key`` is the algo
-        (one env) or ``"<algo> [<env>]"`` (several envs), or the given label; ``step`` is
-        float64, ``n`` int64. Empty if no run has the scalar.
+        ``{key: DataFrame(step, mean, std, n)}`` in sorted key order, where ``key`` is the
+        group's label (above) or the given label; ``step`` is float64, ``n`` int64. Each
+        frame's ``attrs`` say what was grouped: ``runs`` (the run directories with rows for
+        ``name``), ``seeds``, ``fields`` (the config fields in the label), ``settings`` (the
+        group's ``preset``, ``frame_skip`` and ``total_env_steps``; ``"?"`` without a config)
+        and ``description``, one line such as ``"mspp, preset=debug: 2 runs (seeds 0, 1);
+        preset=debug, frame_skip=8, total_env_steps=250"``. Empty if no run has the scalar.
 
     Examples:
         >>> import tempfile
@@ -328,12 +442,21 @@ def aggregate_runs(
         >>> curve = aggregate_runs(runs, grid=[0, 50, 100])["mspp"]
         >>> curve.values.tolist()
         [[0.0, 1.0, 1.0, 2.0], [50.0, 2.0, 1.0, 2.0], [100.0, 3.0, 1.0, 2.0]]
+        >>> for run, preset in zip(runs, ["debug", "cpu"]):  # two presets: never one curve
+        ...     _ = (run / "config.json").write_text(json.dumps(
+        ...         {"algo": "mspp", "preset": preset, "seed": 0, "frame_skip": 8}))
+        >>> curves = aggregate_runs(runs)
+        >>> sorted(curves)
+        ['mspp, preset=cpu', 'mspp, preset=debug']
+        >>> curves["mspp, preset=debug"].attrs["description"]
+        'mspp, preset=debug: 1 run (seed 0); preset=debug, frame_skip=8, total_env_steps=?'
     """
     run_dirs = list(run_dirs)
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"labels must have one entry per run directory ({len(run_dirs)}), "
                          f"got {len(labels)}")
-    runs = []
+    # The runs with rows for the scalar, then their groups (the grouping is of what is plotted).
+    kept_dirs, kept_curves, kept_labels = [], [], []
     for k, run_dir in enumerate(run_dirs):
         series = read_scalars(run_dir).get(name)
         if series is None:
@@ -341,14 +464,22 @@ def aggregate_runs(
         steps, values = _clean_curve(series)
         if steps.size == 0:
             continue
-        info = run_info(run_dir)
-        algo = info["algo"] if labels is None else labels[k]
-        env = info["env"] if labels is None else ""
-        runs.append((algo, env, steps, values))
-    single_env = len({env for _, env, _, _ in runs}) <= 1
-    groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-    for algo, env, steps, values in runs:
-        groups.setdefault(_group_key(algo, env, single_env), []).append((steps, values))
+        kept_dirs.append(Path(run_dir))
+        kept_curves.append((steps, values))
+        kept_labels.append(None if labels is None else labels[k])
+    if labels is None:
+        found = _group_runs(kept_dirs)
+    else:  # one group per label, in first-seen order
+        by_label: dict[str, dict[str, Any]] = {}
+        for i, (label, run_dir) in enumerate(zip(kept_labels, kept_dirs)):
+            group = by_label.setdefault(label, {"label": label, "runs": [], "seeds": [],
+                                                "index": [], "fields": {}, "settings": {}})
+            group["runs"].append(run_dir)
+            group["seeds"].append(run_info(run_dir)["seed"])
+            group["index"].append(i)
+        found = list(by_label.values())
+    groups = {group["label"]: [kept_curves[i] for i in group["index"]] for group in found}
+    members = {group["label"]: group for group in found}
     out = {}
     for key in sorted(groups):
         curves = groups[key]
@@ -367,4 +498,8 @@ def aggregate_runs(
         out[key] = pd.DataFrame(
             {"step": points, "mean": mean, "std": std, "n": n.astype(np.int64)}
         )
+        kept = members[key]
+        out[key].attrs = {"runs": kept["runs"], "seeds": kept["seeds"],
+                          "fields": kept["fields"], "settings": kept["settings"]}
+        out[key].attrs["description"] = _describe(key, out[key])
     return out
