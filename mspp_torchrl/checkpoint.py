@@ -11,10 +11,10 @@ What a training checkpoint holds (see [`mspp_torchrl.pipeline`][mspp_torchrl.pip
 and optimiser state dicts, the replay ([`replay_state`][mspp_torchrl.checkpoint.replay_state]),
 every RNG ([`rng_state`][mspp_torchrl.checkpoint.rng_state]: torch CPU and CUDA, numpy's global,
 python ``random``, and each env's own initial-state sampler via
-[`env_rng_state`][mspp_torchrl.checkpoint.env_rng_state]), the loop counters, and the byte length of
-every CSV log file ([`log_positions`][mspp_torchrl.checkpoint.log_positions]) so that a resumed run
-truncates them back ([`truncate_logs`][mspp_torchrl.checkpoint.truncate_logs]) before appending,
-leaving no duplicated rows.
+[`env_rng_state`][mspp_torchrl.envs.env_rng_state]), the loop counters, and the byte length
+of every CSV log file ([`log_positions`][mspp_torchrl.checkpoint.log_positions]) so that a
+resumed run truncates them back ([`truncate_logs`][mspp_torchrl.checkpoint.truncate_logs])
+before appending, leaving no duplicated rows.
 
 Replays: a state (in-memory) replay is saved whole with TorchRL's ``rb.state_dict()``. A
 pixel replay's ``LazyMemmapStorage`` already lives on disk inside the run directory; the
@@ -31,7 +31,7 @@ types and torch's own dtypes/devices/sizes, and calls nothing else named in the 
 checkpoint from someone else cannot run code when it is loaded. numpy RNG states (numpy arrays
 inside, which only numpy's unpickling hooks could rebuild) are stored as python numbers and
 converted back exactly by [`set_rng_state`][mspp_torchrl.checkpoint.set_rng_state] /
-[`set_env_rng_state`][mspp_torchrl.checkpoint.set_env_rng_state]. A file holding anything else
+[`set_env_rng_state`][mspp_torchrl.envs.set_env_rng_state]. A file holding anything else
 (another program's objects, or a checkpoint of an older ``mspp_torchrl`` with numpy arrays
 inside) is refused with [`CheckpointError`][mspp_torchrl.checkpoint.CheckpointError]; there is
 no unsafe fallback.
@@ -56,14 +56,12 @@ if TYPE_CHECKING:
 __all__ = [
     "CheckpointError",
     "atomic_save",
-    "env_rng_state",
     "flush_memmap",
     "load_checkpoint",
     "load_replay_state",
     "log_positions",
     "replay_state",
     "rng_state",
-    "set_env_rng_state",
     "set_rng_state",
     "truncate_logs",
 ]
@@ -265,39 +263,6 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 # The package is imported inside the functions: this file loads alone (tests/test_checkpoint.py).
 
 
-def env_rng_state(env: EnvBase) -> dict[str, Any]:
-    """The env's own random state as plain python values: the same function as
-    [`mspp_torchrl.envs.env_rng_state`][mspp_torchrl.envs.env_rng_state] (the base env's
-    ``get_rng_state()``), kept under this name for older callers.
-
-    Examples:
-        >>> from mspp_torchrl.envs import make_env
-        >>> env = make_env("dmc:cartpole-balance", seed=0)
-        >>> state = env_rng_state(env)
-        >>> first = env.reset()["observation"]
-        >>> set_env_rng_state(env, state)
-        >>> bool((env.reset()["observation"] == first).all())
-        True
-        >>> env.close()
-    """
-    from mspp_torchrl import envs
-
-    return envs.env_rng_state(env)
-
-
-def set_env_rng_state(env: EnvBase, state: dict[str, Any]) -> None:
-    """Restores [`env_rng_state`][mspp_torchrl.checkpoint.env_rng_state] output: the same
-    function as [`mspp_torchrl.envs.set_env_rng_state`][mspp_torchrl.envs.set_env_rng_state].
-
-    Args:
-        env: an env of ``make_env`` of the same kind (DMC or Gymnasium) as the saved one.
-        state: the saved state, as returned or as loaded from a checkpoint.
-    """
-    from mspp_torchrl import envs
-
-    envs.set_env_rng_state(env, state)
-
-
 def rng_state(envs: dict[str, EnvBase] | None = None) -> dict[str, Any]:
     """Every RNG state: torch (CPU, all CUDA devices), numpy global, ``random``, envs.
 
@@ -307,7 +272,7 @@ def rng_state(envs: dict[str, EnvBase] | None = None) -> dict[str, Any]:
 
     Args:
         envs: named envs whose own RNGs are saved too
-            ([`env_rng_state`][mspp_torchrl.checkpoint.env_rng_state]).
+            ([`env_rng_state`][mspp_torchrl.envs.env_rng_state]).
 
     Examples:
         >>> state = rng_state()
@@ -317,6 +282,7 @@ def rng_state(envs: dict[str, EnvBase] | None = None) -> dict[str, Any]:
         >>> bool((a[0] == b[0]).all()) and a[1:] == b[1:]
         True
     """
+    from mspp_torchrl.envs import env_rng_state
     from mspp_torchrl.rng import to_plain
 
     return {
@@ -336,6 +302,7 @@ def set_rng_state(state: dict[str, Any], envs: dict[str, EnvBase] | None = None)
         state: the saved state, as returned or as loaded from a checkpoint.
         envs: the envs to restore, under the names they were saved with.
     """
+    from mspp_torchrl.envs import set_env_rng_state
     from mspp_torchrl.rng import from_plain
 
     torch.set_rng_state(state["torch"])

@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDict
 
 from mspp_torchrl import checkpoint as ckpt
-from mspp_torchrl.envs import make_env
+from mspp_torchrl.envs import env_rng_state, make_env, set_env_rng_state
 from mspp_torchrl.replay import make_sequence_replay, sample_sequences
 
 WRITER = textwrap.dedent(
@@ -95,10 +95,10 @@ def test_gym_env_rng_round_trip():
     pytest.importorskip("gymnasium")
     env = make_env("gym:HalfCheetah-v5", seed=5)
     env.reset()
-    state = ckpt.env_rng_state(env)
+    state = env_rng_state(env)
     first = env.reset()["observation"]
     env.reset()
-    ckpt.set_env_rng_state(env, state)
+    set_env_rng_state(env, state)
     assert torch.equal(env.reset()["observation"], first)
     env.close()
 
@@ -349,12 +349,13 @@ def _holds_numpy(obj) -> bool:
 def test_one_env_rng_state_api_in_the_checkpoint_format(tmp_path):
     from mspp_torchrl import envs
 
-    # checkpoint's names are the envs functions, not a second format.
-    assert ckpt.env_rng_state.__module__ == "mspp_torchrl.checkpoint"
+    # One API (the envs functions, the env's own methods): checkpoint has no second one.
+    assert not hasattr(ckpt, "env_rng_state") and not hasattr(ckpt, "set_env_rng_state")
     env = make_env("dmc:cartpole-balance", seed=4)
     env.reset()
     state = envs.env_rng_state(env)
-    assert state == ckpt.env_rng_state(env) == envs.base_env(env).get_rng_state()
+    assert state == envs.base_env(env).get_rng_state()
+    assert ckpt.rng_state({"train": env})["envs"]["train"] == state
     # Plain python values only: the weights-only loader reads it back, exactly.
     assert state["kind"] == "dmc" and not _holds_numpy(state)
     ckpt.atomic_save({"env": state}, tmp_path / "c.pt")
@@ -366,7 +367,7 @@ def test_one_env_rng_state_api_in_the_checkpoint_format(tmp_path):
     # The numpy form (RandomState.get_state() itself) is accepted as well.
     raw = {"kind": "dmc", "state": envs.dm_control_env(env).task._random.get_state()}
     second = env.reset()["observation"]
-    ckpt.set_env_rng_state(env, raw)
+    envs.set_env_rng_state(env, raw)
     assert torch.equal(env.reset()["observation"], second)
     env.close()
 
@@ -374,5 +375,5 @@ def test_one_env_rng_state_api_in_the_checkpoint_format(tmp_path):
 def test_a_state_of_another_backend_is_refused():
     env = make_env("dmc:cartpole-balance", seed=0)
     with pytest.raises(ValueError, match="state is of a 'gym' env, env is a 'dmc' env"):
-        ckpt.set_env_rng_state(env, {"kind": "gym", "pending_seed": 0, "state": None})
+        set_env_rng_state(env, {"kind": "gym", "pending_seed": 0, "state": None})
     env.close()

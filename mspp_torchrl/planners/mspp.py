@@ -28,7 +28,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.planners.common import MPCPlannerBase
 
 from mspp_torchrl.arguments import argument_error as _fail
-from mspp_torchrl.arguments import check_int, check_number
+from mspp_torchrl.arguments import check_int, check_number, with_defaults
 from mspp_torchrl.planners.common import ValueFn, eval_mode, resolve_actors, split_candidates
 from mspp_torchrl.planners.proposals import PROPOSALS, Proposal
 from mspp_torchrl.precision import check_precision
@@ -257,21 +257,11 @@ class MSPPPlanner(MPCPlannerBase):
         self.out_keys = [self.action_key] + self.metric_keys
         self.register_spec(safe=False, spec=Composite({self.action_key: spec.clone()}))
 
-    @staticmethod
-    def check_arguments(
-        *,
-        proposal: str | Proposal = "broadcast",
-        planning_horizon: int = 8,
-        optim_steps: int = 10,
-        num_candidates: int = 1200,
-        top_k: int = 100,
-        min_std: float = 0.0,
-        max_std: float | None = None,
-        exploration_noise: float = 0.3,
-        discount: float = 1.0,
-        smoothing: float = 1.0,
-    ) -> None:
+    @classmethod
+    def check_arguments(cls, **kwargs: Any) -> None:
         """Checks the planner's settings without building one (the constructor calls it).
+
+        Takes any of the constructor's keyword arguments; the others take its defaults.
 
         Raises:
             ValueError: ``"<argument>=<value>: <why>"`` for the first bad one.
@@ -282,19 +272,22 @@ class MSPPPlanner(MPCPlannerBase):
             ...
             ValueError: top_k=64: must be <= num_candidates (32)
         """
+        a = with_defaults(cls.__init__, kwargs)
+        proposal, top_k, num_candidates = a["proposal"], a["top_k"], a["num_candidates"]
+        min_std = a["min_std"]
         if not isinstance(proposal, Proposal) and proposal not in PROPOSALS:
             raise _fail("proposal", proposal, f"choose one of {', '.join(PROPOSALS)}")
-        check_int("planning_horizon", planning_horizon, 1)
-        check_int("optim_steps", optim_steps, 1)
+        check_int("planning_horizon", a["planning_horizon"], 1)
+        check_int("optim_steps", a["optim_steps"], 1)
         check_int("num_candidates", num_candidates, 1)
         check_int("top_k", top_k, 2)
         if top_k > num_candidates:
             raise _fail("top_k", top_k, f"must be <= num_candidates ({num_candidates})")
         check_number("min_std", min_std, at_least=0)
-        check_number("max_std", max_std, above=("min_std", min_std), optional=True)
-        check_number("exploration_noise", exploration_noise, at_least=0)
-        check_number("discount", discount, above=0, at_most=1)  # Algorithm 1: 1
-        check_number("smoothing", smoothing, above=0, at_most=1)  # Eq. 29's alpha
+        check_number("max_std", a["max_std"], above=("min_std", min_std), optional=True)
+        check_number("exploration_noise", a["exploration_noise"], at_least=0)
+        check_number("discount", a["discount"], above=0, at_most=1)  # Algorithm 1: 1
+        check_number("smoothing", a["smoothing"], above=0, at_most=1)  # Eq. 29's alpha
 
     @property
     def metric_keys(self) -> list[NestedKey]:
