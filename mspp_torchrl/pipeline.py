@@ -34,6 +34,7 @@ from __future__ import annotations
 import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -233,7 +234,15 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     # replay, loggers; or all of it restored from the checkpoint of resume=RUN_DIR.
     cfg = cfg if isinstance(cfg, TrainConfig) else config_from_dict(cfg)
     validate_config(cfg)
-    run_dir, resuming = open_run_dir(cfg)
+    run_dir, resuming, lock = open_run_dir(cfg)  # locked until this function returns
+    try:
+        return _train(cfg, run_dir, resuming)
+    finally:
+        lock.release()
+
+
+def _train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> dict[str, Any]:
+    """[`train`][mspp_torchrl.pipeline.train] in a locked run directory."""
     print(f"mspp-train: run directory {run_dir}", file=sys.stderr, flush=True)
     seed_everything(cfg, resolve_device(cfg.device))
     run = build_run(cfg)  # after seeding: the initial weights depend on cfg.seed only

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import json
 import os
 import random
@@ -33,7 +34,11 @@ from mspp_torchrl.envs import video_fps
 from mspp_torchrl.evaluate import evaluate_run
 from mspp_torchrl.runs import CHECKPOINT_NAME, Run
 
-__all__ = ["LoopState", "Phase", "Session", "open_run_dir", "restore", "seed_everything"]
+__all__ = ["LoopState", "Phase", "RunLock", "Session", "open_run_dir", "restore",
+           "seed_everything"]
+
+#: The lock file a training process holds in its run directory (it contains the process's PID).
+LOCK_NAME = ".lock"
 
 #: Version of the checkpoint layout written by `Session.save_checkpoint`.
 CHECKPOINT_VERSION = 2
@@ -210,32 +215,98 @@ def _versions() -> dict[str, str]:
     }
 
 
-def open_run_dir(cfg: TrainConfig) -> tuple[Path, bool]:
-    """The run directory and whether a checkpoint is resumed.
+class RunLock:
+    """An exclusive OS lock on a run directory, held as long as one process trains in it.
+
+    ``fcntl.flock`` on ``run_dir/.lock`` (which holds the holder's PID): the kernel releases
+    it when the process exits, however it dies (a SIGKILL or a crash never leaves a stale
+    lock). Taking it writes nothing when another process holds it, so a refused process
+    leaves the folder as it was. POSIX only (Linux, macOS); Windows is not supported.
+
+    Args:
+        run_dir: an existing run directory.
+        argument: the config argument that named it (``resume`` or ``name``), for the error.
+
+    Raises:
+        ConfigError: another process holds the lock (the message names its PID), or the
+            lock file cannot be opened.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> run_dir = Path(tempfile.mkdtemp())
+        >>> lock = RunLock(run_dir)
+        >>> (run_dir / ".lock").read_text().strip() == str(os.getpid())
+        True
+        >>> try:  # a second holder, even in this process, is refused
+        ...     RunLock(run_dir)
+        ... except ConfigError as err:
+        ...     print(f"in use by process {os.getpid()} " in str(err))
+        True
+        >>> lock.release()
+        >>> RunLock(run_dir).release()  # free again
+    """
+
+    def __init__(self, run_dir: Path, argument: str = "resume") -> None:
+        self.path = Path(run_dir) / LOCK_NAME
+        try:
+            # "a+": created if missing, never truncated before the lock is ours.
+            self._file = open(self.path, "a+")  # noqa: SIM115  (held until release)
+        except OSError as err:
+            raise ConfigError(f"{argument}={str(run_dir)!r}: cannot open the run lock "
+                              f"{str(self.path)!r}: {err}") from None
+        try:
+            fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._file.seek(0)
+            holder = self._file.read().strip() or "unknown"
+            self._file.close()
+            raise ConfigError(
+                f"{argument}={str(run_dir)!r}: run directory is in use by process {holder} "
+                f"(it holds {str(self.path)!r}); wait for it to end or stop it, then resume"
+            ) from None
+        self._file.seek(0)
+        self._file.truncate()
+        self._file.write(f"{os.getpid()}\n")
+        self._file.flush()
+
+    def release(self) -> None:
+        """Releases the lock (the file stays; closing is what unlocks). Idempotent."""
+        if not self._file.closed:
+            self._file.close()
+
+
+def open_run_dir(cfg: TrainConfig) -> tuple[Path, bool, RunLock]:
+    """The run directory, whether a checkpoint is resumed, and the lock held on it.
 
     A new run gets a fresh directory (an existing one is refused, exit 2). ``resume=RUN_DIR``
     continues its checkpoint; a run directory whose process died before its first checkpoint
     (``config.json`` but no ``checkpoint.pt``) starts over in place, its partial logs cut
-    back to empty as any resume cuts the rows written after its checkpoint.
+    back to empty as any resume cuts the rows written after its checkpoint. Either way the
+    directory is locked ([`RunLock`][mspp_torchrl.session.RunLock]) before anything is
+    written in it: a second process on a directory in use is refused (exit 2), naming the
+    PID that holds it. The caller releases the lock when the session ends.
     """
     if cfg.resume is not None:
         run_dir = Path(cfg.resume)
-        return run_dir, (run_dir / CHECKPOINT_NAME).is_file()
+        lock = RunLock(run_dir, "resume")
+        return run_dir, (run_dir / CHECKPOINT_NAME).is_file(), lock
     name = cfg.name or default_run_name(cfg, datetime.now().strftime("%Y%m%d-%H%M%S"))
     run_dir = Path(cfg.runs_root) / name  # an absolute name replaces runs_root
+    where = "name" if cfg.name else "runs_root"
     try:
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         run_dir.mkdir()
     except FileExistsError:
-        where = "name" if cfg.name else "runs_root"
         raise ConfigError(
             f"{where}={(cfg.name or cfg.runs_root)!r}: run directory {str(run_dir)!r} already "
             f"exists; choose another name or continue it with resume={run_dir}"
         ) from None
     except OSError as err:
         raise ConfigError(f"name={name!r}: cannot create {str(run_dir)!r}: {err}") from None
+    lock = RunLock(run_dir, where)
     atomic_json(config_to_dict(cfg), run_dir / "config.json")
-    return run_dir, False
+    return run_dir, False, lock
 
 
 def atomic_json(obj: Any, path: Path) -> None:
