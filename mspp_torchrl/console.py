@@ -6,6 +6,11 @@ show up as ``^[[92m`` garbage. [`plain_logs_unless_tty`][mspp_torchrl.console.pl
 strips them from the handlers whose stream is not a terminal (or from all of them when the
 ``NO_COLOR`` environment variable is set, https://no-color.org). ``mspp-train`` calls it at
 start; a script of your own can too.
+
+[`quiet_storage_logs`][mspp_torchrl.console.quiet_storage_logs] drops TorchRL's
+``Initialized LazyTensorStorage with ... shape`` INFO lines (one per replay buffer, of no use
+to a user); ``mspp-train`` and ``make demo`` call it. Neither runs on import: a program that
+imports this package keeps TorchRL's logging as it was.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ import logging
 import os
 import re
 
-__all__ = ["plain_logs_unless_tty"]
+__all__ = ["plain_logs_unless_tty", "quiet_storage_logs"]
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
@@ -76,3 +81,48 @@ def plain_logs_unless_tty(logger_name: str = "torchrl") -> int:
             handler.setFormatter(_PlainFormatter(handler.formatter or logging.Formatter()))
             changed += 1
     return changed
+
+
+class _DropStorageInit(logging.Filter):
+    """Drops the ``Initialized Lazy...Storage with ... shape`` records of TorchRL's storages."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.levelno <= logging.INFO
+                    and str(record.msg).startswith(("Initialized LazyTensorStorage",
+                                                    "Initialized LazyMemmapStorage")))
+
+
+def quiet_storage_logs(logger_name: str = "torchrl") -> bool:
+    """Drops TorchRL's ``Initialized LazyTensorStorage`` (and ``LazyMemmapStorage``) INFO lines.
+
+    A filter on the logger (its other records, warnings included, pass). Kept when
+    ``RL_LOGGING_LEVEL=DEBUG`` asks for everything. Calling it again is harmless.
+
+    Args:
+        logger_name: the logger to filter (default: TorchRL's).
+
+    Returns:
+        Whether this call added the filter.
+
+    Examples:
+        >>> import io, logging
+        >>> from mspp_torchrl.console import quiet_storage_logs
+        >>> log = logging.getLogger("example.storage")
+        >>> log.setLevel(logging.INFO)
+        >>> log.propagate = False
+        >>> handler = logging.StreamHandler(io.StringIO())
+        >>> log.addHandler(handler)
+        >>> quiet_storage_logs("example.storage"), quiet_storage_logs("example.storage")
+        (True, False)
+        >>> log.info("Initialized LazyTensorStorage with torch.Size([10]) shape")
+        >>> log.info("something else")
+        >>> handler.stream.getvalue()
+        'something else\\n'
+    """
+    if os.environ.get("RL_LOGGING_LEVEL", "").upper() == "DEBUG":
+        return False
+    logger = logging.getLogger(logger_name)
+    if any(isinstance(f, _DropStorageInit) for f in logger.filters):
+        return False
+    logger.addFilter(_DropStorageInit())
+    return True

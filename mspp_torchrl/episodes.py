@@ -44,6 +44,7 @@ def evaluate_policy(
     seed: int,
     limit: int | None = None,
     record: bool = False,
+    frame_size: int | None = None,
 ) -> dict[str, Any]:
     """Deterministic episodes of ``policy`` on ``env`` from the initial states of ``seed``.
 
@@ -56,8 +57,12 @@ def evaluate_policy(
         seed: re-seeds the env before the first episode and seeds torch's RNG (forked: the
             caller's RNG stream is left as it was).
         limit: step limit per episode (default: the task's episode length).
-        record: also return the first episode's frames (``[T + 1, 3, 64, 64]`` uint8: the
+        record: also return the first episode's frames (``[T + 1, 3, S, S]`` uint8: the
             observed pixels, or renders of a state env).
+        frame_size: ``S``, the height and width of the recorded frames (an integer >= 16);
+            default: 64 for a state env, the observation itself for a pixel env. A pixel env
+            is rendered at another size beside its observation (which is not changed).
+            Rendering never steps the simulation: the returns do not depend on it.
 
     Returns:
         ``{"mean", "std", "returns", "frames"}`` (``frames`` is ``None`` unless ``record``).
@@ -73,6 +78,10 @@ def evaluate_policy(
         >>> b = evaluate_policy(env, ZeroPolicy(env.action_spec), 2, seed=5)
         >>> a["returns"] == b["returns"], len(a["returns"])
         (True, 2)
+        >>> c = evaluate_policy(env, ZeroPolicy(env.action_spec), 1, seed=5, record=True,
+        ...                     frame_size=96)
+        >>> tuple(c["frames"].shape), c["returns"] == a["returns"][:1]
+        ((126, 3, 96, 96), True)
         >>> env.close()
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -84,6 +93,11 @@ def evaluate_policy(
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     limit = base_env(env).episode_limit() if limit is None else limit
     pixels = getattr(env.base_env, "from_pixels", False)
+    if frame_size is not None and pixels and frame_size == getattr(env.base_env, "image_size",
+                                                                    None):
+        frame_size = None  # the observed frames are that size
+    render = not pixels or frame_size is not None  # else: record the observations
+    size = {} if frame_size is None else {"size": frame_size}
     obs_key = getattr(env.base_env, "obs_key", "observation")
     returns, frames = [], []
     devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
@@ -95,17 +109,19 @@ def evaluate_policy(
         for k in range(episodes):
             keep = record and k == 0
             td = env.reset()
-            if keep and not pixels:
-                frames.append(render_frame(env))
+            if keep and render:
+                frames.append(render_frame(env, **size))
 
             def on_step(*_args, _keep=keep):
-                if _keep and not pixels:
-                    frames.append(render_frame(env))
+                if _keep and render:
+                    frames.append(render_frame(env, **size))
 
             traj = env.rollout(limit, policy, tensordict=td, auto_reset=False,
                                break_when_any_done=True, callback=on_step)
             returns.append(float(traj.get(("next", "reward")).sum()))
-            if keep and pixels:
+            if keep and render and len(frames) == traj.numel():
+                frames.append(render_frame(env, **size))  # the state the last step reached
+            if keep and not render:
                 frames.extend(traj.get(obs_key).cpu().unbind(0))
                 frames.append(traj.get(("next", obs_key))[-1].cpu())
     out = summarize_returns(returns)

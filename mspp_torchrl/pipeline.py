@@ -268,7 +268,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> dict[str, Any]:
     collection = make_collection(run, replay, state, cross_episodes=cross)
 
     bar = tqdm(total=cfg.total_env_steps, initial=min(state.env_steps, cfg.total_env_steps),
-               unit="step", disable=not cfg.progress, dynamic_ncols=True, file=sys.stderr,
+               unit=" agent steps", disable=not cfg.progress, dynamic_ncols=True, file=sys.stderr,
                desc=f"{cfg.algo} {cfg.env}")
     status = "finished"
     with Signals() as signals:
@@ -350,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     Returns:
         The exit status (0, 2, 3 or 130; see the module docstring).
     """
-    from mspp_torchrl.console import plain_logs_unless_tty
+    from mspp_torchrl.console import plain_logs_unless_tty, quiet_storage_logs
 
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a in ("-h", "--help") for a in argv):
@@ -369,6 +369,7 @@ def main(argv: list[str] | None = None) -> int:
             print_config = True
             del argv[at:at + 2]
     plain_logs_unless_tty()
+    quiet_storage_logs()
     try:
         cfg = parse_overrides(argv)
         if print_config:
@@ -391,13 +392,14 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = summary["run_dir"]
     if summary["status"] == "finished":
         final = summary["final_eval"]
-        print(f"mspp-train: done: {summary['env_steps']} env steps, eval return "
+        print(f"mspp-train: done: {summary['env_steps']} agent steps "
+              f"({summary['simulator_steps']} simulator steps), eval return "
               f"{final['return_mean']:.2f} +- {final['return_std']:.2f}; run directory {run_dir}")
     else:
         why = (f"received {summary['signal']}" if summary["status"] == "interrupted"
                else f"stop_after_episodes={cfg.stop_after_episodes}")
         print(f"mspp-train: {why}: checkpoint written after {summary['episodes']} episodes "
-              f"({summary['env_steps']} env steps); continue with: mspp-train resume={run_dir}")
+              f"({summary['env_steps']} agent steps); continue with: mspp-train resume={run_dir}")
     return 0
 
 

@@ -31,7 +31,7 @@ import torch
 from mspp_torchrl import checkpoint as ckpt
 from mspp_torchrl.config import ConfigError, TrainConfig, config_to_dict, default_run_name
 from mspp_torchrl.envs import video_fps
-from mspp_torchrl.evaluate import evaluate_run
+from mspp_torchrl.episodes import evaluate_policy
 from mspp_torchrl.runs import CHECKPOINT_NAME, Run
 
 __all__ = ["LoopState", "Phase", "RunLock", "Session", "open_run_dir", "restore",
@@ -39,6 +39,10 @@ __all__ = ["LoopState", "Phase", "RunLock", "Session", "open_run_dir", "restore"
 
 #: The lock file a training process holds in its run directory (it contains the process's PID).
 LOCK_NAME = ".lock"
+#: The reference policies' returns on the run's evaluation episodes (written once per run).
+REFERENCES_NAME = "references.json"
+#: Height and width of the evaluation videos (the observations stay ``image_size``).
+VIDEO_SIZE = 256
 
 #: Version of the checkpoint layout written by `Session.save_checkpoint`.
 CHECKPOINT_VERSION = 2
@@ -158,6 +162,9 @@ class Loggers:
         from torchrl.record.loggers import CSVLogger
 
         self.loggers = [CSVLogger(exp_name="metrics", log_dir=str(run_dir))]
+        for unused in ("videos", "texts"):  # CSVLogger makes them; videos go to run_dir/videos
+            with contextlib.suppress(OSError):  # not empty (or gone): left as it is
+                (run_dir / "metrics" / unused).rmdir()
         if cfg.logger == "tensorboard":
             from torchrl.record.loggers import TensorboardLogger
 
@@ -187,6 +194,19 @@ class Loggers:
             if callable(finish) and not hasattr(experiment, "files"):
                 with contextlib.suppress(Exception):
                     finish()
+
+
+def _clock(seconds: float) -> str:
+    """``H:MM:SS`` (``?`` when unknown).
+
+    Examples:
+        >>> _clock(3725.4), _clock(59.6), _clock(float("nan"))
+        ('1:02:05', '0:01:00', '?')
+    """
+    if not seconds == seconds or seconds == float("inf"):
+        return "?"
+    minutes, secs = divmod(round(seconds), 60)
+    return f"{minutes // 60}:{minutes % 60:02d}:{secs:02d}"
 
 
 def _git_commit() -> str | None:
@@ -380,11 +400,52 @@ class Session:
             self.run_dir / CHECKPOINT_NAME,
         )
 
+    def save_references(self) -> None:
+        """Writes ``references.json`` once per run: every reference policy's returns on the
+        run's evaluation episodes (see
+        [`reference_returns`][mspp_torchrl.diagnostics.reference_returns]).
+
+        Played on an env of their own, with torch's, numpy's and ``random``'s RNG states
+        restored afterwards: training and its logs are the same with or without them. A
+        failure is reported on one stderr line and the run goes on without the file.
+        """
+        path = self.run_dir / REFERENCES_NAME
+        if path.is_file():  # a resumed run keeps its references
+            return
+        from mspp_torchrl.diagnostics import reference_returns
+
+        cfg, t0 = self.cfg, time.perf_counter()
+        np_state, py_state = np.random.get_state(), random.getstate()
+        devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+        try:
+            with torch.random.fork_rng(devices=devices):
+                policies = reference_returns(
+                    cfg.env, frame_skip=cfg.frame_skip, episodes=cfg.eval_episodes,
+                    seed=self.run.eval_seed, from_pixels=cfg.from_pixels)
+        except Exception as err:  # noqa: BLE001  (a diagnostic must not stop training)
+            first = (str(err).splitlines() or [""])[0]
+            print(f"mspp-train: warning: reference policies not computed "
+                  f"({type(err).__name__}: {first}); no {REFERENCES_NAME}", file=sys.stderr)
+            return
+        finally:
+            np.random.set_state(np_state)
+            random.setstate(py_state)
+        atomic_json({
+            "env": cfg.env, "frame_skip": cfg.frame_skip, "from_pixels": cfg.from_pixels,
+            "episodes": cfg.eval_episodes, "seed": self.run.eval_seed,
+            "seconds": time.perf_counter() - t0, "policies": policies,
+        }, path)
+
     def evaluate_and_log(self) -> None:
         from mspp_torchrl import reporting  # pandas and the plotting: on first evaluation
 
+        self.save_references()  # not timed as evaluation
         state, t0 = self.state, time.perf_counter()
-        result = evaluate_run(self.run, record=self.cfg.video)
+        # evaluate_run's episodes, the first one rendered at a watchable VIDEO_SIZE.
+        run = self.run
+        result = evaluate_policy(run.eval_env, run.policy, run.cfg.eval_episodes,
+                                 seed=run.eval_seed, limit=run.episode_limit,
+                                 record=self.cfg.video, frame_size=VIDEO_SIZE)
         frames = result.pop("frames")
         result.update(step=state.env_steps, episodes=state.episodes, video=None)
         if frames is not None:
@@ -400,6 +461,26 @@ class Session:
         state.seconds["evaluate"] += seconds
         self.loggers.log("time/evaluate_s", seconds, state.env_steps)  # wall-clock
         self.postfix["eval"] = f"{result['mean']:.1f}"
+        if not self.cfg.progress:
+            print(self.eval_line(), file=sys.stderr, flush=True)
+
+    def eval_line(self) -> str:
+        """The line ``progress=false`` prints after an evaluation: step, return, elapsed, ETA.
+
+        The ETA extrapolates this session's agent steps per second to the rest of the budget.
+        """
+        state, cfg = self.state, self.cfg
+        last = state.last_eval or {}
+        now = time.time()
+        elapsed = state.wall_time + now - self.t_start
+        done = state.env_steps - self.steps_at_start
+        left = max(cfg.total_env_steps - state.env_steps, 0)
+        eta = left * (now - self.t_start) / done if done > 0 else float("nan")
+        return (f"mspp-train: eval at {state.env_steps}/{cfg.total_env_steps} agent steps "
+                f"({state.env_steps * cfg.frame_skip} simulator steps, {state.episodes} "
+                f"episodes): return {last.get('mean', float('nan')):.1f} +- "
+                f"{last.get('std', float('nan')):.1f}; elapsed {_clock(elapsed)}, "
+                f"ETA {_clock(eta)}")
 
     def after_phase(self, phase: Phase, seconds: dict[str, float]) -> None:
         """Log the phase's episodes, the update phase before it and its timing; evaluate and
@@ -464,6 +545,7 @@ class Session:
             "session_wall_time_s": time.time() - self.t_start,
             "seconds": dict(state.seconds),
             "env_steps": state.env_steps,
+            "simulator_steps": state.env_steps * self.cfg.frame_skip,
             "episodes": state.episodes,
             "updates": state.updates,
             "collection": {
@@ -476,6 +558,8 @@ class Session:
             "paths": {
                 "plot": state.plot,
                 "video": state.video,
+                "references": (str(self.run_dir / REFERENCES_NAME)
+                               if (self.run_dir / REFERENCES_NAME).is_file() else None),
                 "checkpoint": str(self.run_dir / CHECKPOINT_NAME),
                 "metrics": str(self.run_dir / "metrics" / "scalars"),
             },

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import logging
 import re
+import subprocess
+import sys
 
 import pytest
 
@@ -48,6 +52,44 @@ def test_demo_prints_its_return_beside_the_references_on_the_same_episodes(tmp_p
     verdict = "above" if float(rows["mspp"]) > float(rows["zero"]) else "not above"
     assert f"mspp is {verdict} the zero-action policy" in out
     assert (run_dir / "summary.json").is_file()
+    # The numbers printed are those the run saved in references.json.
+    saved = json.loads((run_dir / "references.json").read_text())["policies"]
+    for name in ("zero", "random", "scripted"):
+        assert float(rows[name]) == pytest.approx(saved[name]["mean"], abs=0.05)
+    assert f"demo: references      {run_dir}/references.json" in out
+    assert "375 agent steps (3000 simulator steps at frame skip 8)" in out
+    # make demo's entry point drops TorchRL's storage INFO line (a filter on its logger).
+    record = logging.LogRecord("torchrl", logging.INFO, __file__, 1,
+                               "Initialized LazyTensorStorage with torch.Size([4]) shape",
+                               None, None)
+    assert not logging.getLogger("torchrl").filter(record)
+
+
+def test_demo_reads_the_saved_references_instead_of_recomputing(tmp_path):
+    cfg = parse_overrides([*demo.DEMO_OVERRIDES, *TINY])
+    fake = {"zero": {"mean": 1.0, "std": 0.0, "returns": [1.0, 1.0]}}
+    header = {"env": cfg.env, "frame_skip": cfg.frame_skip, "from_pixels": cfg.from_pixels,
+              "episodes": cfg.eval_episodes, "seed": eval_seed(cfg.seed)}
+    (tmp_path / "references.json").write_text(json.dumps({**header, "policies": fake}))
+    assert demo.run_references(cfg, tmp_path) == fake
+    # saved for other evaluation episodes: recomputed
+    (tmp_path / "references.json").write_text(json.dumps(
+        {**header, "seed": 1, "policies": fake}))
+    assert set(demo.run_references(cfg, tmp_path)) == {"zero", "random", "scripted"}
+
+
+def test_storage_info_lines_are_dropped_by_the_entry_points_only():
+    code = ("import logging, mspp_torchrl.pipeline, mspp_torchrl.demo\n"
+            "from mspp_torchrl.console import quiet_storage_logs\n"
+            "log = logging.getLogger('torchrl')\n"
+            "r = logging.LogRecord('torchrl', logging.INFO, 'x', 1, "
+            "'Initialized LazyTensorStorage with torch.Size([4]) shape', None, None)\n"
+            "before = bool(log.filter(r))\n"
+            "quiet_storage_logs()\n"
+            "print(before, bool(log.filter(r)))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True).stdout
+    assert out.split() == ["True", "False"]  # importing changes nothing; the call does
 
 
 def test_demo_rejects_a_bad_override(capsys):

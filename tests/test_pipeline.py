@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import imageio.v2 as imageio
 import pytest
 import torch
 
 from mspp_torchrl.checkpoint import load_checkpoint
+from mspp_torchrl.diagnostics import reference_returns
+from mspp_torchrl.runs import eval_seed
 
 SCALARS = Path("metrics") / "scalars"
 SUMMARY_FIELDS = {
@@ -46,6 +50,8 @@ def mspp_run(runs) -> Path:
     proc = run_cli("algo=mspp", f"name={run_dir}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "eval return" in proc.stdout
+    (runs / "mspp.stdout").write_text(proc.stdout)
+    (runs / "mspp.stderr").write_text(proc.stderr)
     return run_dir
 
 
@@ -73,6 +79,12 @@ def check_outputs(run_dir: Path, algo: str) -> None:
     videos = sorted((run_dir / "videos").glob("*.mp4"))
     assert [v.name for v in videos] == ["eval_00004.mp4", "eval_00006.mp4"]
     assert all(v.stat().st_size > 1000 for v in videos)
+    # Watchable: 256 x 256 (the observations stay 64 x 64), the whole episode (125 steps).
+    frames = imageio.mimread(videos[-1])
+    assert len(frames) == 126 and frames[0].shape == (256, 256, 3)
+    # No empty folders of TorchRL's CSVLogger beside metrics/scalars.
+    assert sorted(p.name for p in (run_dir / "metrics").iterdir()) == ["scalars"]
+    check_references(run_dir)
 
     state = load_checkpoint(run_dir / "checkpoint.pt")
     assert state["state"]["episodes"] == 6 and state["state"]["env_steps"] == 750
@@ -99,8 +111,65 @@ def check_outputs(run_dir: Path, algo: str) -> None:
     assert json.loads((run_dir / "config.json").read_text())["algo"] == algo
 
 
+def check_references(run_dir: Path) -> None:
+    """references.json: the reference policies on the run's evaluation episodes."""
+    saved = json.loads((run_dir / "references.json").read_text())
+    assert {k: saved[k] for k in ("env", "frame_skip", "from_pixels", "episodes", "seed")} == {
+        "env": "dmc:cartpole-balance", "frame_skip": 8, "from_pixels": False, "episodes": 1,
+        "seed": eval_seed(0)}
+    assert set(saved["policies"]) == {"zero", "random", "scripted"}
+    expected = reference_returns("dmc:cartpole-balance", frame_skip=8, episodes=1,
+                                 seed=eval_seed(0))
+    assert saved["policies"] == expected  # the same episodes, the same numbers
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["paths"]["references"] == str(run_dir / "references.json")
+    assert summary["simulator_steps"] == 8 * summary["env_steps"]
+
+
 def test_mspp_debug_run_writes_every_output(mspp_run):
     check_outputs(mspp_run, "mspp")
+
+
+def test_a_run_without_progress_bar_prints_one_line_per_evaluation(runs, mspp_run):
+    stderr, stdout = (runs / "mspp.stderr").read_text(), (runs / "mspp.stdout").read_text()
+    evals = [line.split(",") for line in
+             (mspp_run / SCALARS / "eval" / "return_mean.csv").read_text().split()]
+    lines = [line for line in stderr.splitlines() if " eval at " in line]
+    assert len(lines) == len(evals) == 2, stderr
+    for line, (step, value), episodes in zip(lines, evals, (4, 6)):
+        pattern = (rf"mspp-train: eval at {step}/750 agent steps \({int(step) * 8} simulator "
+                   rf"steps, {episodes} episodes\): return {float(value):.1f} \+- 0\.0; "
+                   r"elapsed \d+:\d\d:\d\d, ETA \d+:\d\d:\d\d$")
+        assert re.fullmatch(pattern, line), line
+    assert lines[-1].endswith("ETA 0:00:00")
+    # mspp-train's own lines only: no TorchRL storage INFO line, no colour codes.
+    assert "LazyTensorStorage" not in stderr + stdout and "\x1b[" not in stderr + stdout
+    assert "750 agent steps (6000 simulator steps)" in stdout
+
+
+def test_references_leave_every_random_stream_as_it_was(tmp_path):
+    import random
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.session import Session
+
+    cfg = make_config("debug")
+    fake = SimpleNamespace(run_dir=tmp_path, cfg=cfg, run=SimpleNamespace(eval_seed=eval_seed(0)))
+    torch.manual_seed(5), np.random.seed(5), random.seed(5)
+    expected = torch.rand(3), np.random.rand(3), random.random()
+    torch.manual_seed(5), np.random.seed(5), random.seed(5)
+    Session.save_references(fake)
+    got = torch.rand(3), np.random.rand(3), random.random()
+    assert torch.equal(got[0], expected[0]) and (got[1] == expected[1]).all()
+    assert got[2] == expected[2]
+    saved = json.loads((tmp_path / "references.json").read_text())
+    assert saved["seconds"] > 0 and set(saved["policies"]) == {"zero", "random", "scripted"}
+    before = (tmp_path / "references.json").read_bytes()
+    Session.save_references(fake)  # once per run: a resumed run keeps the file
+    assert (tmp_path / "references.json").read_bytes() == before
 
 
 @pytest.mark.parametrize("algo", ["dreamer", "planet"])

@@ -530,3 +530,67 @@ def test_aggregate_by_labels_and_plot_with_references(tmp_path):
     path = reporting.plot_runs(runs, tmp_path / "fig.png", labels=["p", "p", "t", "t"],
                                references={"zero action": 15.0, "random": 5.0})
     _assert_png(path)
+
+
+# -- what a run's figures and videos tell a reader (issue 23) ------------------------------------
+def _captured_figure(monkeypatch) -> list:
+    from mspp_torchrl.reporting import figures
+
+    saved = []
+    original = figures._save_figure
+
+    def capture(fig, path):
+        saved.append(fig)
+        return original(fig, path)
+
+    monkeypatch.setattr(figures, "_save_figure", capture)
+    return saved
+
+
+def test_learning_curve_draws_the_saved_references_and_names_its_steps(tmp_path, monkeypatch):
+    run = _make_run(tmp_path, "run", {"eval/return_mean": [(500, 300.0), (750, 400.0)]})
+    (run / "config.json").write_text(json.dumps({"algo": "mspp", "frame_skip": 8}))
+    (run / "references.json").write_text(json.dumps({"policies": {
+        "zero": {"mean": 772.1, "std": 0.0, "returns": [772.1]},
+        "random": {"mean": 258.3, "std": 0.0, "returns": [258.3]},
+        "scripted": {"mean": 999.7, "std": 0.0, "returns": [999.7]}}}))
+    saved = _captured_figure(monkeypatch)
+    assert plot_learning_curve(run).read_bytes()[:8] == PNG_MAGIC
+    (fig,) = saved
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "agent steps (x frame skip 8 = simulator steps)"
+    # the top axis counts simulator steps: agent steps x 8
+    (top,) = [child for child in ax.child_axes]
+    assert top.get_xlabel() == "simulator steps"
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    for label, value in (("zero action: 772", 772.1), ("random actions: 258", 258.3),
+                         ("scripted controller: 1000", 999.7)):
+        assert list(lines[label].get_ydata()) == [value, value], label
+    assert {t.get_text() for t in ax.get_legend().get_texts()} >= {
+        "zero action: 772", "random actions: 258", "scripted controller: 1000"}
+
+
+def test_learning_curve_without_references_or_config_still_plots(tmp_path, monkeypatch):
+    run = _make_run(tmp_path, "bare", {"eval/return_mean": [(500, 300.0)]})
+    saved = _captured_figure(monkeypatch)
+    plot_learning_curve(run)
+    ax = saved[0].axes[0]
+    assert ax.get_xlabel() == "agent steps (frame skip unknown)"
+    assert not ax.child_axes and not any(":" in line.get_label() for line in ax.get_lines())
+
+
+def test_evaluation_frames_of_a_pixel_env_at_another_size_leave_the_returns_alone():
+    from mspp_torchrl.diagnostics import RandomPolicy
+    from mspp_torchrl.episodes import evaluate_policy
+
+    env = make_env("dmc:cartpole-balance", seed=0, frame_skip=8, from_pixels=True)
+    try:
+        policy = RandomPolicy(env.action_spec, observation_key="pixels")
+        plain = evaluate_policy(env, policy, 1, seed=3)
+        small = evaluate_policy(env, policy, 1, seed=3, record=True)
+        big = evaluate_policy(env, policy, 1, seed=3, record=True, frame_size=96)
+    finally:
+        env.close()
+    assert plain["returns"] == small["returns"] == big["returns"]
+    assert small["frames"].shape == (126, 3, 64, 64)  # the observations themselves
+    assert big["frames"].shape == (126, 3, 96, 96)

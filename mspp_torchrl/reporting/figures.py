@@ -3,6 +3,7 @@ matplotlib's Agg canvas without ``pyplot``."""
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -44,8 +45,80 @@ def _save_figure(fig: Any, path: PathLike) -> Path:
     return path
 
 
-def _style_axes(ax: Any, ylabel: str) -> None:
-    ax.set_xlabel("environment steps")
+#: Reference policies' names in plot legends (the keys of ``references.json``).
+REFERENCE_LABELS = {"zero": "zero action", "random": "random actions",
+                    "scripted": "scripted controller"}
+
+
+def steps_label(frame_skip: int | None) -> str:
+    """The x-axis label: agent steps (decisions), and how they convert to simulator steps.
+
+    Examples:
+        >>> steps_label(8)
+        'agent steps (x frame skip 8 = simulator steps)'
+        >>> steps_label(None)
+        'agent steps (frame skip unknown)'
+    """
+    if frame_skip is None:
+        return "agent steps (frame skip unknown)"
+    return f"agent steps (x frame skip {frame_skip} = simulator steps)"
+
+
+def _run_json(run_dir: PathLike, name: str) -> dict[str, Any] | None:
+    try:
+        data = json.loads((Path(run_dir) / name).read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _frame_skip(run_dir: PathLike) -> int | None:
+    value = (_run_json(run_dir, "config.json") or {}).get("frame_skip")
+    return value if isinstance(value, int) and not isinstance(value, bool) and value > 0 else None
+
+
+def run_references(run_dir: PathLike) -> dict[str, float]:
+    """The mean returns of the reference policies a run saved (``references.json``).
+
+    Args:
+        run_dir: a run directory.
+
+    Returns:
+        ``{label: mean return}`` (labels of ``REFERENCE_LABELS``), empty when the run has no
+        readable ``references.json``.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> run = Path(tempfile.mkdtemp())
+        >>> run_references(run)
+        {}
+        >>> _ = (run / "references.json").write_text(json.dumps(
+        ...     {"policies": {"zero": {"mean": 772.1}, "random": {"mean": 258.3}}}))
+        >>> run_references(run)
+        {'zero action': 772.1, 'random actions': 258.3}
+    """
+    policies = (_run_json(run_dir, "references.json") or {}).get("policies")
+    if not isinstance(policies, dict):
+        return {}
+    return {REFERENCE_LABELS.get(name, name): float(ref["mean"])
+            for name, ref in policies.items() if isinstance(ref, dict) and "mean" in ref}
+
+
+def _draw_references(ax: Any, references: dict[str, float]) -> None:
+    for k, (ref, value) in enumerate(references.items()):
+        ax.axhline(value, color="0.35", linewidth=1.0, linestyle=("--", ":", "-.")[k % 3],
+                   label=f"{ref}: {value:.0f}")
+
+
+def _style_axes(ax: Any, ylabel: str, frame_skip: int | None = None, *,
+                simulator_axis: bool = False) -> None:
+    ax.set_xlabel(steps_label(frame_skip))
+    if simulator_axis and frame_skip is not None:
+        top = ax.secondary_xaxis("top", functions=(lambda x, f=frame_skip: x * f,
+                                                   lambda x, f=frame_skip: x / f))
+        top.set_xlabel("simulator steps")
+        top.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
@@ -63,7 +136,10 @@ def plot_learning_curve(run_dir: PathLike, path: PathLike | None = None) -> Path
 
     Evaluation (``eval/return_mean``, with a +- ``eval/return_std`` band when logged) is a line
     with markers; training episode returns (``train/episode_return``) are faint dots with a
-    running mean over 10 episodes. Either may be missing. x = environment steps.
+    running mean over 10 episodes. Either may be missing. The reference policies the run
+    saved in ``references.json`` (zero action, random actions, the scripted controller where
+    one exists) are dashed horizontal lines. x = agent steps (the CSVs' ``step``), with
+    simulator steps (x ``frame_skip`` of ``config.json``) on the top axis.
 
     Args:
         run_dir: a run directory.
@@ -119,7 +195,8 @@ def plot_learning_curve(run_dir: PathLike, path: PathLike | None = None) -> Path
             if common.size:
                 ax.fill_between(common, mean[i_mean] - std[i_std], mean[i_mean] + std[i_std],
                                 color="tab:blue", alpha=0.2, label="eval ± std")
-    _style_axes(ax, "episode return")
+    _draw_references(ax, run_references(run_dir))
+    _style_axes(ax, "episode return", _frame_skip(run_dir), simulator_axis=True)
     ax.set_title(_run_title(run_dir))
     ax.legend(loc="best", fontsize="small")
     return _save_figure(fig, path)
@@ -151,7 +228,7 @@ def plot_runs(
 
     Curves come from [`aggregate_runs`][mspp_torchrl.reporting.aggregate_runs] (population
     std across seeds; see there for grouping and the grid). The legend gives each line's
-    number of runs. x = environment steps.
+    number of runs. x = agent steps (the label gives the runs' frame skip when they share one).
 
     Args:
         run_dirs: run directories.
@@ -198,10 +275,9 @@ def plot_runs(
                           label=f"{key} (n={int(curve['n'].max())})")
         ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2,
                         linewidth=0)
-    for k, (ref, value) in enumerate((references or {}).items()):
-        ax.axhline(value, color="0.35", linewidth=1.0, linestyle=("--", ":", "-.")[k % 3],
-                   label=f"{ref}: {value:.0f}")
-    _style_axes(ax, name)
+    _draw_references(ax, references or {})
+    skips = {_frame_skip(d) for d in run_dirs}
+    _style_axes(ax, name, skips.pop() if len(skips) == 1 else None)
     ax.set_title(title if title is not None else (envs[0] if len(envs) == 1 else name))
     ax.legend(loc="best", fontsize="small")
     return _save_figure(fig, path)
@@ -267,7 +343,8 @@ def plot_topk_shares(run_dirs: PathLike | Iterable[PathLike], path: PathLike) ->
             if len(with_topk) > 1:
                 ax.fill_between(steps, mean - std, mean + std, color=line.get_color(),
                                 alpha=0.2, linewidth=0)
-        _style_axes(ax, "top-K share")
+        skips = {_frame_skip(d) for d in with_topk}
+        _style_axes(ax, "top-K share", skips.pop() if len(skips) == 1 else None)
         ax.set_ylim(-0.02, 1.02)
         if len(with_topk) == 1:
             ax.set_title(f"top-K share per agent: {_run_title(with_topk[0])}")
