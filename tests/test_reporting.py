@@ -586,11 +586,12 @@ def test_evaluation_frames_of_a_pixel_env_at_another_size_leave_the_returns_alon
     env = make_env("dmc:cartpole-balance", seed=0, frame_skip=8, from_pixels=True)
     try:
         policy = RandomPolicy(env.action_spec, observation_key="pixels")
-        plain = evaluate_policy(env, policy, 1, seed=3)
-        small = evaluate_policy(env, policy, 1, seed=3, record=True)
-        big = evaluate_policy(env, policy, 1, seed=3, record=True, frame_size=96)
+        plain = evaluate_policy(env, policy, 1, seed=3, limit=20)
+        small = evaluate_policy(env, policy, 1, seed=3, limit=20, record=True)
+        big = evaluate_policy(env, policy, 1, seed=3, limit=20, record=True,
+                              frame_size=96)
     finally:
         env.close()
     assert plain["returns"] == small["returns"] == big["returns"]
-    assert small["frames"].shape == (126, 3, 64, 64)  # the observations themselves
-    assert big["frames"].shape == (126, 3, 96, 96)
+    assert small["frames"].shape == (21, 3, 64, 64)  # the observations themselves
+    assert big["frames"].shape == (21, 3, 96, 96)

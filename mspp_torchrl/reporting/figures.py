@@ -46,17 +46,17 @@ def _save_figure(fig: Any, path: PathLike) -> Path:
 
 
 #: Reference policies' names in plot legends (the keys of ``references.json``).
-REFERENCE_LABELS = {"zero": "zero action", "random": "random actions",
+_REFERENCE_LABELS = {"zero": "zero action", "random": "random actions",
                     "scripted": "scripted controller"}
 
 
-def steps_label(frame_skip: int | None) -> str:
+def _steps_label(frame_skip: int | None) -> str:
     """The x-axis label: agent steps (decisions), and how they convert to simulator steps.
 
     Examples:
-        >>> steps_label(8)
+        >>> _steps_label(8)
         'agent steps (x frame skip 8 = simulator steps)'
-        >>> steps_label(None)
+        >>> _steps_label(None)
         'agent steps (frame skip unknown)'
     """
     if frame_skip is None:
@@ -77,31 +77,31 @@ def _frame_skip(run_dir: PathLike) -> int | None:
     return value if isinstance(value, int) and not isinstance(value, bool) and value > 0 else None
 
 
-def run_references(run_dir: PathLike) -> dict[str, float]:
+def _run_references(run_dir: PathLike) -> dict[str, float]:
     """The mean returns of the reference policies a run saved (``references.json``).
 
     Args:
         run_dir: a run directory.
 
     Returns:
-        ``{label: mean return}`` (labels of ``REFERENCE_LABELS``), empty when the run has no
+        ``{label: mean return}`` (labels of ``_REFERENCE_LABELS``), empty when the run has no
         readable ``references.json``.
 
     Examples:
         >>> import json, tempfile
         >>> from pathlib import Path
         >>> run = Path(tempfile.mkdtemp())
-        >>> run_references(run)
+        >>> _run_references(run)
         {}
         >>> _ = (run / "references.json").write_text(json.dumps(
         ...     {"policies": {"zero": {"mean": 772.1}, "random": {"mean": 258.3}}}))
-        >>> run_references(run)
+        >>> _run_references(run)
         {'zero action': 772.1, 'random actions': 258.3}
     """
     policies = (_run_json(run_dir, "references.json") or {}).get("policies")
     if not isinstance(policies, dict):
         return {}
-    return {REFERENCE_LABELS.get(name, name): float(ref["mean"])
+    return {_REFERENCE_LABELS.get(name, name): float(ref["mean"])
             for name, ref in policies.items() if isinstance(ref, dict) and "mean" in ref}
 
 
@@ -113,7 +113,7 @@ def _draw_references(ax: Any, references: dict[str, float]) -> None:
 
 def _style_axes(ax: Any, ylabel: str, frame_skip: int | None = None, *,
                 simulator_axis: bool = False) -> None:
-    ax.set_xlabel(steps_label(frame_skip))
+    ax.set_xlabel(_steps_label(frame_skip))
     if simulator_axis and frame_skip is not None:
         top = ax.secondary_xaxis("top", functions=(lambda x, f=frame_skip: x * f,
                                                    lambda x, f=frame_skip: x / f))
@@ -195,7 +195,7 @@ def plot_learning_curve(run_dir: PathLike, path: PathLike | None = None) -> Path
             if common.size:
                 ax.fill_between(common, mean[i_mean] - std[i_std], mean[i_mean] + std[i_std],
                                 color="tab:blue", alpha=0.2, label="eval ± std")
-    _draw_references(ax, run_references(run_dir))
+    _draw_references(ax, _run_references(run_dir))
     _style_axes(ax, "episode return", _frame_skip(run_dir), simulator_axis=True)
     ax.set_title(_run_title(run_dir))
     ax.legend(loc="best", fontsize="small")
