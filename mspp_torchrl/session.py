@@ -241,7 +241,9 @@ class RunLock:
     ``fcntl.flock`` on ``run_dir/.lock`` (which holds the holder's PID): the kernel releases
     it when the process exits, however it dies (a SIGKILL or a crash never leaves a stale
     lock). Taking it writes nothing when another process holds it, so a refused process
-    leaves the folder as it was. POSIX only (Linux, macOS); Windows is not supported.
+    leaves the folder as it was. Processes forked from the holder (``collector=multi``
+    workers) close their copy at once: only the holder keeps the folder locked. POSIX only
+    (Linux, macOS); Windows is not supported.
 
     Args:
         run_dir: an existing run directory.
@@ -289,11 +291,27 @@ class RunLock:
         self._file.truncate()
         self._file.write(f"{os.getpid()}\n")
         self._file.flush()
+        _HELD.add(self)
 
     def release(self) -> None:
         """Releases the lock (the file stays; closing is what unlocks). Idempotent."""
+        _HELD.discard(self)
         if not self._file.closed:
             self._file.close()
+
+
+#: The locks this process holds; a forked child closes its copies (it does not train here).
+_HELD: set[RunLock] = set()
+
+
+def _close_inherited_locks() -> None:
+    for lock in list(_HELD):
+        with contextlib.suppress(OSError):
+            lock._file.close()  # the child's descriptor only (no LOCK_UN): the parent keeps it
+        _HELD.discard(lock)
+
+
+os.register_at_fork(after_in_child=_close_inherited_locks)
 
 
 def open_run_dir(cfg: TrainConfig) -> tuple[Path, bool, RunLock]:

@@ -64,6 +64,20 @@ def test_a_second_lock_is_refused_until_the_first_is_released(tmp_path):
     RunLock(tmp_path).release()
 
 
+def test_a_forked_child_does_not_keep_the_lock(tmp_path):
+    import multiprocessing
+
+    lock = RunLock(tmp_path)
+    child = multiprocessing.get_context("fork").Process(target=time.sleep, args=(60,))
+    child.start()
+    try:
+        lock.release()
+        RunLock(tmp_path).release()  # the child's inherited copy was closed at the fork
+    finally:
+        child.kill()
+        child.join(timeout=30)
+
+
 HOLDER = """
 import sys, time
 from mspp_torchrl.session import RunLock
