@@ -64,13 +64,21 @@ def test_a_second_lock_is_refused_until_the_first_is_released(tmp_path):
     RunLock(tmp_path).release()
 
 
+def _started_then_sleep(started) -> None:
+    started.set()  # the at-fork hooks have run by now
+    time.sleep(60)
+
+
 def test_a_forked_child_does_not_keep_the_lock(tmp_path):
     import multiprocessing
 
     lock = RunLock(tmp_path)
-    child = multiprocessing.get_context("fork").Process(target=time.sleep, args=(60,))
+    context = multiprocessing.get_context("fork")
+    started = context.Event()
+    child = context.Process(target=_started_then_sleep, args=(started,))
     child.start()
     try:
+        assert started.wait(timeout=30)
         lock.release()
         RunLock(tmp_path).release()  # the child's inherited copy was closed at the fork
     finally:
