@@ -32,7 +32,8 @@ from mspp_torchrl.episodes import evaluate_policy, summarize_returns
 __all__ = ["evaluate_policy", "evaluate_run", "main", "summarize_returns"]
 
 
-def evaluate_run(run: Any, *, episodes: int | None = None, record: bool = False) -> dict[str, Any]:
+def evaluate_run(run: Any, *, episodes: int | None = None, record: bool = False,
+                 frame_size: int | None = None) -> dict[str, Any]:
     """Deterministic episodes of a run's acting policy on its fixed evaluation episodes.
 
     Every evaluation replays the same initial states (the eval env re-seeded with the run's
@@ -47,6 +48,8 @@ def evaluate_run(run: Any, *, episodes: int | None = None, record: bool = False)
             ``episode_limit`` and ``cfg.eval_episodes``).
         episodes: number of episodes (default ``cfg.eval_episodes``).
         record: also return the first episode's frames.
+        frame_size: their height and width (default: the observation's; see
+            [`evaluate_policy`][mspp_torchrl.episodes.evaluate_policy]).
 
     Returns:
         ``{"mean", "std", "returns", "frames"}``.
@@ -64,7 +67,7 @@ def evaluate_run(run: Any, *, episodes: int | None = None, record: bool = False)
     """
     episodes = run.cfg.eval_episodes if episodes is None else episodes
     return evaluate_policy(run.eval_env, run.policy, episodes, seed=run.eval_seed,
-                           limit=run.episode_limit, record=record)
+                           limit=run.episode_limit, record=record, frame_size=frame_size)
 
 
 # ---------------------------------------------------------------------------------------------

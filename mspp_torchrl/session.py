@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import json
 import os
 import random
@@ -33,7 +34,15 @@ from mspp_torchrl.envs import video_fps
 from mspp_torchrl.evaluate import evaluate_run
 from mspp_torchrl.runs import CHECKPOINT_NAME, Run, load_weights
 
-__all__ = ["LoopState", "Phase", "Session", "open_run_dir", "restore", "seed_everything"]
+__all__ = ["LoopState", "Phase", "RunLock", "Session", "open_run_dir", "restore",
+           "seed_everything"]
+
+#: The lock file a training process holds in its run directory (it contains the process's PID).
+LOCK_NAME = ".lock"
+#: The reference policies' returns on the run's evaluation episodes (written once per run).
+REFERENCES_NAME = "references.json"
+#: Height and width of the evaluation videos (the observations stay ``image_size``).
+VIDEO_SIZE = 256
 
 #: Version of the checkpoint layout written by `Session.save_checkpoint`.
 CHECKPOINT_VERSION = 2
@@ -153,6 +162,9 @@ class Loggers:
         from torchrl.record.loggers import CSVLogger
 
         self.loggers = [CSVLogger(exp_name="metrics", log_dir=str(run_dir))]
+        for unused in ("videos", "texts"):  # CSVLogger makes them; videos go to run_dir/videos
+            with contextlib.suppress(OSError):  # not empty (or gone): left as it is
+                (run_dir / "metrics" / unused).rmdir()
         if cfg.logger == "tensorboard":
             from torchrl.record.loggers import TensorboardLogger
 
@@ -184,6 +196,19 @@ class Loggers:
                     finish()
 
 
+def _clock(seconds: float) -> str:
+    """``H:MM:SS`` (``?`` when unknown).
+
+    Examples:
+        >>> _clock(3725.4), _clock(59.6), _clock(float("nan"))
+        ('1:02:05', '0:01:00', '?')
+    """
+    if not seconds == seconds or seconds == float("inf"):
+        return "?"
+    minutes, secs = divmod(round(seconds), 60)
+    return f"{minutes // 60}:{minutes % 60:02d}:{secs:02d}"
+
+
 def _git_commit() -> str | None:
     try:
         out = subprocess.run(
@@ -210,32 +235,116 @@ def _versions() -> dict[str, str]:
     }
 
 
-def open_run_dir(cfg: TrainConfig) -> tuple[Path, bool]:
-    """The run directory and whether a checkpoint is resumed.
+class RunLock:
+    """An exclusive OS lock on a run directory, held as long as one process trains in it.
+
+    ``fcntl.flock`` on ``run_dir/.lock`` (which holds the holder's PID): the kernel releases
+    it when the process exits, however it dies (a SIGKILL or a crash never leaves a stale
+    lock). Taking it writes nothing when another process holds it, so a refused process
+    leaves the folder as it was. Processes forked from the holder (``collector=multi``
+    workers) close their copy at once: only the holder keeps the folder locked. POSIX only
+    (Linux, macOS); Windows is not supported.
+
+    Args:
+        run_dir: an existing run directory.
+        argument: the config argument that named it (``resume`` or ``name``), for the error.
+
+    Raises:
+        ConfigError: another process holds the lock (the message names its PID), or the
+            lock file cannot be opened.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> run_dir = Path(tempfile.mkdtemp())
+        >>> lock = RunLock(run_dir)
+        >>> (run_dir / ".lock").read_text().strip() == str(os.getpid())
+        True
+        >>> try:  # a second holder, even in this process, is refused
+        ...     RunLock(run_dir)
+        ... except ConfigError as err:
+        ...     print(f"in use by process {os.getpid()} " in str(err))
+        True
+        >>> lock.release()
+        >>> RunLock(run_dir).release()  # free again
+    """
+
+    def __init__(self, run_dir: Path, argument: str = "resume") -> None:
+        self.path = Path(run_dir) / LOCK_NAME
+        try:
+            # "a+": created if missing, never truncated before the lock is ours.
+            self._file = open(self.path, "a+")  # noqa: SIM115  (held until release)
+        except OSError as err:
+            raise ConfigError(f"{argument}={str(run_dir)!r}: cannot open the run lock "
+                              f"{str(self.path)!r}: {err}") from None
+        try:
+            fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._file.seek(0)
+            holder = self._file.read().strip() or "unknown"
+            self._file.close()
+            raise ConfigError(
+                f"{argument}={str(run_dir)!r}: run directory is in use by process {holder} "
+                f"(it holds {str(self.path)!r}); wait for it to end or stop it, then resume"
+            ) from None
+        self._file.seek(0)
+        self._file.truncate()
+        self._file.write(f"{os.getpid()}\n")
+        self._file.flush()
+        _HELD.add(self)
+
+    def release(self) -> None:
+        """Releases the lock (the file stays; closing is what unlocks). Idempotent."""
+        _HELD.discard(self)
+        if not self._file.closed:
+            self._file.close()
+
+
+#: The locks this process holds; a forked child closes its copies (it does not train here).
+_HELD: set[RunLock] = set()
+
+
+def _close_inherited_locks() -> None:
+    for lock in list(_HELD):
+        with contextlib.suppress(OSError):
+            lock._file.close()  # the child's descriptor only (no LOCK_UN): the parent keeps it
+        _HELD.discard(lock)
+
+
+os.register_at_fork(after_in_child=_close_inherited_locks)
+
+
+def open_run_dir(cfg: TrainConfig) -> tuple[Path, bool, RunLock]:
+    """The run directory, whether a checkpoint is resumed, and the lock held on it.
 
     A new run gets a fresh directory (an existing one is refused, exit 2). ``resume=RUN_DIR``
     continues its checkpoint; a run directory whose process died before its first checkpoint
     (``config.json`` but no ``checkpoint.pt``) starts over in place, its partial logs cut
-    back to empty as any resume cuts the rows written after its checkpoint.
+    back to empty as any resume cuts the rows written after its checkpoint. Either way the
+    directory is locked ([`RunLock`][mspp_torchrl.session.RunLock]) before anything is
+    written in it: a second process on a directory in use is refused (exit 2), naming the
+    PID that holds it. The caller releases the lock when the session ends.
     """
     if cfg.resume is not None:
         run_dir = Path(cfg.resume)
-        return run_dir, (run_dir / CHECKPOINT_NAME).is_file()
+        lock = RunLock(run_dir, "resume")
+        return run_dir, (run_dir / CHECKPOINT_NAME).is_file(), lock
     name = cfg.name or default_run_name(cfg, datetime.now().strftime("%Y%m%d-%H%M%S"))
     run_dir = Path(cfg.runs_root) / name  # an absolute name replaces runs_root
+    where = "name" if cfg.name else "runs_root"
     try:
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         run_dir.mkdir()
     except FileExistsError:
-        where = "name" if cfg.name else "runs_root"
         raise ConfigError(
             f"{where}={(cfg.name or cfg.runs_root)!r}: run directory {str(run_dir)!r} already "
             f"exists; choose another name or continue it with resume={run_dir}"
         ) from None
     except OSError as err:
         raise ConfigError(f"name={name!r}: cannot create {str(run_dir)!r}: {err}") from None
+    lock = RunLock(run_dir, where)
     atomic_json(config_to_dict(cfg), run_dir / "config.json")
-    return run_dir, False
+    return run_dir, False, lock
 
 
 def atomic_json(obj: Any, path: Path) -> None:
@@ -309,11 +418,49 @@ class Session:
             self.run_dir / CHECKPOINT_NAME,
         )
 
+    def save_references(self) -> None:
+        """Writes ``references.json`` once per run: every reference policy's returns on the
+        run's evaluation episodes (see
+        [`reference_returns`][mspp_torchrl.diagnostics.reference_returns]).
+
+        Played on an env of their own, with torch's, numpy's and ``random``'s RNG states
+        restored afterwards: training and its logs are the same with or without them. A
+        failure is reported on one stderr line and the run goes on without the file.
+        """
+        path = self.run_dir / REFERENCES_NAME
+        if path.is_file():  # a resumed run keeps its references
+            return
+        from mspp_torchrl.diagnostics import reference_returns
+
+        cfg, t0 = self.cfg, time.perf_counter()
+        np_state, py_state = np.random.get_state(), random.getstate()
+        devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+        try:
+            with torch.random.fork_rng(devices=devices):
+                policies = reference_returns(
+                    cfg.env, frame_skip=cfg.frame_skip, episodes=cfg.eval_episodes,
+                    seed=self.run.eval_seed, from_pixels=cfg.from_pixels)
+        except Exception as err:  # noqa: BLE001  (a diagnostic must not stop training)
+            first = (str(err).splitlines() or [""])[0]
+            print(f"mspp-train: warning: reference policies not computed "
+                  f"({type(err).__name__}: {first}); no {REFERENCES_NAME}", file=sys.stderr)
+            return
+        finally:
+            np.random.set_state(np_state)
+            random.setstate(py_state)
+        atomic_json({
+            "env": cfg.env, "frame_skip": cfg.frame_skip, "from_pixels": cfg.from_pixels,
+            "episodes": cfg.eval_episodes, "seed": self.run.eval_seed,
+            "seconds": time.perf_counter() - t0, "policies": policies,
+        }, path)
+
     def evaluate_and_log(self) -> None:
         from mspp_torchrl import reporting  # pandas and the plotting: on first evaluation
 
+        self.save_references()  # not timed as evaluation
         state, t0 = self.state, time.perf_counter()
-        result = evaluate_run(self.run, record=self.cfg.video)
+        # The run's fixed evaluation episodes, the first one rendered at a watchable size.
+        result = evaluate_run(self.run, record=self.cfg.video, frame_size=VIDEO_SIZE)
         frames = result.pop("frames")
         result.update(step=state.env_steps, episodes=state.episodes, video=None)
         if frames is not None:
@@ -329,6 +476,26 @@ class Session:
         state.seconds["evaluate"] += seconds
         self.loggers.log("time/evaluate_s", seconds, state.env_steps)  # wall-clock
         self.postfix["eval"] = f"{result['mean']:.1f}"
+        if not self.cfg.progress:
+            print(self.eval_line(), file=sys.stderr, flush=True)
+
+    def eval_line(self) -> str:
+        """The line ``progress=false`` prints after an evaluation: step, return, elapsed, ETA.
+
+        The ETA extrapolates this session's agent steps per second to the rest of the budget.
+        """
+        state, cfg = self.state, self.cfg
+        last = state.last_eval or {}
+        now = time.time()
+        elapsed = state.wall_time + now - self.t_start
+        done = state.env_steps - self.steps_at_start
+        left = max(cfg.total_env_steps - state.env_steps, 0)
+        eta = left * (now - self.t_start) / done if done > 0 else float("nan")
+        return (f"mspp-train: eval at {state.env_steps}/{cfg.total_env_steps} agent steps "
+                f"({state.env_steps * cfg.frame_skip} simulator steps, {state.episodes} "
+                f"episodes): return {last.get('mean', float('nan')):.1f} +- "
+                f"{last.get('std', float('nan')):.1f}; elapsed {_clock(elapsed)}, "
+                f"ETA {_clock(eta)}")
 
     def after_phase(self, phase: Phase, seconds: dict[str, float]) -> None:
         """Log the phase's episodes, the update phase before it and its timing; evaluate and
@@ -393,6 +560,7 @@ class Session:
             "session_wall_time_s": time.time() - self.t_start,
             "seconds": dict(state.seconds),
             "env_steps": state.env_steps,
+            "simulator_steps": state.env_steps * self.cfg.frame_skip,
             "episodes": state.episodes,
             "updates": state.updates,
             "collection": {
@@ -405,6 +573,8 @@ class Session:
             "paths": {
                 "plot": state.plot,
                 "video": state.video,
+                "references": (str(self.run_dir / REFERENCES_NAME)
+                               if (self.run_dir / REFERENCES_NAME).is_file() else None),
                 "checkpoint": str(self.run_dir / CHECKPOINT_NAME),
                 "metrics": str(self.run_dir / "metrics" / "scalars"),
             },
