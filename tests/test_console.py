@@ -8,6 +8,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from mspp_torchrl.console import plain_logs_unless_tty
 
 # TorchRL's layout (torchrl/_utils.py: _CustomFormatter), without the time.
@@ -53,19 +55,24 @@ def test_no_color_strips_colour_on_a_terminal_too(monkeypatch):
     assert log.handlers[0].stream.getvalue() == "[t.console.no_color][WARNING] w [END]\n"
 
 
-def test_mspp_train_output_redirected_to_a_file_has_no_colour_codes(tmp_path):
+@pytest.mark.parametrize("level", ["", "DEBUG"])
+def test_mspp_train_output_redirected_to_a_file_has_no_colour_codes(tmp_path, level):
     # `mspp-train ... > out.txt 2>&1`: TorchRL logs its replay storage to stdout (in green on
-    # a terminal); the file must hold the same line without the escape codes.
+    # a terminal). mspp-train drops that line (issue 23); with RL_LOGGING_LEVEL=DEBUG it is
+    # kept, and the file holds it without the escape codes.
     out = tmp_path / "out.txt"
     with out.open("w") as stream:
         proc = subprocess.run(
             [sys.executable, "-m", "mspp_torchrl.pipeline", "preset=debug", "video=false",
              "stop_after_episodes=1", f"name={tmp_path / 'run'}"],
             stdout=stream, stderr=subprocess.STDOUT, timeout=240, cwd=tmp_path,
-            env={**os.environ, "NO_COLOR": ""},  # empty: not set (https://no-color.org)
+            # NO_COLOR empty: not set (https://no-color.org)
+            env={**os.environ, "NO_COLOR": "", "RL_LOGGING_LEVEL": level},
         )
     text = out.read_text()
     assert proc.returncode == 0, text[-3000:]
-    assert "[torchrl][INFO]" in text and "LazyTensorStorage" in text, text[-3000:]
+    assert ("LazyTensorStorage" in text) == (level == "DEBUG"), text[-3000:]
+    if level == "DEBUG":
+        assert "[torchrl][INFO]" in text
     assert "\x1b[" not in text
     assert "stop_after_episodes=1" in text  # the run's own last line is in the file too
