@@ -8,8 +8,6 @@ import os
 import subprocess
 import sys
 
-import pytest
-
 from mspp_torchrl.console import plain_logs_unless_tty
 
 # TorchRL's layout (torchrl/_utils.py: _CustomFormatter), without the time.
@@ -55,24 +53,21 @@ def test_no_color_strips_colour_on_a_terminal_too(monkeypatch):
     assert log.handlers[0].stream.getvalue() == "[t.console.no_color][WARNING] w [END]\n"
 
 
-@pytest.mark.parametrize("level", ["", "DEBUG"])
-def test_mspp_train_output_redirected_to_a_file_has_no_colour_codes(tmp_path, level):
-    # `mspp-train ... > out.txt 2>&1`: TorchRL logs its replay storage to stdout (in green on
-    # a terminal). mspp-train drops that line (issue 23); with RL_LOGGING_LEVEL=DEBUG it is
-    # kept, and the file holds it without the escape codes.
+def test_mspp_train_output_redirected_to_a_file_has_no_colour_codes(tmp_path):
+    # `mspp-train ... > out.txt 2>&1`: the file holds no escape codes, and not TorchRL's
+    # `Initialized LazyTensorStorage` INFO line either, which mspp-train drops (issue 23;
+    # test_demo.py::test_storage_info_lines_are_dropped_by_the_entry_points_only has the rest).
     out = tmp_path / "out.txt"
+    env = {k: v for k, v in os.environ.items() if k != "RL_LOGGING_LEVEL"}
     with out.open("w") as stream:
         proc = subprocess.run(
             [sys.executable, "-m", "mspp_torchrl.pipeline", "preset=debug", "video=false",
              "stop_after_episodes=1", f"name={tmp_path / 'run'}"],
             stdout=stream, stderr=subprocess.STDOUT, timeout=240, cwd=tmp_path,
-            # NO_COLOR empty: not set (https://no-color.org)
-            env={**os.environ, "NO_COLOR": "", "RL_LOGGING_LEVEL": level},
+            env={**env, "NO_COLOR": ""},  # empty: not set (https://no-color.org)
         )
     text = out.read_text()
     assert proc.returncode == 0, text[-3000:]
-    assert ("LazyTensorStorage" in text) == (level == "DEBUG"), text[-3000:]
-    if level == "DEBUG":
-        assert "[torchrl][INFO]" in text
+    assert "LazyTensorStorage" not in text and "[torchrl][INFO]" not in text, text[-3000:]
     assert "\x1b[" not in text
     assert "stop_after_episodes=1" in text  # the run's own last line is in the file too
