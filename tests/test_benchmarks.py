@@ -423,7 +423,8 @@ def test_sample_efficiency_writes_repo_relative_paths(study, tmp_path, monkeypat
     assert f"Command: `{command}`" in (study_dir / "table.md").read_text()
 
 
-def test_metrics_fingerprint_of_a_short_run_equals_itself_and_sees_a_change(tmp_path, capsys):
+def test_metrics_fingerprint_of_a_short_run_equals_itself_and_sees_a_change(
+        tmp_path, capsys, monkeypatch):
     fp = _load("metrics_fingerprint")
     out = tmp_path / "fp.json"
     args = ["--runs", "debug-planet", "--override", "total_env_steps=250"]
@@ -432,8 +433,11 @@ def test_metrics_fingerprint_of_a_short_run_equals_itself_and_sees_a_change(tmp_
     files = prints["debug-planet"]
     assert "eval/return_mean.csv" in files and "train/episode_return.csv" in files
     assert not any(name.startswith("time/") for name in files)
-    # The same run again is identical; a changed fingerprint is reported and fails.
+    # The same run again is identical (a second real run: the training is deterministic).
     assert fp.main([*args, "--compare", str(out)]) == 0
+    # A changed fingerprint is reported and fails (the run's files replayed, not retrained).
+    replayed = dict(files)
+    monkeypatch.setattr(fp, "run_one", lambda name, root, extra: replayed)
     prints["debug-planet"]["eval/return_mean.csv"] = "0" * 64
     out.write_text(json.dumps(prints))
     assert fp.main([*args, "--compare", str(out)]) == 1
