@@ -91,6 +91,7 @@ from mspp_torchrl.objectives.pruning import (  # noqa: E402
     PruningActorsLoss,
     squashed_entropy,
 )
+from mspp_torchrl.precision import cpu_features, cpu_line  # noqa: E402
 from mspp_torchrl.world_model.rssm import RSSMWorldModel  # noqa: E402
 
 HORIZON = 15
@@ -594,6 +595,7 @@ def main(argv: list[str] | None = None) -> dict:
         "device": args.device,
         "interop_threads": torch.get_num_interop_threads(),
         "cpu_count": os.cpu_count(),
+        "cpu": cpu_features(),
         "malloc_no_mmap": malloc_tuned,
         "malloc_env": {k: v for k, v in os.environ.items() if k.startswith("MALLOC_")
                        or k == "GLIBC_TUNABLES"},
@@ -610,6 +612,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"torch {torch.__version__}, torchrl {torchrl.__version__}, tensordict "
           f"{tensordict.__version__}, threads {torch.get_num_threads()}, H = {HORIZON}, "
           f"malloc_no_mmap {malloc_tuned}, load {result['loadavg_start']}")
+    print(cpu_line(result["cpu"]))
 
     wm = make_world_model(args.action_dim, args.seed, args.device)
     specs = dict(VARIANTS)

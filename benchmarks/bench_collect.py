@@ -46,7 +46,7 @@ import torch
 
 from mspp_torchrl.collect import ParallelCollector, collect_sync_episode, make_env_factories
 from mspp_torchrl.config import PRESETS, make_config
-from mspp_torchrl.precision import resolve_precision
+from mspp_torchrl.precision import cpu_features, cpu_line, resolve_precision
 from mspp_torchrl.runs import build_run
 
 
@@ -156,6 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
         names.remove("ray")
 
     result: dict = {
+        "cpu": cpu_features(),
         "config": vars(args) | {"cpu_count": os.cpu_count(), "torch_threads": args.threads,
                                 "planner": {k: getattr(cfg, k) for k in (
                                     "num_candidates", "top_k", "optim_steps",
@@ -211,6 +212,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _report(r: dict) -> None:
+    print(cpu_line(r["cpu"]))
     c = r["config"]
     print(f"{c['env']}, {c['preset']} preset planner (J {c['planner']['num_candidates']}, "
           f"U {c['planner']['optim_steps']}, horizon {c['planner']['planning_horizon']}, "

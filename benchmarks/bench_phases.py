@@ -42,7 +42,7 @@ from tensordict import TensorDict
 
 from mspp_torchrl.config import PRESETS, make_config
 from mspp_torchrl.pipeline import make_optimizers, update_step
-from mspp_torchrl.precision import PRECISIONS
+from mspp_torchrl.precision import PRECISIONS, cpu_features, cpu_line
 from mspp_torchrl.runs import build_run
 
 
@@ -135,6 +135,7 @@ def main(argv: list[str] | None = None) -> dict:
         "torch": torch.__version__,
         "python": platform.python_version(),
         "cpu_count": os.cpu_count(),
+        "cpu": cpu_features(),
         "device": args.device,
         "preset": args.preset,
         "env": args.env,
@@ -197,6 +198,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _report(r: dict) -> None:
+    print(cpu_line(r["cpu"]))
     c = r["config"]
     print(f"{r['preset']} preset ({r['env']}, B x L {c['batch_size']} x {c['seq_len']}, "
           f"repeats {c['repeats']}, H {c['imagination_horizon']}, G {c['training_repeats']}; "

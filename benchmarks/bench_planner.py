@@ -46,6 +46,7 @@ from torchrl.modules import CEMPlanner
 
 from mspp_torchrl.objectives.networks import PruningActors
 from mspp_torchrl.planners import MSPPPlanner
+from mspp_torchrl.precision import cpu_features, cpu_line
 from mspp_torchrl.world_model import RSSMWorldModel, RSSMWorldModelEnv
 
 #: Extra mspp-mode planners: name -> MSPPPlanner keyword arguments.
@@ -220,6 +221,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     result = {
         "config": vars(args) | {"torch_threads": torch.get_num_threads()},
+        "cpu": cpu_features(),
         "load_average_before": load_before,
         "load_average_after": os.getloadavg(),
         "matmul_gflops": {"n": args.matmul_size, "before": peak_before, "after": peak_after,
@@ -251,6 +253,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _report(r: dict) -> None:
+    print(cpu_line(r["cpu"]))
     c = r["config"]
     print(f"H {c['horizon']}, U {c['iterations']}, J {c['candidates']}, K {c['top_k']}, "
           f"state {c['state_dim']}, belief {c['belief_dim']}, hidden {c['hidden_dim']}, "

@@ -73,6 +73,7 @@ from torchrl.modules import (
 )
 from torchrl.objectives import DreamerModelLoss
 
+from mspp_torchrl.precision import cpu_features, cpu_line
 from mspp_torchrl.world_model import Posterior, RSSMWorldModel, WorldModelLoss, gaussian_kl
 
 STATE, BELIEF, HIDDEN, EMBED = 30, 200, 200, 1024
@@ -494,11 +495,13 @@ def main(argv: list[str] | None = None) -> dict:
         "processor": platform.processor() or platform.uname().processor,
         "platform": platform.platform(),
         "python": sys.version.split()[0],
+        "cpu": cpu_features(),
     }
     print(
         f"torch {info['torch']}, torchrl {info['torchrl']}, {info['threads']} threads, "
         f"{info['cpu_count']} CPUs, {info['platform']}"
     )
+    print(cpu_line(info["cpu"]))
     results = []
     t_start = time.perf_counter()
     for case in args.cases:

@@ -49,6 +49,8 @@ from pathlib import Path
 
 import torch
 
+from mspp_torchrl.precision import cpu_features
+
 BENCHMARKS = Path(__file__).resolve().parent
 ROOT = BENCHMARKS.parent
 PARTS = ("bench_actors", "bench_planner", "bench_world_model", "bench_phases", "bench_collect",
@@ -117,6 +119,7 @@ def machine(device: torch.device) -> dict:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "cpu_count": os.cpu_count(),
+        "cpu": cpu_features(),
         "device": str(device),
         "load_average": list(os.getloadavg()),
     }

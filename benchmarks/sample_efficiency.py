@@ -49,6 +49,7 @@ import numpy as np
 
 from mspp_torchrl import reporting
 from mspp_torchrl.config import RESUMABLE_OVERRIDES
+from mspp_torchrl.precision import cpu_features, cpu_line
 
 #: The repository root: paths under it are written relative to it (the report, the command and
 #: the console output are committed, and must not name one machine's folders).
@@ -311,16 +312,10 @@ def _fmt(mean: float | None, std: float | None = None, digits: int = 1) -> str:
     return f"{mean:.{digits}f}" if std is None else f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
-def _machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
+def _machine(summary: dict) -> str:
+    """The CPU of the runs (their ``summary.json``; this machine's for older runs)."""
+    info = summary.get("cpu") or cpu_features()
+    return f"{cpu_line(info).removeprefix('CPU: ')}; {platform.system()} {platform.release()}"
 
 
 def study_references(out_dir: Path, config: dict, seeds: list[int]) -> dict[str, dict]:
@@ -457,7 +452,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     commits = sorted({str(summary_of[r.label].get("git_commit")) for r in present
                       if summary_of[r.label]})
     lines += ["", "## Provenance", "",
-              f"- machine: {_machine()}; one torch thread per run, "
+              f"- machine: {_machine(first)}; one torch thread per run, "
               f"{first.get('device', 'cpu')}",
               f"- versions: {json.dumps(first.get('versions', {}))}",
               f"- commit(s) of the runs: {', '.join(commits) or 'unknown'}",

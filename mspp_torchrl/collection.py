@@ -39,6 +39,7 @@ from mspp_torchrl.collect import (
     episode_to_replay,
     make_env_factories,
 )
+from mspp_torchrl.envs import episodes_end_early
 from mspp_torchrl.replay import replay_keys
 from mspp_torchrl.runs import Run
 from mspp_torchrl.session import LoopState, Phase
@@ -206,6 +207,9 @@ class SyncCollection(Collection):
     def __init__(self, run: Run, replay: Any, state: LoopState, *, cross_episodes: bool) -> None:
         super().__init__(run, replay, state, cross_episodes=cross_episodes)
         self.stream_id = 0 if cross_episodes else None
+        # Where episodes can end early, step one frame at a time: a batch of episode_limit
+        # frames would simulate (and throw away) the steps after a short episode's end.
+        self.frames_per_batch = 1 if episodes_end_early(run.cfg.env) else run.episode_limit
 
     def _seeding(self) -> bool:
         return self.state.episodes < self.run.cfg.seed_episodes
@@ -213,7 +217,7 @@ class SyncCollection(Collection):
     def collect(self, random_actions: bool) -> Phase:
         run, state = self.run, self.state
         batch = collect_sync_episode(run.env, None if random_actions else run.policy,
-                                     run.episode_limit)
+                                     run.episode_limit, frames_per_batch=self.frames_per_batch)
         # Episode ids unique across collectors (each new collector restarts at 0).
         data = episode_to_replay(batch, state.next_traj_id, keys=self.keys,
                                  stream_id=self.stream_id)

@@ -55,6 +55,7 @@ from mspp_torchrl.config import (
 from mspp_torchrl.envs import episodes_end_early
 from mspp_torchrl.replay import make_sequence_replay, sample_sequences
 from mspp_torchrl.runs import CHECKPOINT_NAME, Run, build_run, resolve_device
+from mspp_torchrl.schedule import updates_due
 from mspp_torchrl.session import (
     Loggers,
     LoopState,
@@ -294,13 +295,14 @@ def _train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> dict[str, Any]:
                 session.after_phase(phase, {"collect": time.perf_counter() - t0})
                 tick()
             while state.env_steps < cfg.total_env_steps and not stop():
-                # -- update: C steps of world model + imagination + actor-critic per episode
-                # to collect (plus pretrain_updates before the first trained episode).
-                target = cfg.collect_interval * collection.num_envs
-                if state.trained_episodes == 0:
-                    target += cfg.pretrain_updates
+                # -- update: C steps of world model + imagination + actor-critic per
+                # episode_limit agent steps collected (per episode for full-length episodes,
+                # Algorithm 2), plus pretrain_updates before the first trained episode.
+                due = updates_due(cfg.collect_interval, state.trained_steps, run.episode_limit,
+                                  num_envs=collection.num_envs,
+                                  pretrain_updates=cfg.pretrain_updates)
                 t0 = time.perf_counter()
-                while state.phase_updates < target and not stop():
+                while state.updates < due and not stop():
                     batch = sample_sequences(replay)
                     session.record_update(update_step(
                         run, optimizers, batch, step=state.updates + 1,

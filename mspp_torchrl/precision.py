@@ -19,7 +19,10 @@ what each setting measured on a 2-core CPU.
 from __future__ import annotations
 
 import contextlib
+import os
+import platform
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -29,6 +32,8 @@ __all__ = [
     "autocast",
     "check_precision",
     "compute_dtype",
+    "cpu_features",
+    "cpu_line",
     "maybe_compile",
     "native_bf16",
     "resolve_precision",
@@ -144,6 +149,61 @@ def native_bf16(device: torch.device | str) -> bool:
         return False
     probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # private, so guarded
     return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
+
+
+#: The CPU flags every speed figure is reported with (``/proc/cpuinfo`` names): bfloat16 is
+#: native only with AMX-BF16 or AVX512-BF16, and emulated (slower than float32) without.
+CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def cpu_features() -> dict[str, Any]:
+    """The CPU a figure was measured on: model, logical CPUs and the flags of ``CPU_FLAGS``.
+
+    Read from ``/proc/cpuinfo`` (Linux, what ``lscpu`` shows); elsewhere the model is
+    ``platform.processor()`` and the flags are ``None`` (unknown). ``native_bf16`` is
+    [`native_bf16`][mspp_torchrl.precision.native_bf16] on the CPU. Every benchmark prints
+    it ([`cpu_line`][mspp_torchrl.precision.cpu_line]) and writes it to its JSON, and a run's
+    ``summary.json`` holds it under ``cpu``.
+
+    Examples:
+        >>> info = cpu_features()
+        >>> sorted(info)
+        ['flags', 'logical_cpus', 'model', 'native_bf16']
+        >>> sorted(info["flags"]) == sorted(CPU_FLAGS) or info["flags"] is None
+        True
+    """
+    model, flags = platform.processor() or platform.machine(), None
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        text = ""
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and model == (platform.processor() or platform.machine()):
+            model = value.strip()
+        elif key.strip() == "flags" and flags is None:
+            present = set(value.split())
+            flags = {name: name in present for name in CPU_FLAGS}
+    return {"model": model, "logical_cpus": os.cpu_count(), "flags": flags,
+            "native_bf16": native_bf16("cpu")}
+
+
+def cpu_line(info: dict[str, Any] | None = None) -> str:
+    """One line for a benchmark's output: ``CPU: <model>, <n> logical CPUs; avx2 yes, ...``.
+
+    Examples:
+        >>> flags = dict.fromkeys(CPU_FLAGS, False) | {"avx2": True}
+        >>> print(cpu_line({"model": "X", "logical_cpus": 2, "native_bf16": False,
+        ...                 "flags": flags}))  # doctest: +NORMALIZE_WHITESPACE
+        CPU: X, 2 logical CPUs; avx2 yes, avx512f no, avx512_bf16 no, amx_bf16 no,
+        amx_tile no; native bf16 no
+    """
+    info = cpu_features() if info is None else info
+    flags = info["flags"]
+    shown = ("flags unknown" if flags is None else
+             ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in flags.items()))
+    return (f"CPU: {info['model']}, {info['logical_cpus']} logical CPUs; {shown}; native bf16 "
+            f"{'yes' if info['native_bf16'] else 'no'}")
 
 
 def resolve_precision(precision: str, device: torch.device | str, part: str = "update") -> str:

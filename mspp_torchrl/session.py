@@ -32,17 +32,17 @@ from mspp_torchrl import checkpoint as ckpt
 from mspp_torchrl.config import ConfigError, TrainConfig, config_to_dict, default_run_name
 from mspp_torchrl.envs import video_fps
 from mspp_torchrl.evaluate import evaluate_run
+from mspp_torchrl.precision import cpu_features
 from mspp_torchrl.runs import CHECKPOINT_NAME, Run, load_weights
+from mspp_torchrl.schedule import crossed
 
-__all__ = ["LoopState", "Phase", "RunLock", "Session", "open_run_dir", "restore",
-           "seed_everything"]
+__all__ = ["LoopState", "Phase", "RunLock", "Session", "loop_state_from_checkpoint",
+           "open_run_dir", "restore", "seed_everything"]
 
 #: The lock file a training process holds in its run directory (it contains the process's PID).
 LOCK_NAME = ".lock"
 #: The reference policies' returns on the run's evaluation episodes (written once per run).
 REFERENCES_NAME = "references.json"
-#: Height and width of the evaluation videos (the observations stay ``image_size``).
-VIDEO_SIZE = 256
 
 #: Version of the checkpoint layout written by `Session.save_checkpoint`.
 CHECKPOINT_VERSION = 2
@@ -56,6 +56,8 @@ class LoopState:
         env_steps: agent steps of training episodes (seed episodes included).
         episodes: training episodes collected (seed episodes included).
         random_episodes: of which collected with random actions (the seed episodes).
+        random_steps: agent steps of those random episodes (the schedule counts the rest,
+            [`schedule`][mspp_torchrl.schedule]).
         phases: collection phases (``sync``: episodes).
         next_traj_id: first unused replay trajectory id.
         next_stream_id: first unused replay env-stream id (``cross_episodes``; ``multi`` and
@@ -81,6 +83,7 @@ class LoopState:
     env_steps: int = 0
     episodes: int = 0
     random_episodes: int = 0
+    random_steps: int = 0
     phases: int = 0
     next_traj_id: int = 0
     next_stream_id: int = 0
@@ -99,6 +102,11 @@ class LoopState:
     def trained_episodes(self) -> int:
         """Episodes collected with the learned policy."""
         return self.episodes - self.random_episodes
+
+    @property
+    def trained_steps(self) -> int:
+        """Agent steps of the episodes collected with the learned policy."""
+        return self.env_steps - self.random_steps
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> LoopState:
@@ -460,7 +468,7 @@ class Session:
         self.save_references()  # not timed as evaluation
         state, t0 = self.state, time.perf_counter()
         # The run's fixed evaluation episodes, the first one rendered at a watchable size.
-        result = evaluate_run(self.run, record=self.cfg.video, frame_size=VIDEO_SIZE)
+        result = evaluate_run(self.run, record=self.cfg.video, frame_size=self.cfg.video_size)
         frames = result.pop("frames")
         result.update(step=state.env_steps, episodes=state.episodes, video=None)
         if frames is not None:
@@ -501,10 +509,11 @@ class Session:
         """Log the phase's episodes, the update phase before it and its timing; evaluate and
         checkpoint when due."""
         cfg, state = self.cfg, self.state
-        trained_before, start = state.trained_episodes, state.env_steps
+        trained_before, start = state.trained_steps, state.env_steps
         state.episodes += len(phase.episodes)
         if phase.random_actions:
             state.random_episodes += len(phase.episodes)
+            state.random_steps += phase.frames
         state.phases += 1
         state.env_steps += phase.frames
         step = state.env_steps
@@ -524,13 +533,15 @@ class Session:
             state.seconds[name] += value
             self.loggers.log(f"time/{name}_s", value, step)
         state.phase_updates, state.phase_sums = 0, {}
-        # -- evaluate / checkpoint every eval_every / checkpoint_every trained episodes (when
-        # the count crosses a multiple) and at the end of the budget.
+        # -- evaluate / checkpoint every eval_every / checkpoint_every full-length episodes'
+        # worth of trained steps (when the count crosses a multiple; on full-length episodes
+        # every N trained episodes, as Algorithm 2) and at the end of the budget.
         final = state.env_steps >= cfg.total_env_steps
 
         def due(every: int) -> bool:
-            trained = state.trained_episodes
-            return trained > 0 and (trained // every > trained_before // every or final)
+            after = state.trained_steps
+            return after > 0 and (
+                crossed(every, trained_before, after, self.run.episode_limit) or final)
 
         if due(cfg.eval_every):
             self.evaluate_and_log()
@@ -553,6 +564,7 @@ class Session:
             "git_commit": _git_commit(),
             "device": str(device) if device.type == "cpu" else
             f"{device} ({torch.cuda.get_device_name(device)})",
+            "cpu": cpu_features(),
             "num_threads": torch.get_num_threads(),
             "precision": self.run.precision,
             "compile": self.cfg.compile,
@@ -592,4 +604,21 @@ def restore(run: Run, saved: dict[str, Any], optimizers, replay, run_dir: Path) 
     ckpt.load_replay_state(replay, saved["replay"], root=run_dir)
     ckpt.truncate_logs(run_dir / "metrics", saved["logs"])
     ckpt.set_rng_state(saved["rng"], {"train": run.env, "eval": run.eval_env})
-    return LoopState.from_dict(saved["state"])
+    return loop_state_from_checkpoint(saved["state"], run.episode_limit)
+
+
+def loop_state_from_checkpoint(values: dict[str, Any], episode_limit: int) -> LoopState:
+    """The checkpoint's loop counters; one written before ``random_steps`` existed gets
+    ``random_episodes * episode_limit`` (at most ``env_steps``): its seed episodes ran to the
+    limit (the step-counted schedule came with the fix for tasks whose episodes end early).
+
+    Examples:
+        >>> old = {"env_steps": 500, "episodes": 4, "random_episodes": 2}
+        >>> loop_state_from_checkpoint(old, episode_limit=125).trained_steps
+        250
+    """
+    values = dict(values)
+    if "random_steps" not in values:
+        values["random_steps"] = min(values.get("env_steps", 0),
+                                     values.get("random_episodes", 0) * episode_limit)
+    return LoopState.from_dict(values)

@@ -20,6 +20,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from mspp_torchrl.precision import CPU_FLAGS, cpu_features, cpu_line
+
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 SCRIPTS = ["bench_actors", "bench_collect", "bench_phases", "bench_planner", "bench_world_model",
            "diagnose", "gpu_check", "metrics_fingerprint", "sample_efficiency"]
@@ -106,6 +108,7 @@ def test_bench_actors_tiny_run_with_the_prototypes(bench_actors, tmp_path, capsy
     assert run["ours4_all"]["gemm_gmacs"] == pytest.approx(16 * 4 * one / 1e9)
     printed = capsys.readouterr().out
     assert "(a) ours4 / torchrl1" in printed and "ours4_all: (a)" in printed
+    _check_cpu(result["cpu"], printed)
 
 
 @pytest.mark.parametrize("variant", ["AllActorsLoss", "StepwiseHeadsLoss"])
@@ -171,7 +174,9 @@ def test_bench_collect_sync_at_the_debug_preset(tmp_path, capsys):
     assert planner["num_candidates"] == PRESETS["debug"]["num_candidates"]
     # cartpole-balance: 1000 simulator steps = 125 agent steps at the debug frame skip 8.
     _check_collect(result, ["sync"], rounds=2, frames_per_round=1000 // 8)
-    assert "debug preset planner" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "debug preset planner" in printed
+    _check_cpu(result["cpu"], printed)
 
 
 @pytest.mark.slow
@@ -202,7 +207,7 @@ TINY_PLANNER = ["--horizon", "3", "--iterations", "2", "--candidates", "16", "--
                 "--matmul-size", "32", "--matmul-repeats", "2"]
 
 
-def test_bench_planner_tiny_run(tmp_path):
+def test_bench_planner_tiny_run(tmp_path, capsys):
     bench = _load("bench_planner")
     out = tmp_path / "planner.json"
     result = bench.main([*TINY_PLANNER, "--variants", "mspp_mspp_bf16", "--json", str(out)])
@@ -234,6 +239,7 @@ def test_bench_planner_tiny_run(tmp_path):
     assert result["planning_call_gflop"]["cem"] == pytest.approx(per_step * 16 * 3 * 2 / 1e9)
     assert result["planning_call_gflop"]["mspp"] == pytest.approx(
         per_step * (16 * 3 * 2 + 3) / 1e9)
+    _check_cpu(result["cpu"], capsys.readouterr().out)
 
 
 def test_bench_planner_refuses_bad_sizes(capsys):
@@ -248,7 +254,7 @@ def test_bench_planner_refuses_bad_sizes(capsys):
 
 # ------------------------------------------------------------------------------------------
 # bench_world_model.py
-def test_bench_world_model_tiny_run(tmp_path):
+def test_bench_world_model_tiny_run(tmp_path, capsys):
     """TorchRL's Dreamer wiring and our prototypes stay valid (the prototypes' losses and
     gradients are checked against ours inside the script)."""
     bench = _load("bench_world_model")
@@ -273,6 +279,7 @@ def test_bench_world_model_tiny_run(tmp_path):
         assert all(0 <= diff < 1e-4 for diff in res["prototype_max_rel_diff"].values())
         # Same architectures and sizes on both sides: identical parameter counts.
         assert len(set(res["parameters"].values())) == 1, res["parameters"]
+    _check_cpu(report["cpu"], capsys.readouterr().out)
 
 
 # ------------------------------------------------------------------------------------------
@@ -295,7 +302,9 @@ def test_bench_phases_at_the_debug_preset(tmp_path, capsys):
         assert len(result["warmup_s"][f"{phase}/fp32"]) == 1
     assert result["ratio_vs_one_thread"] == {}  # one thread count only
     assert result["config"]["batch_size"] == 8 and result["config"]["repeats"] == [1, 2, 3, 4]
-    assert "update/bf16/1" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "update/bf16/1" in printed
+    _check_cpu(result["cpu"], printed)
 
 
 def test_bench_phases_refuses_bad_sizes(capsys):
@@ -331,6 +340,7 @@ def test_gpu_check_dry_run_on_cpu_without_the_training_run(tmp_path):
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
     _check_gpu_report(result, [p for p in check.PARTS if p != "train"])
     assert "train" not in result
+    assert result["machine"]["cpu"] == cpu_features()
 
 
 @pytest.mark.slow
@@ -442,3 +452,12 @@ def test_metrics_fingerprint_of_a_short_run_equals_itself_and_sees_a_change(
     out.write_text(json.dumps(prints))
     assert fp.main([*args, "--compare", str(out)]) == 1
     assert "debug-planet: eval/return_mean.csv differs" in capsys.readouterr().out
+
+
+def _check_cpu(info: dict, printed: str) -> None:
+    """A benchmark's JSON names this machine's CPU and its bf16/AMX flags, and its output
+    prints them (issue 21: every speed figure names the CPU)."""
+    assert info == cpu_features()
+    assert cpu_line(info) in printed.splitlines()
+    if info["flags"] is not None:
+        assert set(info["flags"]) == set(CPU_FLAGS)

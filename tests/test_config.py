@@ -71,7 +71,7 @@ def test_the_defaults_are_what_runs_and_paper_holds_the_papers_values():
 def test_resumable_overrides_are_declared_on_the_fields():
     assert set(RESUMABLE_OVERRIDES) == {
         "total_env_steps", "stop_after_episodes", "progress", "num_threads", "compile",
-        "collector", "num_workers", "envs_per_worker", "ray_address"}
+        "video_size", "collector", "num_workers", "envs_per_worker", "ray_address"}
 
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))
@@ -319,7 +319,8 @@ def test_precision_auto_is_resolved_per_device_and_reaches_every_component():
 
 
 #: What every preset resolved to before the presets became complete data (issue 20): the
-#: redesign may not change a number.
+#: redesign may not change a number. Changed since, with no effect on learning: video_size (new),
+#: video (debug: false); and num_threads (cpu: 0, issue 21), which changes float rounding only.
 PRESET_VALUES = json.loads((ROOT / "tests" / "data" / "preset_values.json").read_text())
 
 

@@ -10,11 +10,14 @@ does from its pieces (collection, replay rows, replay, loss, Adam); the last one
 
 from __future__ import annotations
 
+import csv
 import math
+from pathlib import Path
 
 import pytest
 import torch
 
+from mspp_torchrl.checkpoint import load_checkpoint
 from mspp_torchrl.collect import (
     STREAM_KEY,
     TRAJ_KEY,
@@ -23,7 +26,7 @@ from mspp_torchrl.collect import (
     episode_to_replay,
 )
 from mspp_torchrl.config import make_config
-from mspp_torchrl.envs import episode_limit, make_env
+from mspp_torchrl.envs import base_env, episode_limit, make_env
 from mspp_torchrl.replay import make_sequence_replay, replay_keys, sample_sequences
 from mspp_torchrl.world_model import RSSMWorldModel, WorldModelLoss
 
@@ -181,6 +184,17 @@ def test_train_debug_preset_on_hopper(tmp_path):
     assert summary["updates"] > 0
     assert summary["episodes"] > cfg.seed_episodes
     assert math.isfinite(summary["final_eval"]["return_mean"])
+    # The schedule counts agent steps (mspp_torchrl.schedule), not episodes: C = 5 update
+    # steps per 125 trained agent steps (one full-length episode), plus C before the first
+    # trained episode; one evaluation, at the end (eval_every=2 means 250 trained steps).
+    # Counted per episode, ~40 short episodes gave ~200 update steps and ~20 evaluations.
+    run_dir = Path(summary["run_dir"])
+    state = load_checkpoint(run_dir / "checkpoint.pt")["state"]
+    lengths = _csv_values(run_dir, "train/episode_length")
+    trained_before_last = state["env_steps"] - state["random_steps"] - int(lengths[-1])
+    assert state["random_steps"] + sum(lengths[state["random_episodes"]:]) == state["env_steps"]
+    assert summary["updates"] == 5 + (5 * trained_before_last) // 125
+    assert len(_csv_values(run_dir, "eval/return_mean")) == 1
     # Seeding went on past S = 2 episodes until one window of seq_len steps existed.
     assert summary["config"]["cross_episodes"] is None
     # The run resumes: stop_after_episodes then resume= reach the same final evaluation.
@@ -192,3 +206,33 @@ def test_train_debug_preset_on_hopper(tmp_path):
 
     resumed = train(parse_overrides([f"resume={stopped['run_dir']}"]))
     assert resumed["final_eval"] == summary["final_eval"]
+
+
+def _csv_values(run_dir: Path, name: str) -> list[float]:
+    """The values of one CSV scalar of a run, in step order."""
+    with open(run_dir / "metrics" / "scalars" / f"{name}.csv") as f:
+        return [float(row[1]) for row in csv.reader(f)]
+
+
+def test_sync_episode_of_an_early_ending_task_simulates_no_step_past_its_end(monkeypatch):
+    """``frames_per_batch=1`` (what ``collector=sync`` uses where episodes end early) gives
+    the same episode as a batch of ``limit`` frames, without simulating the rest of the
+    batch (which the default does, and throws away)."""
+    episodes, simulated = [], []
+    for frames_per_batch in (None, 1):
+        env = make_env("gym:Hopper-v5", frame_skip=8, seed=3)
+        base = base_env(env)
+        steps = []
+        step = base._step
+        monkeypatch.setattr(base, "_step", lambda td, step=step, steps=steps: (
+            steps.append(1), step(td))[1])
+        torch.manual_seed(0)
+        episodes.append(collect_sync_episode(env, None, episode_limit(env),
+                                             frames_per_batch=frames_per_batch))
+        simulated.append(len(steps))
+        env.close()
+    whole, short = episodes
+    assert whole.shape[0] < 10 and simulated[0] == episode_limit(env) == 125
+    assert simulated[1] == short.shape[0] == whole.shape[0]
+    assert torch.equal(short["next", "observation"], whole["next", "observation"])
+    assert torch.equal(short["action"], whole["action"])

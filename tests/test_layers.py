@@ -24,7 +24,7 @@ PACKAGE = ROOT / "mspp_torchrl"
 #: higher one; each entry is a top-level module or subpackage of ``mspp_torchrl`` (a
 #: subpackage's modules share its layer), ``mspp_torchrl`` itself being the package root.
 LAYERS: list[tuple[str, ...]] = [
-    ("rng", "version", "arguments", "functional", "precision", "console", "transforms",
+    ("rng", "version", "arguments", "functional", "precision", "console", "schedule", "transforms",
      "tabular"),
     ("envs", "replay", "reporting"),
     ("world_model",),

@@ -16,12 +16,13 @@ import torch
 
 from mspp_torchrl.checkpoint import load_checkpoint
 from mspp_torchrl.diagnostics import reference_returns
+from mspp_torchrl.precision import cpu_features
 from mspp_torchrl.runs import eval_seed
 
 SCALARS = Path("metrics") / "scalars"
 SUMMARY_FIELDS = {
-    "config", "versions", "git_commit", "device", "wall_time_s", "env_steps", "final_eval",
-    "paths",
+    "config", "versions", "git_commit", "device", "cpu", "wall_time_s", "env_steps",
+    "final_eval", "paths",
 }
 
 
@@ -47,7 +48,7 @@ def runs(tmp_path_factory) -> Path:
 def mspp_run(runs) -> Path:
     """One uninterrupted debug run of algo=mspp, shared by the output and resume tests."""
     run_dir = runs / "mspp"
-    proc = run_cli("algo=mspp", f"name={run_dir}")
+    proc = run_cli("algo=mspp", f"name={run_dir}", "video=true")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "eval return" in proc.stdout
     (runs / "mspp.stdout").write_text(proc.stdout)
@@ -55,7 +56,7 @@ def mspp_run(runs) -> Path:
     return run_dir
 
 
-def check_outputs(run_dir: Path, algo: str) -> None:
+def check_outputs(run_dir: Path, algo: str, video: bool = False) -> None:
     scalars = read_scalars(run_dir)
     expected = {"train/episode_return.csv", "eval/return_mean.csv", "eval/return_std.csv",
                 "train/loss_model_reco.csv", "train/loss_model_reward.csv",
@@ -77,11 +78,15 @@ def check_outputs(run_dir: Path, algo: str) -> None:
 
     assert (run_dir / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     videos = sorted((run_dir / "videos").glob("*.mp4"))
-    assert [v.name for v in videos] == ["eval_00004.mp4", "eval_00006.mp4"]
-    assert all(v.stat().st_size > 1000 for v in videos)
-    # Watchable: 256 x 256 (the observations stay 64 x 64), the whole episode (125 steps).
-    frames = imageio.mimread(videos[-1])
-    assert len(frames) == 126 and frames[0].shape == (256, 256, 3)
+    if not video:  # the debug preset's video=false
+        assert videos == []
+    else:
+        assert [v.name for v in videos] == ["eval_00004.mp4", "eval_00006.mp4"]
+        assert all(v.stat().st_size > 1000 for v in videos)
+        # Watchable: video_size 256 x 256 (the observations stay 64 x 64), the whole
+        # episode (125 steps).
+        frames = imageio.mimread(videos[-1])
+        assert len(frames) == 126 and frames[0].shape == (256, 256, 3)
     # No empty folders of TorchRL's CSVLogger beside metrics/scalars.
     assert sorted(p.name for p in (run_dir / "metrics").iterdir()) == ["scalars"]
     check_references(run_dir)
@@ -92,6 +97,7 @@ def check_outputs(run_dir: Path, algo: str) -> None:
 
     summary = json.loads((run_dir / "summary.json").read_text())
     assert SUMMARY_FIELDS <= set(summary)
+    assert summary["cpu"] == cpu_features()  # model, logical CPUs, bf16/AMX flags
     assert summary["config"]["algo"] == algo and summary["env_steps"] == 750
     assert set(summary["versions"]) >= {"torch", "torchrl", "tensordict", "mspp_torchrl"}
     assert summary["device"] == "cpu"
@@ -106,8 +112,10 @@ def check_outputs(run_dir: Path, algo: str) -> None:
     final = summary["final_eval"]
     assert float(evals[-1][1]) == pytest.approx(final["return_mean"])
     assert final["return_std"] >= 0
-    for key in ("plot", "video", "checkpoint"):
+    for key in ("plot", "video", "checkpoint") if video else ("plot", "checkpoint"):
         assert Path(summary["paths"][key]).is_file(), key
+    if not video:
+        assert summary["paths"]["video"] is None
     assert json.loads((run_dir / "config.json").read_text())["algo"] == algo
 
 
@@ -127,7 +135,7 @@ def check_references(run_dir: Path) -> None:
 
 
 def test_mspp_debug_run_writes_every_output(mspp_run):
-    check_outputs(mspp_run, "mspp")
+    check_outputs(mspp_run, "mspp", video=True)
 
 
 def test_a_run_without_progress_bar_prints_one_line_per_evaluation(runs, mspp_run):
@@ -350,10 +358,10 @@ def test_debug_preset_learns_cartpole_balance(tmp_path):
 
 
 #: The learning check: the debug preset with more world-model updates per episode, a larger
-#: planner and a 20-episode budget (PlaNet, the cheapest of the three per update). It shows that
+#: planner and a 12-episode budget (PlaNet, the cheapest of the three per update). It shows that
 #: training learns (measured in docs/guides/presets.md), not that it solves the task.
 LEARNING_OVERRIDES = (
-    "algo=planet", "total_env_steps=2500", "collect_interval=100", "batch_size=16",
+    "algo=planet", "total_env_steps=1500", "collect_interval=100", "batch_size=16",
     "seq_len=20", "num_candidates=200", "top_k=20", "optim_steps=5", "planning_horizon=8",
     "hidden_dim=64", "belief_dim=64", "embedding_dim=64", "state_dim=16", "eval_every=100",
     "eval_episodes=3",

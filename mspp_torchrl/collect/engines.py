@@ -30,18 +30,26 @@ __all__ = ["ParallelCollector", "collect_sync_episode", "init_ray"]
 _ENDLESS = 2**62
 
 
-def collect_sync_episode(env: EnvBase, policy: nn.Module | None, limit: int) -> TensorDictBase:
+def collect_sync_episode(env: EnvBase, policy: nn.Module | None, limit: int, *,
+                         frames_per_batch: int | None = None) -> TensorDictBase:
     """One whole episode on the in-process ``env`` with a fresh TorchRL ``Collector``.
 
-    The ``sync`` engine: ``frames_per_batch=limit, trajs_per_batch=1, traj_format="cat"``,
-    exploration ``RANDOM``; ``policy=None`` acts uniformly at random. A fresh collector per
-    episode makes an interrupted-and-resumed run consume exactly the RNG of an uninterrupted
-    one (construction resets the env).
+    The ``sync`` engine: ``trajs_per_batch=1, traj_format="cat"``, exploration ``RANDOM``;
+    ``policy=None`` acts uniformly at random. A fresh collector per episode makes an
+    interrupted-and-resumed run consume exactly the RNG of an uninterrupted one (construction
+    resets the env).
+
+    The collector steps in batches of ``frames_per_batch`` frames and returns the first
+    episode that ends; the steps of a batch after that episode's end are thrown away. The
+    default, ``limit``, wastes nothing when every episode runs to its limit (the DMC suite);
+    where episodes can end after a few steps (Hopper, Ant) ``frames_per_batch=1`` stops at
+    the episode's end instead of running ``limit`` steps for one short episode.
 
     Args:
         env: the env (with the policy's primer appended).
         policy: the acting policy, or ``None`` for random actions.
         limit: the episode's step limit.
+        frames_per_batch: the collector's batch (default ``limit``).
 
     Returns:
         The episode, ``[length]``.
@@ -58,7 +66,8 @@ def collect_sync_episode(env: EnvBase, policy: nn.Module | None, limit: int) -> 
     from torchrl.envs.utils import ExplorationType
 
     collector = Collector(
-        env, policy, frames_per_batch=limit, total_frames=-1, trajs_per_batch=1,
+        env, policy, frames_per_batch=limit if frames_per_batch is None else frames_per_batch,
+        total_frames=-1, trajs_per_batch=1,
         traj_format="cat", exploration_type=ExplorationType.RANDOM,
     )
     try:

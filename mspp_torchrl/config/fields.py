@@ -154,8 +154,9 @@ class TrainConfig:
     )
     seed_episodes: int = _field("S: random-action episodes collected first.",
                                 paper=5, debug=2, at_least=1)
-    collect_interval: int = _field("C: update steps between two collected episodes.",
-                                   paper=100, debug=5, at_least=1)
+    collect_interval: int = _field(
+        "C: update steps per episode collected (counted per episode_limit agent steps, so "
+        "per full-length episode).", paper=100, debug=5, at_least=1)
     batch_size: int = _field("B: sequences per update batch.",
                              paper=50, cpu=16, debug=8, at_least=1)
     seq_len: int = _field("L: steps per sequence (at most the episode length).",
@@ -274,13 +275,19 @@ class TrainConfig:
         paper="broadcast", cpu="rollout",
     )
     # -- evaluation, outputs, checkpoints ------------------------------------------------
-    eval_every: int = _field("Evaluate every N training episodes (and at the end).",
-                             paper=10, debug=2, at_least=1)
+    eval_every: int = _field(
+        "Evaluate every N training episodes (counted as N x episode_limit agent steps) and "
+        "at the end.", paper=10, debug=2, at_least=1)
     eval_episodes: int = _field("Deterministic evaluation episodes per evaluation.",
                                 paper=5, debug=1, at_least=1)
-    video: bool = _field("Write an mp4 of the first episode of every evaluation.", paper=True)
-    checkpoint_every: int = _field("Checkpoint every N training episodes (and at the end).",
-                                   paper=10, debug=2, at_least=1)
+    video: bool = _field("Write an mp4 of the first episode of every evaluation.",
+                         paper=True, debug=False)
+    video_size: int = _field(
+        "Height and width of the evaluation videos (rendered apart from the observations, "
+        "which keep image_size).", paper=256, at_least=16, resumable=True)
+    checkpoint_every: int = _field(
+        "Checkpoint every N training episodes (counted as N x episode_limit agent steps) "
+        "and at the end.", paper=10, debug=2, at_least=1)
     logger: str = _field("'csv', 'tensorboard' or 'wandb' (offline unless WANDB_MODE).", "csv")
     runs_root: str = _field("Parent directory of the default run directories.", "runs")
     name: str | None = _field(
@@ -296,8 +303,10 @@ class TrainConfig:
     )
     # -- machine -------------------------------------------------------------------------
     device: str = _field("'auto' (CUDA when present), 'cpu', 'cuda' or 'cuda:<n>'.", "auto")
-    num_threads: int = _field("torch CPU threads; 0 = all cores.",
-                              paper=0, cpu=1, debug=1, at_least=0, resumable=True)
+    num_threads: int = _field(
+        "torch CPU threads; 0 = all cores (one run uses the whole machine; "
+        "benchmarks/sample_efficiency.py passes 1 to run seeds side by side).",
+        paper=0, cpu=0, debug=1, at_least=0, resumable=True)
     deterministic: bool = _field("torch.use_deterministic_algorithms (warn-only on CUDA).", True)
     precision: str = _field(
         "'fp32', 'bf16' (bfloat16 matrix products in the world-model update, imagination "

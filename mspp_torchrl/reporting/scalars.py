@@ -40,8 +40,9 @@ TOPK_PREFIX = "plan/topk_share_"
 #: config (``summary.json``'s, else ``config.json``) does.
 NOT_GROUPED = frozenset({
     "seed", "name", "runs_root", "resume", "stop_after_episodes", "progress", "num_threads",
-    "device", "logger", "video", "checkpoint_every", "eval_every", "eval_episodes", "compile",
-    "deterministic", "collector", "num_workers", "envs_per_worker", "ray_address",
+    "device", "logger", "video", "video_size", "checkpoint_every", "eval_every",
+    "eval_episodes", "compile", "deterministic", "collector", "num_workers", "envs_per_worker",
+    "ray_address",
 })
 # Shown first in a group's label, in this order, when they tell groups apart.
 _FIRST_FIELDS = ("preset", "frame_skip", "total_env_steps", "from_pixels")
