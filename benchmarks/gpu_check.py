@@ -16,7 +16,9 @@ gpu-check``) runs this script with ``--device cuda`` and writes one JSON holding
 * ``train``: a short ``paper``-preset pixel run of ``mspp-train`` (``preset=paper
   total_env_steps=... video=false``, with fewer seed and evaluation episodes so that it
   takes a few minutes): its wall time, the seconds of each phase (``summary.json``'s
-  ``seconds``), update steps and the final evaluation;
+  ``seconds``), update steps, the whole run's rates (``acting_steps_per_s``: agent steps per
+  second of collection; ``updates_per_s``: update steps per second of updating) and the
+  final evaluation;
 * ``errors``: the traceback's last line of every part that failed (the others still run);
 * ``wall_s``: the seconds of the whole check.
 
@@ -186,6 +188,11 @@ def run_training(device: str, tiny: bool, steps: int | None, precision: str,
             "device": summary["device"],
             "final_eval": summary["final_eval"],
             "seconds_per_update": summary["seconds"]["update"] / max(summary["updates"], 1),
+            # The whole run's rates (issue 21): agent steps per second of collection
+            # (acting, seed episodes included) and update steps per second of updating.
+            "acting_steps_per_s": summary["env_steps"] / max(summary["seconds"]["collect"],
+                                                             1e-9),
+            "updates_per_s": summary["updates"] / max(summary["seconds"]["update"], 1e-9),
         }
 
 

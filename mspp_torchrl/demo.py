@@ -33,8 +33,7 @@ DEMO_OVERRIDES = (
     "env=dmc:cartpole-balance",
     f"total_env_steps={DEMO_ENV_STEPS}",
     # KL balancing trains the prior, which the planner rolls out, faster than plain Eq. 1's
-    # KL: measured at 1,875 steps, seeds 0/1/2 end at 948.2/704.2/670.5 with it and
-    # 708.1/518.2/586.6 without (docs/guides/presets.md).
+    # KL (measured per seed and CPU in docs/guides/presets.md, `make demo`).
     "kl_balance=0.8",
     "eval_every=1000",  # evaluate (and checkpoint) once, at the end
     "checkpoint_every=1000",

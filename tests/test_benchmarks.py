@@ -370,6 +370,9 @@ def test_gpu_check_sh_dry_path_with_the_pixel_run(tmp_path):
     assert set(train["seconds"]) == {"update", "collect", "evaluate"}
     assert all(v > 0 for v in train["seconds"].values())
     _check_ratio(train["seconds_per_update"], train["seconds"]["update"], train["updates"])
+    _check_ratio(train["acting_steps_per_s"], train["env_steps"], train["seconds"]["collect"])
+    _check_ratio(train["updates_per_s"], train["updates"], train["seconds"]["update"])
+    assert result["machine"]["cpu"] == cpu_features()
 
 
 def test_gpu_check_refuses_cuda_without_a_gpu(capsys):
