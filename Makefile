@@ -7,6 +7,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.mspp-installed
 PYTEST_ARGS ?=
+TEST_WORKERS ?= 2
 # Where `make bench` and `make bench-study` write their JSON (and the study its run folders).
 BENCH_OUT ?= bench-results
 
@@ -32,9 +33,12 @@ lint: $(STAMP)
 docs: $(STAMP)
 	$(BIN)/mkdocs build --strict --site-dir .site
 
+# The suite runs in TEST_WORKERS pytest-xdist processes (one test file each at a time, so a
+# file's module fixtures are built once), one torch thread each: 2 workers on 2 cores.
 test: $(STAMP)
 	$(BIN)/ruff check mspp_torchrl tests benchmarks examples
-	MUJOCO_GL=$${MUJOCO_GL:-egl} OMP_NUM_THREADS=$${OMP_NUM_THREADS:-2} $(BIN)/python -m pytest -q $(PYTEST_ARGS)
+	MUJOCO_GL=$${MUJOCO_GL:-egl} OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(BIN)/python -m pytest -q \
+		-n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 	$(BIN)/mkdocs build --strict --site-dir .site
 
 test-fast: $(STAMP)
