@@ -172,19 +172,18 @@ def cpu_features() -> dict[str, Any]:
         >>> sorted(info["flags"]) == sorted(CPU_FLAGS) or info["flags"] is None
         True
     """
-    model, flags = platform.processor() or platform.machine(), None
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
         text = ""
+    fields: dict[str, str] = {}  # the first CPU's entries
     for line in text.splitlines():
         key, _, value = line.partition(":")
-        if key.strip() == "model name" and model == (platform.processor() or platform.machine()):
-            model = value.strip()
-        elif key.strip() == "flags" and flags is None:
-            present = set(value.split())
-            flags = {name: name in present for name in CPU_FLAGS}
-    return {"model": model, "logical_cpus": os.cpu_count(), "flags": flags,
+        fields.setdefault(key.strip(), value.strip())
+    present = set(fields["flags"].split()) if "flags" in fields else None
+    return {"model": fields.get("model name") or platform.processor() or platform.machine(),
+            "logical_cpus": os.cpu_count(),
+            "flags": None if present is None else {name: name in present for name in CPU_FLAGS},
             "native_bf16": native_bf16("cpu")}
 
 

@@ -109,12 +109,16 @@ def test_the_kernel_releases_the_lock_of_a_killed_process(tmp_path):
 
 
 # -- mspp-train, real processes -----------------------------------------------------------------
+def start_long_run(run_dir: Path) -> subprocess.Popen:
+    """A debug-preset ``mspp-train`` into ``run_dir`` with a budget it will not reach."""
+    return subprocess.Popen(train_cmd(f"name={run_dir}", "total_env_steps=100000", "video=false"),
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
 @pytest.mark.slow
 def test_resume_of_a_run_in_progress_is_refused_and_leaves_its_logs_alone(tmp_path):
     run_dir = tmp_path / "busy"
-    first = subprocess.Popen(train_cmd(f"name={run_dir}", "total_env_steps=100000",
-                                       "video=false"),
-                             env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = start_long_run(run_dir)
     returns = run_dir / SCALARS / "train" / "episode_return.csv"
     try:
         wait_for(lambda: locked_by(run_dir, first.pid) and returns.is_file()
@@ -148,9 +152,7 @@ def test_resume_of_a_run_in_progress_is_refused_and_leaves_its_logs_alone(tmp_pa
 @pytest.mark.slow
 def test_resume_right_after_the_holder_was_killed_goes_ahead(tmp_path):
     run_dir = tmp_path / "killed"
-    first = subprocess.Popen(train_cmd(f"name={run_dir}", "total_env_steps=100000",
-                                       "video=false"),
-                             env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = start_long_run(run_dir)
     try:
         wait_for(lambda: locked_by(run_dir, first.pid), first)
     finally:
