@@ -236,3 +236,13 @@ def test_sync_episode_of_an_early_ending_task_simulates_no_step_past_its_end(mon
     assert simulated[1] == short.shape[0] == whole.shape[0]
     assert torch.equal(short["next", "observation"], whole["next", "observation"])
     assert torch.equal(short["action"], whole["action"])
+
+
+@pytest.mark.parametrize("bad", [0, -3, 1.5, True])
+def test_sync_episode_refuses_a_bad_frames_per_batch(bad):
+    env = make_env("dmc:cartpole-balance", frame_skip=8, seed=0)
+    try:
+        with pytest.raises(ValueError, match=f"frames_per_batch={bad!r}: must be an integer >= 1"):
+            collect_sync_episode(env, None, 125, frames_per_batch=bad)
+    finally:
+        env.close()

@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from mspp_torchrl.arguments import check_int
+
 if TYPE_CHECKING:
     from torch import nn
     from torchrl.envs import EnvBase
@@ -49,10 +51,13 @@ def collect_sync_episode(env: EnvBase, policy: nn.Module | None, limit: int, *,
         env: the env (with the policy's primer appended).
         policy: the acting policy, or ``None`` for random actions.
         limit: the episode's step limit.
-        frames_per_batch: the collector's batch (default ``limit``).
+        frames_per_batch: the collector's batch (default ``limit``); an integer >= 1.
 
     Returns:
         The episode, ``[length]``.
+
+    Raises:
+        ValueError: ``frames_per_batch`` is not an integer >= 1 (named in the message).
 
     Examples:
         >>> from mspp_torchrl.collect import collect_sync_episode
@@ -65,6 +70,8 @@ def collect_sync_episode(env: EnvBase, policy: nn.Module | None, limit: int, *,
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
 
+    if frames_per_batch is not None:
+        check_int("frames_per_batch", frames_per_batch, 1)
     collector = Collector(
         env, policy, frames_per_batch=limit if frames_per_batch is None else frames_per_batch,
         total_frames=-1, trajs_per_batch=1,
