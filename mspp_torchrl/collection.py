@@ -8,6 +8,9 @@ loop counters, so the loop has one call per collection phase whatever the engine
 * [`SyncCollection`][mspp_torchrl.collection.SyncCollection] (``collector=sync``): a phase is one
   whole episode of the run's env in this process
   ([`collect_sync_episode`][mspp_torchrl.collect.collect_sync_episode]);
+* [`OverlapCollection`][mspp_torchrl.collection.OverlapCollection] (``collector=sync`` with
+  ``overlap_collection=true``): the same episodes, acted from the second trained one on in a
+  second process while the update phase before them runs (with the weights from before it);
 * [`ParallelCollection`][mspp_torchrl.collection.ParallelCollection] (``collector=multi|ray``): a
   phase is one synchronous batch of ``episode_limit`` steps from each of the ``num_workers *
   envs_per_worker`` envs of a [`ParallelCollector`][mspp_torchrl.collect.ParallelCollector]
@@ -24,6 +27,7 @@ that the planner declares (its ``metric_keys``) with
 from __future__ import annotations
 
 import abc
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -31,6 +35,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from mspp_torchrl.acting import ActingProcess, acting_weights, first_acting_rng
 from mspp_torchrl.collect import (
     ParallelCollector,
     ReplayWriter,
@@ -47,6 +52,7 @@ from mspp_torchrl.session import LoopState, Phase
 __all__ = [
     "PLANNER_METRICS",
     "Collection",
+    "OverlapCollection",
     "ParallelCollection",
     "SyncCollection",
     "make_collection",
@@ -173,6 +179,19 @@ class Collection(abc.ABC):
             What the phase brought (finished episodes, frames, planner metrics).
         """
 
+    def begin_phase(self) -> None:  # noqa: B027 (a no-op unless the collection overlaps)
+        """Called before each trained phase's update steps: an overlapped collection starts
+        acting the phase's episode here (with the weights before the updates)."""
+
+    def checkpoint_state(self) -> dict[str, Any] | None:
+        """What a checkpoint must hold for this collection to continue exactly (``None``:
+        nothing beyond the run's own state)."""
+        return None
+
+    def load_state(self, saved: dict[str, Any] | None) -> None:  # noqa: B027 (no state to restore)
+        """Restores [`checkpoint_state`][mspp_torchrl.collection.Collection.checkpoint_state]
+        output of the session that wrote the checkpoint being resumed."""
+
     def shutdown(self) -> None:  # noqa: B027 (a no-op unless the engine has workers)
         """Stops the engine's workers, if any (safe to call twice, or without ``start``)."""
 
@@ -215,9 +234,14 @@ class SyncCollection(Collection):
         return self.state.episodes < self.run.cfg.seed_episodes
 
     def collect(self, random_actions: bool) -> Phase:
-        run, state = self.run, self.state
+        run = self.run
         batch = collect_sync_episode(run.env, None if random_actions else run.policy,
                                      run.episode_limit, frames_per_batch=self.frames_per_batch)
+        return self._write_episode(batch, random_actions)
+
+    def _write_episode(self, batch: TensorDictBase, random_actions: bool) -> Phase:
+        """Writes one collected episode to the replay (the next trajectory id)."""
+        state = self.state
         # Episode ids unique across collectors (each new collector restarts at 0).
         data = episode_to_replay(batch, state.next_traj_id, keys=self.keys,
                                  stream_id=self.stream_id)
@@ -226,6 +250,93 @@ class SyncCollection(Collection):
         ret, length = float(batch.get(("next", "reward")).sum()), int(batch.shape[0])
         return Phase([(ret, length)], length, self._metrics(batch, random_actions),
                      random_actions)
+
+
+class OverlapCollection(SyncCollection):
+    """``overlap_collection=true``: episode k >= 2 of the trained phases is acted in a second
+    process while the updates before it run here, with the weights from before them.
+
+    The sequential loop does update phase k, then collects episode k with the weights it
+    reached (``W_k``). Here episode k (k >= 2) is acted by an
+    [`ActingProcess`][mspp_torchrl.acting.ActingProcess] with ``W_{k-1}``, started by
+    [`begin_phase`][mspp_torchrl.collection.Collection.begin_phase] before phase k's updates
+    and received by ``collect`` after them: one update phase of lag, and update phase k still
+    never sees episode k. The seed episodes and the first trained episode are collected here,
+    as ``SyncCollection`` collects them (the first trained episode would otherwise act with
+    the untrained weights). While an episode is acted the training process runs one torch
+    thread fewer (at least one); the acting process runs one.
+
+    Random state: the acting process draws from its own torch stream
+    ([`first_acting_rng`][mspp_torchrl.acting.first_acting_rng]) and continues the training
+    env's stream of initial states; both are held here between episodes and checkpointed
+    ([`checkpoint_state`][mspp_torchrl.collection.Collection.checkpoint_state]) with the
+    weights of an episode in flight, so a run interrupted during an update phase acts that
+    episode again, identically, when resumed.
+
+    Examples:
+        Starting it spawns a process, so this is not a doctest (see
+        ``tests/test_collect.py``): ``make_collection(run, replay, state, cross_episodes=False)``
+        for a run with ``overlap_collection=True``, then ``start()``, ``begin_phase()`` and
+        ``collect(random_actions=False)`` per phase, ``shutdown()``.
+    """
+
+    def __init__(self, run: Run, replay: Any, state: LoopState, *, cross_episodes: bool) -> None:
+        super().__init__(run, replay, state, cross_episodes=cross_episodes)
+        self.acting: ActingProcess | None = None
+        self.rng: dict[str, Any] | None = None  # the acting RNGs before the next episode
+        self.in_flight: dict[str, Any] | None = None  # weights of the episode being acted
+        self._resume_weights: dict[str, Any] | None = None
+        self._threads: int | None = None
+
+    def start(self) -> None:
+        t0 = time.perf_counter()
+        self.acting = ActingProcess(self.run.cfg)
+        self.startup_s = time.perf_counter() - t0
+
+    def begin_phase(self) -> None:
+        if self.state.trained_episodes < 1:
+            return  # the first trained episode is collected after its updates, here
+        if self.acting is None:
+            raise RuntimeError("OverlapCollection.begin_phase: call start() first")
+        weights = self._resume_weights or acting_weights(self.run)
+        self._resume_weights = None
+        if self.rng is None:
+            self.rng = first_acting_rng(self.run)
+        self.acting.start_episode(weights, self.rng, frames_per_batch=self.frames_per_batch)
+        self.in_flight = weights
+        self._threads = torch.get_num_threads()
+        torch.set_num_threads(max(self._threads - 1, 1))
+
+    def collect(self, random_actions: bool) -> Phase:
+        if self.in_flight is None:
+            return super().collect(random_actions)
+        if random_actions:
+            raise RuntimeError("OverlapCollection.collect: an episode is in flight, but a "
+                               "random-action phase was asked for")
+        batch, self.rng = self.acting.finish_episode()
+        self.in_flight = None
+        self._restore_threads()
+        phase = self._write_episode(batch, random_actions)
+        phase.seconds["acting"] = self.acting.last_seconds
+        return phase
+
+    def checkpoint_state(self) -> dict[str, Any] | None:
+        return {"rng": self.rng, "weights": self.in_flight}
+
+    def load_state(self, saved: dict[str, Any] | None) -> None:
+        if saved is not None:
+            self.rng, self._resume_weights = saved["rng"], saved["weights"]
+
+    def shutdown(self) -> None:
+        acting, self.acting = self.acting, None
+        self._restore_threads()
+        if acting is not None:
+            acting.close()
+
+    def _restore_threads(self) -> None:
+        if self._threads is not None:
+            torch.set_num_threads(self._threads)
+            self._threads = None
 
 
 class ParallelCollection(Collection):
@@ -312,11 +423,14 @@ def make_collection(run: Run, replay: Any, state: LoopState, *, cross_episodes: 
         cross_episodes: whether ``replay`` samples across episode ends.
 
     Returns:
-        A [`SyncCollection`][mspp_torchrl.collection.SyncCollection] or a
+        A [`SyncCollection`][mspp_torchrl.collection.SyncCollection], an
+        [`OverlapCollection`][mspp_torchrl.collection.OverlapCollection]
+        (``overlap_collection``) or a
         [`ParallelCollection`][mspp_torchrl.collection.ParallelCollection] (not started).
 
     Raises:
-        ValueError: ``run.cfg.collector`` is not ``"sync"``, ``"multi"`` or ``"ray"``.
+        ValueError: ``run.cfg.collector`` is not ``"sync"``, ``"multi"`` or ``"ray"``, or
+            ``overlap_collection`` with another collector than ``"sync"``.
 
     Examples:
         >>> from mspp_torchrl.config import make_config
@@ -331,4 +445,9 @@ def make_collection(run: Run, replay: Any, state: LoopState, *, cross_episodes: 
     if run.cfg.collector not in engines:
         raise ValueError(f"collector must be one of {sorted(engines)}, got "
                          f"{run.cfg.collector!r}")
+    if run.cfg.overlap_collection:
+        if run.cfg.collector != "sync":
+            raise ValueError(f"overlap_collection=True: needs collector='sync', got "
+                             f"collector={run.cfg.collector!r}")
+        return OverlapCollection(run, replay, state, cross_episodes=cross_episodes)
     return engines[run.cfg.collector](run, replay, state, cross_episodes=cross_episodes)

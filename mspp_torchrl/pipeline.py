@@ -256,17 +256,21 @@ def _train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> dict[str, Any]:
         pixel_obs=cfg.from_pixels, scratch_dir=run_dir / "replay", device=run.device,
         cross_episodes=cross,
     )
-    if resuming:
-        state = restore(run, ckpt.load_checkpoint(run_dir / CHECKPOINT_NAME), optimizers,
-                         replay, run_dir)
+    saved = ckpt.load_checkpoint(run_dir / CHECKPOINT_NAME) if resuming else None
+    if saved is not None:
+        state = restore(run, saved, optimizers, replay, run_dir)
     else:
         state = LoopState()
         ckpt.truncate_logs(run_dir / "metrics", {})  # a restart in place drops partial logs
-    session = Session(cfg, run, run_dir, state, optimizers, replay, Loggers(cfg, run_dir))
     # Collection phases: sync, one episode each; multi/ray, one batch of limit frames from
     # each of the num_envs envs, with C * num_envs update steps before it (Algorithm 2's
-    # ratio). The collection keeps the replay's trajectory and stream ids.
+    # ratio). The collection keeps the replay's trajectory and stream ids (and, overlapped,
+    # the acting process's random state and the weights of an episode in flight).
     collection = make_collection(run, replay, state, cross_episodes=cross)
+    if saved is not None:
+        collection.load_state(saved.get("collection"))
+    session = Session(cfg, run, run_dir, state, optimizers, replay, Loggers(cfg, run_dir),
+                      collection=collection)
 
     bar = tqdm(total=cfg.total_env_steps, initial=min(state.env_steps, cfg.total_env_steps),
                unit=" agent steps", disable=not cfg.progress, dynamic_ncols=True, file=sys.stderr,
@@ -301,6 +305,9 @@ def _train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> dict[str, Any]:
                 due = updates_due(cfg.collect_interval, state.trained_steps, run.episode_limit,
                                   num_envs=collection.num_envs,
                                   pretrain_updates=cfg.pretrain_updates)
+                # overlap_collection: the phase's episode is acted meanwhile, in the acting
+                # process, with the weights from before these updates.
+                collection.begin_phase()
                 t0 = time.perf_counter()
                 while state.updates < due and not stop():
                     batch = sample_sequences(replay)
@@ -310,10 +317,12 @@ def _train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> dict[str, Any]:
                 if stop():
                     break
                 t1 = time.perf_counter()
-                # -- plan + collect: the real-world policy with exploration noise.
+                # -- plan + collect: the real-world policy with exploration noise (overlapped:
+                # the wait for the acting process's episode).
                 phase = collection.collect(random_actions=False)
                 t2 = time.perf_counter()
-                session.after_phase(phase, {"update": t1 - t0, "collect": t2 - t1})
+                session.after_phase(phase, {"update": t1 - t0, "collect": t2 - t1,
+                                            **phase.seconds})
                 tick()
             if state.env_steps >= cfg.total_env_steps and not stop():
                 if state.last_eval_episode != state.episodes:

@@ -121,12 +121,15 @@ class LoopState:
 @dataclass
 class Phase:
     """What one collection phase brought: finished episodes ``(return, length)``, frames
-    collected, planner metrics, and whether the actions were random."""
+    collected, planner metrics, whether the actions were random, and seconds spent outside
+    the loop's own timing (``{"acting": s}``: an overlapped episode's acting time in the
+    acting process, logged as ``time/acting_s``)."""
 
     episodes: list[tuple[float, int]]
     frames: int
     metrics: dict[str, float]
     random_actions: bool
+    seconds: dict[str, float] = field(default_factory=dict)
 
 
 class Signals:
@@ -383,15 +386,18 @@ class Session:
         optimizers: the optimisers (checkpointed).
         replay: the replay buffer (checkpointed).
         loggers: the TorchRL loggers.
+        collection: the session's [`Collection`][mspp_torchrl.collection.Collection]; its
+            ``checkpoint_state()`` goes into every checkpoint (``"collection"``).
 
     Evaluations are [`evaluate_run`][mspp_torchrl.evaluate.evaluate_run]'s deterministic
     episodes on the run's fixed evaluation episodes.
     """
 
     def __init__(self, cfg: TrainConfig, run: Run, run_dir: Path, state: LoopState,
-                 optimizers: dict, replay: Any, loggers: Loggers):
+                 optimizers: dict, replay: Any, loggers: Loggers, *, collection: Any = None):
         self.cfg, self.run, self.run_dir, self.state = cfg, run, run_dir, state
         self.optimizers, self.replay, self.loggers = optimizers, replay, loggers
+        self.collection = collection
         self.t_start = time.time()
         self.steps_at_start = state.env_steps
         self.postfix: dict[str, str] = {}
@@ -421,6 +427,8 @@ class Session:
                 "optimizers": {name: opt.state_dict() for name, opt in self.optimizers.items()},
                 "replay": ckpt.replay_state(self.replay, root=self.run_dir),
                 "rng": ckpt.rng_state({"train": run.env, "eval": run.eval_env}),
+                "collection": (None if self.collection is None
+                               else self.collection.checkpoint_state()),
                 "logs": ckpt.log_positions(self.run_dir / "metrics"),
             },
             self.run_dir / CHECKPOINT_NAME,
@@ -530,7 +538,7 @@ class Session:
         for name, value in sorted(phase.metrics.items()):
             self.loggers.log(name, value, step)
         for name, value in sorted(seconds.items()):  # wall-clock: not reproducible
-            state.seconds[name] += value
+            state.seconds[name] = state.seconds.get(name, 0.0) + value
             self.loggers.log(f"time/{name}_s", value, step)
         state.phase_updates, state.phase_sums = 0, {}
         # -- evaluate / checkpoint every eval_every / checkpoint_every full-length episodes'

@@ -35,7 +35,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("config",),
     ("runs",),
     ("diagnostics",),
-    ("evaluate", "session", "collection"),
+    ("evaluate", "session", "collection", "acting"),
     ("pipeline",),
     ("demo", "plotting", "mspp_torchrl"),
 ]

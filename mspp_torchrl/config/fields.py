@@ -341,6 +341,13 @@ class TrainConfig:
         "Envs each worker steps together (one batched planner call); 1 for 'sync'.", 1,
         at_least=1, resumable=True,
     )
+    overlap_collection: bool = _field(
+        "collector=sync: act each trained episode after the first in a second process while "
+        "the update phase before it runs, with the weights from before that phase (one phase "
+        "of lag; the training process runs one torch thread fewer meanwhile). Deterministic; "
+        "resumes exactly.",
+        False,
+    )
     ray_address: str | None = _field(
         "collector=ray: the Ray cluster to join ('<head>:6379', 'ray://<head>:10001' or "
         "'auto'); null starts a local cluster with num_workers CPUs.",

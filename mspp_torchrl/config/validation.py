@@ -80,7 +80,8 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
     present when asked for), ``precision`` (``auto``, ``fp32`` or ``bf16``; bf16 on CUDA only
     where supported), ``logger`` (its package installed), ``image_size`` 64 for pixels,
     ``collector``, ``num_workers`` and ``envs_per_worker`` (1 each for ``sync``),
-    ``ray_address`` (only with ``collector=ray``; the ``ray`` package installed).
+    ``overlap_collection`` (``sync`` only), ``ray_address`` (only with ``collector=ray``;
+    the ``ray`` package installed).
 
     Args:
         cfg: the config.
@@ -158,6 +159,12 @@ def _check_collector(cfg: TrainConfig) -> None:
             if getattr(cfg, name) != 1:
                 raise _fail(name, getattr(cfg, name), "collector='sync' runs one env in the "
                             "training process; use collector=multi or collector=ray")
+    if not isinstance(cfg.overlap_collection, bool):
+        raise _fail("overlap_collection", cfg.overlap_collection, "expected true or false")
+    if cfg.overlap_collection and cfg.collector != "sync":
+        raise _fail("overlap_collection", cfg.overlap_collection,
+                    f"needs collector='sync' (collector={cfg.collector!r} already acts in "
+                    "worker processes)")
     if cfg.ray_address is not None:
         if cfg.collector != "ray":
             raise _fail("ray_address", cfg.ray_address,
