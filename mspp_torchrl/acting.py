@@ -13,8 +13,10 @@ the tests compare it with).
 
 The process is spawned (not forked: the training process runs OpenMP threads), builds the run
 from the config with one torch thread, ignores SIGINT and SIGTERM (the training process
-decides when to stop and ends it), and exits when its pipe closes. Data cross the pipe as
-``torch.save`` bytes read back with ``weights_only=True``.
+decides when to stop and ends it; they are blocked from the spawn on, so a Ctrl-C while it
+starts does not kill it either), and exits when its pipe closes. The tensors cross the pipe
+as ``torch.save`` bytes read back with ``weights_only=True`` (inside a small pickled
+envelope between the two processes of one run).
 """
 
 from __future__ import annotations
@@ -102,6 +104,10 @@ def episode_request(run: Run, weights: dict[str, Any], rng: dict[str, Any], *,
     return episode, {"torch": torch.get_rng_state(), "env": env_rng_state(run.env)}
 
 
+#: Blocked around the spawn, ignored by the acting process.
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
 def _dumps(obj: Any) -> bytes:
     buffer = io.BytesIO()
     torch.save(obj, buffer)
@@ -114,15 +120,19 @@ def _loads(data: bytes) -> Any:
 
 def _acting_main(conn: Any, cfg_dict: dict[str, Any]) -> None:
     """The acting process: build the run, then answer episode requests until the pipe closes."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the training process stops it
+    # The training process stops it: ignore the signals (blocked since the spawn; a pending
+    # one is dropped when they are unblocked).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    from mspp_torchrl.runs import build_run
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+    from mspp_torchrl.runs import build_run, resolve_device
 
     try:
         torch.set_num_threads(1)
         cfg = config_from_dict(cfg_dict)
-        if cfg.deterministic:
-            torch.use_deterministic_algorithms(True, warn_only=cfg.device != "cpu")
+        if cfg.deterministic:  # as the training process (session.seed_everything)
+            torch.use_deterministic_algorithms(
+                True, warn_only=resolve_device(cfg.device).type != "cpu")
         run = build_run(cfg)
         conn.send(("ready", None))
     except Exception:  # noqa: BLE001  (reported to the training process, which raises)
@@ -158,7 +168,7 @@ class ActingProcess:
         RuntimeError: the process failed to start (its traceback in the message).
 
     Examples:
-        It spawns a process, so this is not a doctest (see ``tests/test_collect.py``):
+        It spawns a process, so this is not a doctest (see ``tests/test_overlap.py``):
         ``acting = ActingProcess(run.cfg)``, ``acting.start_episode(acting_weights(run),
         first_acting_rng(run), frames_per_batch=125)``, then ``episode, rng =
         acting.finish_episode()``, and ``acting.close()``.
@@ -169,11 +179,21 @@ class ActingProcess:
         self._conn, child = context.Pipe()
         self._process = context.Process(target=_acting_main, args=(child, config_to_dict(cfg)),
                                         daemon=True, name="mspp-acting")
-        self._process.start()
-        child.close()
         self.busy = False
         self.last_seconds = 0.0
-        self._answer("ready")
+        # The child inherits the blocked mask through the spawn (fork + exec), so a Ctrl-C
+        # during its imports does not kill it; it ignores and unblocks them itself.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            self._process.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        child.close()
+        try:
+            self._answer("ready")
+        except BaseException:
+            self.close()
+            raise
 
     def start_episode(self, weights: dict[str, Any], rng: dict[str, Any], *,
                       frames_per_batch: int) -> None:
@@ -181,22 +201,29 @@ class ActingProcess:
         if self.busy:
             raise RuntimeError("ActingProcess.start_episode: an episode is still in flight "
                                "(call finish_episode first)")
-        self._conn.send(_dumps((weights, rng, frames_per_batch)))
-        self.busy = True
+        message = _dumps((weights, rng, frames_per_batch))
+        self.busy = True  # from here on close() kills the process rather than ask it to end
+        try:
+            self._conn.send(message)
+        except OSError as err:
+            raise RuntimeError(f"overlap_collection: the acting process is gone "
+                               f"({type(err).__name__}: {err})") from None
 
     def finish_episode(self) -> tuple[TensorDictBase, dict[str, Any]]:
         """Waits for the episode in flight: ``(episode [length], rng after it)``; the
         seconds the acting process spent on it are in ``last_seconds``."""
         if not self.busy:
             raise RuntimeError("ActingProcess.finish_episode: no episode in flight")
+        answer = self._answer("episode")
         self.busy = False
-        data, length, after, self.last_seconds = _loads(self._answer("episode"))
+        data, length, after, self.last_seconds = _loads(answer)
         return TensorDict(data, batch_size=[length]), after
 
     def _answer(self, expected: str) -> Any:
         try:
             kind, payload = self._conn.recv()
         except (EOFError, OSError):
+            self._process.join(timeout=5)  # reaped, so that its exit code is known
             code = self._process.exitcode
             raise RuntimeError(f"overlap_collection: the acting process ended (exit code "
                                f"{code}) without answering") from None

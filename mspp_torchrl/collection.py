@@ -275,7 +275,7 @@ class OverlapCollection(SyncCollection):
 
     Examples:
         Starting it spawns a process, so this is not a doctest (see
-        ``tests/test_collect.py``): ``make_collection(run, replay, state, cross_episodes=False)``
+        ``tests/test_overlap.py``): ``make_collection(run, replay, state, cross_episodes=False)``
         for a run with ``overlap_collection=True``, then ``start()``, ``begin_phase()`` and
         ``collect(random_actions=False)`` per phase, ``shutdown()``.
     """
@@ -298,7 +298,8 @@ class OverlapCollection(SyncCollection):
             return  # the first trained episode is collected after its updates, here
         if self.acting is None:
             raise RuntimeError("OverlapCollection.begin_phase: call start() first")
-        weights = self._resume_weights or acting_weights(self.run)
+        weights = (self._resume_weights if self._resume_weights is not None
+                   else acting_weights(self.run))
         self._resume_weights = None
         if self.rng is None:
             self.rng = first_acting_rng(self.run)
@@ -321,7 +322,9 @@ class OverlapCollection(SyncCollection):
         return phase
 
     def checkpoint_state(self) -> dict[str, Any] | None:
-        return {"rng": self.rng, "weights": self.in_flight}
+        # A resumed session that stops before its first phase begins keeps the saved episode.
+        pending = self.in_flight if self.in_flight is not None else self._resume_weights
+        return {"rng": self.rng, "weights": pending}
 
     def load_state(self, saved: dict[str, Any] | None) -> None:
         if saved is not None:

@@ -191,6 +191,11 @@ def test_overlapped_run_interrupted_mid_phase_resumes_exactly(runs, monkeypatch)
     saved = load_checkpoint(cut / "checkpoint.pt")
     assert saved["state"]["updates"] == 7 and saved["state"]["episodes"] == 3
     assert saved["collection"]["weights"] is not None  # episode 4's, acted again on resume
+    # A session that stops before its first phase begins keeps them for the next one.
+    assert train_debug(monkeypatch, f"resume={cut}", "stop_after_episodes=3") == 0
+    again = load_checkpoint(cut / "checkpoint.pt")["collection"]["weights"]
+    assert all(torch.equal(again["world_model"][k], v)
+               for k, v in saved["collection"]["weights"]["world_model"].items())
     assert train_debug(monkeypatch, f"resume={cut}") == 0
     expected, got = read_scalars(whole), read_scalars(cut)
     assert sorted(expected) == sorted(got)
