@@ -12,6 +12,10 @@ combination of ``--precisions`` (``fp32``, ``bf16``), ``--compile`` (``off``, ``
 * ``act``: ``--act-steps`` steps of the run's acting policy (encoder -> posterior -> fused
   CEM planner -> prior) on the run's training env, with exploration, as collection runs it.
 
+``--starts N [N ...]`` adds a dimension: every variant once per ``imagination_starts`` value
+(the agents' imagination runs from N start states; named ``<precision>@starts<N>``), each
+ratio also given against the first value (``ratio_vs_first_starts``).
+
 Every variant starts from the same weights (same seed). Before timing, each variant is
 called ``--warmup`` times; the first call of a compiled variant compiles, and its seconds
 (minus the variant's median) are reported as the compile warm-up. Then ``--repeats`` rounds
@@ -25,6 +29,7 @@ Usage::
     python benchmarks/bench_phases.py                          # cpu preset, 1 and 2 threads
     python benchmarks/bench_phases.py --compile off on --json out.json
     python benchmarks/bench_phases.py --preset debug --repeats 1 --threads 1   # a smoke run
+    python benchmarks/bench_phases.py --precisions fp32 --phases update --starts 128 32
 """
 
 from __future__ import annotations
@@ -66,10 +71,15 @@ def make_batch(run, seed: int) -> TensorDict:
 class Variant:
     """One (precision, compile) configuration: its run, optimisers and the two phases."""
 
-    def __init__(self, args, precision: str, compiled: bool):
+    def __init__(self, args, precision: str, compiled: bool, starts: int | None = None):
         self.name = f"{precision}{'+compile' if compiled else ''}"
+        extra = {}
+        if starts is not None:
+            self.name += f"@starts{starts}"
+            extra["imagination_starts"] = starts
+        self.starts = starts
         cfg = make_config(args.preset, algo="mspp", env=args.env, precision=precision,
-                          compile=compiled, device=args.device, seed=args.seed)
+                          compile=compiled, device=args.device, seed=args.seed, **extra)
         torch.manual_seed(args.seed)  # the same initial weights in every variant
         self.run = build_run(cfg)
         self.optimizers = make_optimizers(self.run)
@@ -118,6 +128,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--repeats", type=int, default=7, help="timed rounds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:<n>)")
+    p.add_argument("--starts", type=int, nargs="+", default=None,
+                   help="imagination_starts values to time (default: the preset's)")
     p.add_argument("--json", type=str, default=None, help="write every figure to this file")
     args = p.parse_args(argv)
     for name in ("act_steps", "repeats"):
@@ -127,6 +139,8 @@ def main(argv: list[str] | None = None) -> dict:
         p.error(f"--warmup={args.warmup}: must be >= 0")
     if any(t < 1 for t in args.threads):
         p.error(f"--threads={args.threads}: every count must be >= 1")
+    if args.starts is not None and any(n < 1 for n in args.starts):
+        p.error(f"--starts={args.starts}: every count must be >= 1")
     threads_before = torch.get_num_threads()
 
     result: dict = {
@@ -150,11 +164,15 @@ def main(argv: list[str] | None = None) -> dict:
         "ratio_vs_fp32_eager": {},
         "ratio_vs_one_thread": {},
     }
-    variants = [Variant(args, prec, comp == "on")
-                for comp in args.compile for prec in args.precisions]
+    starts = args.starts or [None]
+    variants = [Variant(args, prec, comp == "on", n)
+                for n in starts for comp in args.compile for prec in args.precisions]
+    if args.starts is not None:
+        result["ratio_vs_first_starts"] = {}
     result["config"] = {k: getattr(variants[0].run.cfg, k) for k in (
         "batch_size", "seq_len", "state_dim", "belief_dim", "hidden_dim", "actor_hidden",
-        "imagination_horizon", "training_repeats", "repeats", "planning_horizon",
+        "imagination_horizon", "imagination_starts", "training_repeats", "repeats",
+        "planning_horizon",
         "optim_steps", "num_candidates", "top_k", "from_pixels")}
     try:
         # Warm-up at the first thread count (a compiled variant compiles on its first call).
@@ -180,9 +198,13 @@ def main(argv: list[str] | None = None) -> dict:
     result["min_s"] = {k: min(ts) for k, ts in times.items()}
     for key, value in med.items():
         phase, name, t = key.split("/")
-        base = f"{phase}/fp32/{t}"
+        variant, at, n = name.partition("@")
+        base = f"{phase}/fp32{at}{n}/{t}"
         if base in med and key != base:
             result["ratio_vs_fp32_eager"][key] = value / med[base]
+        first = f"{phase}/{variant}@starts{starts[0]}/{t}"
+        if at and first in med and key != first:
+            result["ratio_vs_first_starts"][key] = value / med[first]
         one = f"{phase}/{name}/{args.threads[0]}"
         if key != one:
             result["ratio_vs_one_thread"][key] = value / med[one]
@@ -212,6 +234,8 @@ def _report(r: dict) -> None:
             extra.append(f"{r['ratio_vs_fp32_eager'][key]:.2f}x fp32 eager")
         if key in r["ratio_vs_one_thread"]:
             extra.append(f"{r['ratio_vs_one_thread'][key]:.2f}x one thread")
+        if key in r.get("ratio_vs_first_starts", {}):
+            extra.append(f"{r['ratio_vs_first_starts'][key]:.2f}x the first --starts")
         print(f"  {key:28s} {value:8.3f} s (min {r['min_s'][key]:.3f})  {', '.join(extra)}")
     for key, value in r.get("compile_warmup_s", {}).items():
         print(f"  compile warm-up {key}: {value:.1f} s")

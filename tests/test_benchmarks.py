@@ -307,10 +307,27 @@ def test_bench_phases_at_the_debug_preset(tmp_path, capsys):
     _check_cpu(result["cpu"], printed)
 
 
+def test_bench_phases_times_each_imagination_starts_value(capsys):
+    bench = _load("bench_phases")
+    result = bench.main(["--preset", "debug", "--threads", "1", "--repeats", "2", "--warmup",
+                         "0", "--phases", "update", "--precisions", "fp32", "--starts", "8",
+                         "2"])
+    keys = ["update/fp32@starts8/1", "update/fp32@starts2/1"]
+    assert sorted(result["median_s"]) == sorted(keys)
+    assert list(result["ratio_vs_first_starts"]) == ["update/fp32@starts2/1"]
+    _check_ratio(result["ratio_vs_first_starts"]["update/fp32@starts2/1"],
+                 result["median_s"]["update/fp32@starts2/1"],
+                 result["median_s"]["update/fp32@starts8/1"])
+    assert result["ratio_vs_fp32_eager"] == {}  # fp32 eager is each starts value's own base
+    assert result["config"]["imagination_starts"] == 8
+    assert "x the first --starts" in capsys.readouterr().out
+
+
 def test_bench_phases_refuses_bad_sizes(capsys):
     bench = _load("bench_phases")
     for argv, message in ((["--repeats", "0"], "--repeats=0: must be >= 1"),
-                          (["--threads", "0"], "--threads=[0]: every count must be >= 1")):
+                          (["--threads", "0"], "--threads=[0]: every count must be >= 1"),
+                          (["--starts", "0"], "--starts=[0]: every count must be >= 1")):
         with pytest.raises(SystemExit) as exit_info:
             bench.main(argv)
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
