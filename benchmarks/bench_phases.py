@@ -77,7 +77,6 @@ class Variant:
         if starts is not None:
             self.name += f"@starts{starts}"
             extra["imagination_starts"] = starts
-        self.starts = starts
         cfg = make_config(args.preset, algo="mspp", env=args.env, precision=precision,
                           compile=compiled, device=args.device, seed=args.seed, **extra)
         torch.manual_seed(args.seed)  # the same initial weights in every variant

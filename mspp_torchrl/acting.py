@@ -66,6 +66,17 @@ def first_acting_rng(run: Run) -> dict[str, Any]:
     seed (its own stream, [`worker_seed`][mspp_torchrl.collect.worker_seed] of worker 0, not
     the training process's), and the training env's sampler where it stands (the overlapped
     episodes continue the env's stream of initial states).
+
+    Examples:
+        >>> from mspp_torchrl.config import make_config
+        >>> from mspp_torchrl.runs import build_run
+        >>> run = build_run(make_config("debug", seed=3))
+        >>> rng = first_acting_rng(run)
+        >>> torch.equal(rng["torch"], first_acting_rng(run)["torch"])  # a function of the seed
+        True
+        >>> torch.equal(rng["torch"], torch.get_rng_state())  # not this process's stream
+        False
+        >>> run.close()
     """
     generator = torch.Generator().manual_seed(worker_seed(run.cfg.seed, 0))
     return {"torch": generator.get_state(), "env": env_rng_state(run.env)}
@@ -90,6 +101,20 @@ def episode_request(run: Run, weights: dict[str, Any], rng: dict[str, Any], *,
 
     Returns:
         ``(episode [length], rng after it)``.
+
+    Examples:
+        >>> from mspp_torchrl.config import make_config
+        >>> from mspp_torchrl.runs import build_run
+        >>> run = build_run(make_config("debug"))
+        >>> weights, rng = acting_weights(run), first_acting_rng(run)
+        >>> episode, after = episode_request(run, weights, rng, frames_per_batch=125)
+        >>> again, _ = episode_request(run, weights, rng, frames_per_batch=125)
+        >>> episode.shape, torch.equal(episode["action"], again["action"])  # same request
+        (torch.Size([125]), True)
+        >>> other, _ = episode_request(run, weights, after, frames_per_batch=125)
+        >>> torch.equal(other["action"], episode["action"])  # the state moved on
+        False
+        >>> run.close()
     """
     with torch.no_grad():
         run.world_model.load_state_dict(weights["world_model"])
@@ -170,7 +195,7 @@ class ActingProcess:
     Examples:
         It spawns a process, so this is not a doctest (see ``tests/test_overlap.py``):
         ``acting = ActingProcess(run.cfg)``, ``acting.start_episode(acting_weights(run),
-        first_acting_rng(run), frames_per_batch=125)``, then ``episode, rng =
+        first_acting_rng(run), frames_per_batch=125)``, then ``episode, rng, seconds =
         acting.finish_episode()``, and ``acting.close()``.
     """
 
@@ -180,7 +205,6 @@ class ActingProcess:
         self._process = context.Process(target=_acting_main, args=(child, config_to_dict(cfg)),
                                         daemon=True, name="mspp-acting")
         self.busy = False
-        self.last_seconds = 0.0
         # The child inherits the blocked mask through the spawn (fork + exec), so a Ctrl-C
         # during its imports does not kill it; it ignores and unblocks them itself.
         blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
@@ -209,15 +233,15 @@ class ActingProcess:
             raise RuntimeError(f"overlap_collection: the acting process is gone "
                                f"({type(err).__name__}: {err})") from None
 
-    def finish_episode(self) -> tuple[TensorDictBase, dict[str, Any]]:
-        """Waits for the episode in flight: ``(episode [length], rng after it)``; the
-        seconds the acting process spent on it are in ``last_seconds``."""
+    def finish_episode(self) -> tuple[TensorDictBase, dict[str, Any], float]:
+        """Waits for the episode in flight: ``(episode [length], rng after it, seconds the
+        acting process spent on it)``."""
         if not self.busy:
             raise RuntimeError("ActingProcess.finish_episode: no episode in flight")
         answer = self._answer("episode")
         self.busy = False
-        data, length, after, self.last_seconds = _loads(answer)
-        return TensorDict(data, batch_size=[length]), after
+        data, length, after, seconds = _loads(answer)
+        return TensorDict(data, batch_size=[length]), after, seconds
 
     def _answer(self, expected: str) -> Any:
         try:

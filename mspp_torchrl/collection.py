@@ -284,8 +284,9 @@ class OverlapCollection(SyncCollection):
         super().__init__(run, replay, state, cross_episodes=cross_episodes)
         self.acting: ActingProcess | None = None
         self.rng: dict[str, Any] | None = None  # the acting RNGs before the next episode
-        self.in_flight: dict[str, Any] | None = None  # weights of the episode being acted
-        self._resume_weights: dict[str, Any] | None = None
+        # Weights of the episode being acted (or, restored from a checkpoint, to be acted
+        # again when the interrupted phase begins once more).
+        self.in_flight: dict[str, Any] | None = None
         self._threads: int | None = None
 
     def start(self) -> None:
@@ -298,37 +299,36 @@ class OverlapCollection(SyncCollection):
             return  # the first trained episode is collected after its updates, here
         if self.acting is None:
             raise RuntimeError("OverlapCollection.begin_phase: call start() first")
-        weights = (self._resume_weights if self._resume_weights is not None
-                   else acting_weights(self.run))
-        self._resume_weights = None
+        if self.in_flight is None:
+            self.in_flight = acting_weights(self.run)
         if self.rng is None:
             self.rng = first_acting_rng(self.run)
-        self.acting.start_episode(weights, self.rng, frames_per_batch=self.frames_per_batch)
-        self.in_flight = weights
+        self.acting.start_episode(self.in_flight, self.rng,
+                                  frames_per_batch=self.frames_per_batch)
         self._threads = torch.get_num_threads()
         torch.set_num_threads(max(self._threads - 1, 1))
 
     def collect(self, random_actions: bool) -> Phase:
-        if self.in_flight is None:
+        if self.acting is None or not self.acting.busy:
             return super().collect(random_actions)
         if random_actions:
             raise RuntimeError("OverlapCollection.collect: an episode is in flight, but a "
                                "random-action phase was asked for")
-        batch, self.rng = self.acting.finish_episode()
+        batch, self.rng, seconds = self.acting.finish_episode()
         self.in_flight = None
         self._restore_threads()
         phase = self._write_episode(batch, random_actions)
-        phase.seconds["acting"] = self.acting.last_seconds
+        phase.seconds["acting"] = seconds
         return phase
 
     def checkpoint_state(self) -> dict[str, Any] | None:
-        # A resumed session that stops before its first phase begins keeps the saved episode.
-        pending = self.in_flight if self.in_flight is not None else self._resume_weights
-        return {"rng": self.rng, "weights": pending}
+        # Restored but not acted yet (a resumed session that stops before its first phase
+        # begins) is kept as well.
+        return {"rng": self.rng, "weights": self.in_flight}
 
     def load_state(self, saved: dict[str, Any] | None) -> None:
         if saved is not None:
-            self.rng, self._resume_weights = saved["rng"], saved["weights"]
+            self.rng, self.in_flight = saved["rng"], saved["weights"]
 
     def shutdown(self) -> None:
         acting, self.acting = self.acting, None

@@ -55,10 +55,11 @@ def test_acting_process_acts_exactly_as_this_process(one_thread):
         acting.start_episode(weights, rng, frames_per_batch=run.episode_limit)
         with pytest.raises(RuntimeError, match="still in flight"):
             acting.start_episode(weights, rng, frames_per_batch=run.episode_limit)
-        theirs, their_rng = acting.finish_episode()
+        theirs, their_rng, seconds = acting.finish_episode()
     finally:
         acting.close()
     acting.close()  # twice is fine
+    assert seconds > 0
     perturb(run)  # the weights here are not the ones sent: the request's are loaded
     ours, our_rng = episode_request(run, weights, rng, frames_per_batch=run.episode_limit)
     assert theirs.shape == ours.shape == (run.episode_limit,)
@@ -147,6 +148,10 @@ def test_overlap_config_errors_name_the_field():
         validate_config(cfg, check_env=False)
     with pytest.raises(ConfigError, match="overlap_collection='maybe': expected true or false"):
         parse_overrides(["preset=debug", "overlap_collection=maybe"])
+    cfg = make_config("debug")
+    cfg.overlap_collection = "yes"  # set after construction: the config's own check
+    with pytest.raises(ConfigError, match="overlap_collection='yes': expected true or false"):
+        validate_config(cfg, check_env=False)
     assert "overlap_collection" not in RESUMABLE_OVERRIDES  # it changes what is learned
 
 
