@@ -69,6 +69,18 @@ STUDIES: dict[str, dict] = {
         "report_steps": [2_500, 6_250, 12_500], "overrides": [],
         "variants": {"mspp": ["algo=mspp"], "dreamer": ["algo=dreamer"]},
     },
+    # The paper's Fig. 4 (agent sets {1,2}, {1,2,3}, {1,2,3,4}) and Fig. 3 (one pruning agent i
+    # acting alone; i = 1 is Dreamer, the cartpole-balance study's dreamer row) at the cpu preset.
+    "cartpole-balance-agents": {
+        "env": "dmc:cartpole-balance", "preset": "cpu", "total_env_steps": 12_500,
+        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
+        "variants": {
+            "mspp2": ["algo=mspp", "repeats=[1,2]"],
+            "mspp3": ["algo=mspp", "repeats=[1,2,3]"],
+            "mspp4": ["algo=mspp", "repeats=[1,2,3,4]"],
+            **{f"single{i}": ["algo=dreamer", f"dreamer_repeat={i}"] for i in (2, 3, 4)},
+        },
+    },
     "hopper-hop": {
         "env": "dmc:hopper-hop", "preset": "cpu", "total_env_steps": 100_000,
         "report_steps": [25_000, 50_000, 100_000], "overrides": [],
@@ -306,6 +318,22 @@ def _tail_mean(scalars: dict, name: str, k: int = 5) -> float | None:
     return float(frame["value"].to_numpy(dtype=np.float64)[-k:].mean())
 
 
+def first_agent(scalars: dict) -> int:
+    """The repeat i of a run's first agent: the smallest i that logs ``train/imagined_return_<i>``
+    (1 for MSPP and Dreamer, ``dreamer_repeat`` for a single agent; 1 when none logs it).
+
+    Examples:
+        >>> first_agent({"train/imagined_return_3": None, "train/kl": None})
+        3
+        >>> first_agent({"train/kl": None})
+        1
+    """
+    prefix = "train/imagined_return_"
+    found = [int(k[len(prefix):]) for k in scalars
+             if k.startswith(prefix) and k[len(prefix):].isdigit()]
+    return min(found, default=1)
+
+
 def _fmt(mean: float | None, std: float | None = None, digits: int = 1) -> str:
     if mean is None or not np.isfinite(mean):
         return "–"
@@ -407,6 +435,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
             per_seed_lines.append(
                 f"| {algo} | {r.seed} | {state} | {int(last['step']):,} | {last['value']:.1f} | "
                 f"{evals['value'].max():.1f} |")
+            i = first_agent(scalars)
             shares = " / ".join(_fmt(_tail_mean(scalars, f"plan/topk_share_{i}", 10), None, 2)
                                 for i in (1, 2, 3, 4) if f"plan/topk_share_{i}" in scalars)
             diagnostics.append(
@@ -414,11 +443,11 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                 f" | {_fmt(_tail_mean(scalars, 'train/loss_model_reco'), None, 3)}"
                 f" | {_fmt(_tail_mean(scalars, 'train/loss_model_reward'), None, 4)}"
                 f" | {_fmt(_tail_mean(scalars, 'train/kl'), None, 2)}"
-                f" | {_fmt(_tail_mean(scalars, 'train/imagined_return_1'), None, 1)}"
+                f" | {_fmt(_tail_mean(scalars, f'train/imagined_return_{i}'), None, 1)}"
                 f" | {_fmt(_tail_mean(scalars, 'plan/predicted_return'), None, 1)}"
                 f" | {_fmt(_tail_mean(scalars, 'train/episode_return'), None, 1)}"
-                f" | {_fmt(_tail_mean(scalars, 'train/actor_std_1'), None, 3)}"
-                f" | {_fmt(_tail_mean(scalars, 'train/action_saturated_1'), None, 3)}"
+                f" | {_fmt(_tail_mean(scalars, f'train/actor_std_{i}'), None, 3)}"
+                f" | {_fmt(_tail_mean(scalars, f'train/action_saturated_{i}'), None, 3)}"
                 f" | {shares or '–'} |")
     # Reference policies on the same evaluation episodes as the runs (every seed's own).
     refs = study_references(out_dir, config, sorted({r.seed for r in runs})) if config else {}
@@ -438,14 +467,15 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
               "| --- | --- | --- | --- | --- | --- |", *per_seed_lines]
     lines += ["", "## Diagnostics (mean of the last 5 logged values; top-K shares: last 10)", "",
               "`reco`/`reward`: world-model reconstruction and reward losses per step, `kl`: "
-              "unclipped posterior-prior KL, `imagined return (i=1)`: the first agent's mean "
-              "lambda-return in imagination, `planned return`: the planner's predicted return of "
+              "unclipped posterior-prior KL, `imagined return (first agent)`: the mean "
+              "lambda-return in imagination of the first agent (i = 1, or a single-agent run's one "
+              "agent), `planned return`: the planner's predicted return of "
               "the chosen plan, `train return`: return of the training episodes (with "
-              "exploration noise), `actor std (i=1)`: the first agent's pre-tanh std, "
-              "`saturated (i=1)`: its share of actions with |a| > 0.99 (both at decision steps "
+              "exploration noise), `actor std`: the first agent's pre-tanh std, "
+              "`saturated`: its share of actions with |a| > 0.99 (both at decision steps "
               "in imagination), top-K shares of agents i = 1/2/3/4.", "",
-              "| algo | seed | reco | reward | kl | imagined return (i=1) | planned return | "
-              "train return | actor std (i=1) | saturated (i=1) | top-K share i=1/2/3/4 |",
+              "| algo | seed | reco | reward | kl | imagined return (first agent) | "
+              "planned return | train return | actor std | saturated | top-K share i=1/2/3/4 |",
               "|" + " --- |" * 11, *diagnostics]
     # Machine, versions, commit: from the runs themselves (what produced the numbers).
     first = next((summary_of[r.label] for r in present if summary_of[r.label]), {})

@@ -82,7 +82,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("run_dir", type=Path, help="a run directory written by mspp-train")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
     parser.add_argument("--act", choices=("planner", "actor"), default="planner",
-                        help="act with the run's planner, or with agent i = 1's actor alone")
+                        help="act with the run's planner, or with one agent's actor alone (i = 1; "
+                             "the run's agent for algo=dreamer), re-deciding every i steps")
     parser.add_argument("--seed", type=int, default=None,
                         help="initial-state seed (default: the run's evaluation seed)")
     parser.add_argument("--video", type=Path, default=None,
@@ -158,7 +159,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--act=actor: the run {str(args.run_dir)!r} (algo=planet) has no actor")
     torch.set_num_threads(max(cfg.num_threads, 1) if cfg.num_threads else torch.get_num_threads())
     seed = run.eval_seed if args.seed is None else args.seed
-    policy = run.policy if args.act == "planner" else run.make_policy(run.make_actor_policy())
+    if args.act == "planner":
+        policy = run.policy
+    else:
+        actor = run.make_actor_policy()
+        policy = run.make_policy(actor, decide_every=actor.repeat)
     steps = run.checkpoint["state"].get("env_steps")
     print(f"mspp-eval: {args.run_dir} (algo={cfg.algo}, env={cfg.env}, {steps} env steps), "
           f"{args.episodes} deterministic episodes, seed {seed}")

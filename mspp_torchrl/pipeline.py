@@ -17,7 +17,8 @@ imports it. The three algorithms share the loop:
 
 * ``algo=mspp``: pruning agents ``repeats`` (I) trained in imagination, the fused CEM planner
   (Algorithm 1) acts;
-* ``algo=dreamer``: one agent, i = 1, acts with its actor (the planner's ``dreamer`` mode);
+* ``algo=dreamer``: one agent (i = ``dreamer_repeat``, 1 by default: Dreamer) acts with its
+  actor alone, re-deciding every i agent steps;
 * ``algo=planet``: no agents, CEM from N(0, I) acts.
 
 Same world model, replay, update schedule and evaluation everywhere, so comparisons are fair.

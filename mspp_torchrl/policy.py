@@ -10,7 +10,8 @@ reads                     ``observation`` o_t, ``is_init``, ``belief`` h_t (carr
 ``belief``                h_t as used: zero where ``is_init`` (or absent at the first step)
 ``state``                 s_t = posterior q(s | h_t, e(o_t)): mean (deterministic) or a
                           sample (exploring)
-``action``                a_t = planner(s_t, h_t)
+``action``                a_t = planner(s_t, h_t); with ``decide_every=i`` only at
+                          Eq. 19's decision steps, a_{t-1} repeated otherwise
 ``("next", "belief")``    h_{t+1} = GRU(h_t, s_t, a_t), the prior's belief; TorchRL's
                           ``step_mdp`` carries it to step t + 1
 ========================  =============================================================
@@ -45,6 +46,7 @@ from torchrl.envs.transforms import Compose, FrameSkipTransform, TensorDictPrime
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from mspp_torchrl.planners.common import eval_mode, resolve_actors
+from mspp_torchrl.transforms import schedule_step
 
 __all__ = ["ActorPolicy", "BeliefPrimer", "RealWorldPolicy", "make_real_world_policy"]
 
@@ -257,6 +259,7 @@ class ActorPolicy(TensorDictModuleBase):
         if isinstance(exploration_noise, bool) or not exploration_noise >= 0:
             raise ValueError(f"exploration_noise={exploration_noise!r}: must be >= 0")
         self.actors = actors
+        self.repeat = int(repeat)
         self.agent = repeats.index(repeat)
         self.exploration_noise = float(exploration_noise)
         low = torch.full((1,), -1.0) if low is None else torch.as_tensor(low).float()
@@ -319,10 +322,20 @@ class RealWorldPolicy(TensorDictModuleBase):
         frame_skip: the frame skip the world model was trained at (simulator steps per agent
             step); the primer then refuses an env of another frame skip. ``None``: unknown,
             not checked.
+        decide_every: the planner is asked for an action only every ``decide_every`` agent
+            steps of an episode (Eq. 19's schedule, counted from ``is_init``), and the last
+            decided action is taken again in between: a pruning agent i acting alone (paper
+            Fig. 3, ``ActorPolicy(repeat=i)`` with ``decide_every=i``). The world model still
+            filters every observation. The schedule is kept in the tensordict as
+            [`ActionRepeat`][mspp_torchrl.transforms.ActionRepeat] keeps it
+            (``("action_repeat", "phase")``, ``("action_repeat", "action")``). Only for a
+            planner without metrics (1: decide every step).
 
     Raises:
         ValueError: (at the primer's append, in ``forward`` or ``check_env``) an env of another
-            frame skip, observation shape or action size; the message names both values.
+            frame skip, observation shape or action size; the message names both values. At
+            construction: a ``decide_every`` that is not an integer >= 1, or > 1 with a
+            planner that writes metrics.
         KeyError: (in ``forward``) the observation entry is missing; the message names it.
 
     Examples:
@@ -354,8 +367,17 @@ class RealWorldPolicy(TensorDictModuleBase):
         belief_key: NestedKey = "belief",
         action_key: NestedKey = "action",
         frame_skip: int | None = None,
+        decide_every: int = 1,
     ):
         super().__init__()
+        if isinstance(decide_every, bool) or not isinstance(decide_every, int) or (
+            decide_every < 1
+        ):
+            raise ValueError(f"decide_every must be an integer >= 1, got {decide_every!r}")
+        if decide_every > 1 and getattr(planner, "metric_keys", []):
+            raise ValueError(
+                f"decide_every={decide_every}: {type(planner).__name__} writes metrics at every "
+                "step; decide_every is for an agent acting alone (ActorPolicy)")
         if frame_skip is not None and (
             isinstance(frame_skip, bool) or not isinstance(frame_skip, int) or frame_skip < 1
         ):
@@ -382,13 +404,19 @@ class RealWorldPolicy(TensorDictModuleBase):
         self.belief_key = unravel_key(belief_key)
         self.action_key = unravel_key(action_key)
         self.metric_keys = list(getattr(planner, "metric_keys", []))
-        self.in_keys = [self.observation_key, self.is_init_key, self.belief_key]
+        self.decide_every = decide_every
+        # ActionRepeat's layout of the schedule (its default cache_key).
+        self.phase_key = ("action_repeat", "phase")
+        self.decided_key = ("action_repeat", *_as_tuple(self.action_key))
+        schedule = [self.phase_key, self.decided_key] if decide_every > 1 else []
+        self.in_keys = [self.observation_key, self.is_init_key, self.belief_key, *schedule]
         self.out_keys = [
             self.state_key,
             self.belief_key,
             self.action_key,
             unravel_key(("next", self.belief_key)),
             *self.metric_keys,
+            *schedule,
         ]
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
@@ -461,6 +489,23 @@ class RealWorldPolicy(TensorDictModuleBase):
             belief = torch.where(is_init.reshape(*batch, 1), torch.zeros_like(belief), belief)
         return belief
 
+    def _repeated_action(self, tensordict: TensorDictBase, state: torch.Tensor,
+                         belief: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """a_t: the planner's where Eq. 19's schedule decides, a_{t-1} elsewhere (Eq. 2)."""
+        decide, phase = schedule_step(tensordict, self.decide_every, phase_key=self.phase_key,
+                                      init_key=self.is_init_key)  # [*batch, 1]
+        if bool(decide.all()):  # every episode start, so no decided action is needed here
+            action, metrics = self.planner.plan(state, belief)
+        else:
+            decided = tensordict.get(self.decided_key)
+            action, metrics = decided, {}
+            if bool(decide.any()):
+                planned, metrics = self.planner.plan(state, belief)
+                action = torch.where(decide, planned, decided)
+        tensordict.set(self.phase_key, phase)
+        tensordict.set(self.decided_key, action)
+        return action, metrics
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes ``state``, ``belief``, ``action``, ``("next", "belief")`` and metrics."""
         wm = self.world_model
@@ -486,7 +531,10 @@ class RealWorldPolicy(TensorDictModuleBase):
             embedding = wm.encode(obs, dequantize=False)
             mean, _, sample = wm.posterior_step(belief, embedding)  # s_t ~ q(s | h_t, e(o_t))
             state = sample if exploring else mean
-            action, metrics = self.planner.plan(state, belief)  # Algorithm 1
+            if self.decide_every == 1:
+                action, metrics = self.planner.plan(state, belief)  # Algorithm 1
+            else:
+                action, metrics = self._repeated_action(tensordict, state, belief)
             _, _, _, next_belief = wm.prior_step(
                 state, belief, action, torch.zeros_like(state)
             )  # h_{t+1} = GRU(h_t, s_t, a_t); the noise only affects the unused prior sample
@@ -513,6 +561,7 @@ def make_real_world_policy(
     belief_key: NestedKey = "belief",
     action_key: NestedKey = "action",
     frame_skip: int | None = None,
+    decide_every: int = 1,
 ) -> RealWorldPolicy:
     """Builds the acting policy for a real env (see
     [`RealWorldPolicy`][mspp_torchrl.policy.RealWorldPolicy]).
@@ -528,6 +577,9 @@ def make_real_world_policy(
         action_key: output key of the action.
         frame_skip: the frame skip the world model was trained at (``None``: not checked);
             the primer refuses an env of another frame skip.
+        decide_every: ask the planner every this many agent steps and repeat its action in
+            between (a pruning agent acting alone; see
+            [`RealWorldPolicy`][mspp_torchrl.policy.RealWorldPolicy]).
 
     Returns:
         The policy; append ``policy.make_tensordict_primer()`` to the env.
@@ -557,4 +609,5 @@ def make_real_world_policy(
         belief_key=belief_key,
         action_key=action_key,
         frame_skip=frame_skip,
+        decide_every=decide_every,
     )

@@ -86,24 +86,25 @@ class Algorithm:
     """What one ``algo`` is built from (the one place an algorithm is mapped to components).
 
     Attributes:
-        repeats: the repeats I of the pruning agents it trains: a tuple, ``"config"`` for the
-            config's ``repeats``, or ``None`` (no agents).
+        repeats: the repeats I of the pruning agents it trains: ``"config"`` for the config's
+            ``repeats``, ``"dreamer_repeat"`` for the one agent of the config's
+            ``dreamer_repeat``, or ``None`` (no agents).
         acts: ``"planner"`` (the CEM planner, [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner])
-            or ``"actor"`` (agent i = 1's actor alone,
-            [`ActorPolicy`][mspp_torchrl.policy.ActorPolicy]).
+            or ``"actor"`` (the one agent's actor alone,
+            [`ActorPolicy`][mspp_torchrl.policy.ActorPolicy], re-deciding every i agent steps).
         proposal: the planner's iteration 0: a name of
             [`PROPOSALS`][mspp_torchrl.planners.PROPOSALS], or ``"config"`` for the config's
             ``planner_proposals``.
     """
 
-    repeats: tuple[int, ...] | str | None
+    repeats: str | None
     acts: str
     proposal: str
 
 
 ALGORITHMS: dict[str, Algorithm] = {
     "mspp": Algorithm(repeats="config", acts="planner", proposal="config"),
-    "dreamer": Algorithm(repeats=(1,), acts="actor", proposal="gaussian"),
+    "dreamer": Algorithm(repeats="dreamer_repeat", acts="actor", proposal="gaussian"),
     "planet": Algorithm(repeats=None, acts="planner", proposal="gaussian"),
 }
 """The algorithms of ``algo``: MSPP and the paper's two baselines on the same code path
@@ -117,9 +118,13 @@ def agent_repeats(cfg: TrainConfig) -> tuple[int, ...] | None:
         >>> from mspp_torchrl.config import make_config
         >>> [agent_repeats(make_config("debug", algo=a)) for a in ("mspp", "dreamer", "planet")]
         [(1, 2, 3, 4), (1,), None]
+        >>> agent_repeats(make_config("debug", algo="dreamer", dreamer_repeat=3))
+        (3,)
     """
     repeats = ALGORITHMS[cfg.algo].repeats
-    return tuple(cfg.repeats) if repeats == "config" else repeats
+    if repeats is None:
+        return None
+    return tuple(cfg.repeats) if repeats == "config" else (int(cfg.dreamer_repeat),)
 
 
 def planner_kwargs(cfg: TrainConfig, device: str | torch.device | None = None) -> dict[str, Any]:
@@ -161,8 +166,9 @@ class Run:
         agents: the [`PruningActorsLoss`][mspp_torchrl.objectives.PruningActorsLoss] holding
             every agent (``None`` for ``algo=planet``).
         planner: what acts in the latent space: the
-            [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] (``mspp``, ``planet``) or agent
-            i = 1's [`ActorPolicy`][mspp_torchrl.policy.ActorPolicy] (``dreamer``).
+            [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] (``mspp``, ``planet``) or the one
+            agent's [`ActorPolicy`][mspp_torchrl.policy.ActorPolicy] (``dreamer``; the agent of
+            ``dreamer_repeat``, which ``policy`` asks every ``dreamer_repeat`` agent steps).
         policy: the real-world policy (encoder -> posterior -> planner -> prior).
         env: the training env (seed ``cfg.seed``), ``None`` when built without envs.
         eval_env: the evaluation env (seed ``eval_seed(cfg.seed)``), or ``None``.
@@ -213,8 +219,15 @@ class Run:
         return MSPPPlanner(world_model=self.world_model, agents=self.agents,
                            **kwargs).to(self.device)
 
-    def make_actor_policy(self, repeat: int = 1) -> nn.Module:
+    def make_actor_policy(self, repeat: int | None = None) -> nn.Module:
         """Acting with agent ``repeat``'s actor alone (Dreamer's acting), for this run's env.
+
+        Pass it to ``make_policy(actor, decide_every=actor.repeat)`` to act as the agent was
+        trained (re-deciding every i steps), or with ``decide_every=1`` to ask it every step.
+
+        Args:
+            repeat: the agent's repeat i; default the run's one agent for ``algo=dreamer``
+                (its ``dreamer_repeat``), else agent i = 1.
 
         Raises:
             ValueError: the run has no agents (``algo=planet``) or none with this repeat.
@@ -222,6 +235,8 @@ class Run:
         from mspp_torchrl.policy import ActorPolicy
         from mspp_torchrl.world_model import RSSMWorldModelEnv
 
+        if repeat is None:
+            repeat = self.cfg.dreamer_repeat if self.cfg.algo == "dreamer" else 1
         if self.agents is None:
             raise ValueError(f"repeat={repeat!r}: the run (algo={self.cfg.algo}) has no agents")
         space = RSSMWorldModelEnv(self.world_model).action_spec.space
@@ -229,12 +244,14 @@ class Run:
                            exploration_noise=self.cfg.exploration_noise,
                            low=space.low, high=space.high).to(self.device)
 
-    def make_policy(self, planner: nn.Module) -> nn.Module:
-        """A real-world policy like ``self.policy`` around another planner."""
+    def make_policy(self, planner: nn.Module, *, decide_every: int = 1) -> nn.Module:
+        """A real-world policy like ``self.policy`` around another planner (asked every
+        ``decide_every`` agent steps, see
+        [`RealWorldPolicy`][mspp_torchrl.policy.RealWorldPolicy])."""
         from mspp_torchrl.policy import make_real_world_policy
 
         return make_real_world_policy(self.world_model, planner, observation_key=self.obs_key,
-                                      frame_skip=self.cfg.frame_skip)
+                                      frame_skip=self.cfg.frame_skip, decide_every=decide_every)
 
     def make_env(self, seed: int, *, primer: bool = True) -> Any:
         """A new env of the run's task (seeded), with the belief primer appended."""
@@ -310,10 +327,14 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
         kwargs = dict(component_kwargs(cfg, "agents"), repeats=repeats)
         agents = PruningActorsLoss(world_model, **kwargs, precision=precision["update"],
                                    compile=cfg.compile).to(dev)
+    decide_every = 1
     if algorithm.acts == "actor":
-        # The action bounds of the world model's latent env, as the planner's.
+        # The one agent (repeat i) acts alone, re-deciding every i agent steps as it was
+        # trained to (Eq. 19); the action bounds are the world model's latent env's.
+        (decide_every,) = repeats
         space = RSSMWorldModelEnv(world_model).action_spec.space
-        planner = ActorPolicy(agents, repeat=1, exploration_noise=cfg.exploration_noise,
+        planner = ActorPolicy(agents, repeat=decide_every,
+                              exploration_noise=cfg.exploration_noise,
                               low=space.low, high=space.high).to(dev)
     else:
         value_fn = None
@@ -322,7 +343,7 @@ def build_run(cfg: TrainConfig | dict[str, Any], *, envs: bool = True,
         planner = MSPPPlanner(world_model=world_model, agents=agents, value_fn=value_fn,
                               **planner_kwargs(cfg, dev)).to(dev)
     policy = make_real_world_policy(world_model, planner, observation_key=specs.obs_key,
-                                    frame_skip=cfg.frame_skip)
+                                    frame_skip=cfg.frame_skip, decide_every=decide_every)
 
     env = eval_env = None
     if envs:

@@ -23,7 +23,8 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import ObservationTransform
 
-__all__ = ["ActionRepeat", "ResizePixels", "decides", "decision_table", "validate_repeats"]
+__all__ = ["ActionRepeat", "ResizePixels", "decides", "decision_table", "schedule_step",
+           "validate_repeats"]
 
 
 def decides(step: torch.Tensor | int, repeat: torch.Tensor | int) -> torch.Tensor:
@@ -76,6 +77,42 @@ def decision_table(repeats, horizon: int, device: torch.device | str | None = No
     """
     steps = torch.arange(horizon, device=device)
     return decides(steps.unsqueeze(0), torch.as_tensor(repeats, device=device).unsqueeze(-1))
+
+
+def schedule_step(tensordict: TensorDictBase, repeat: int, *, phase_key: NestedKey,
+                  init_key: NestedKey) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each entry of ``tensordict`` stands in Eq. 19's schedule at this step.
+
+    The step count is ``phase + 1`` from the tensordict's ``phase_key`` (steps since the last
+    decision, written at the previous step), 0 where the entry is absent (a fresh rollout) or
+    where ``init_key`` is ``True`` (an episode start). Used by
+    [`ActionRepeat`][mspp_torchrl.transforms.ActionRepeat] and by the real-world policy of an
+    agent acting alone (``RealWorldPolicy(decide_every=i)``), so both follow one schedule.
+
+    Returns:
+        ``(decide, phase)``: bool and int64 ``[*batch, 1]``: whether each entry decides now
+        (Eq. 19) and its steps since the last decision (0 where it decides), to be written
+        back at ``phase_key``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"phase": torch.tensor([[0], [1], [2]]),
+        ...                  "is_init": torch.tensor([[False], [False], [True]])}, [3])
+        >>> decide, phase = schedule_step(td, 3, phase_key="phase", init_key="is_init")
+        >>> decide.flatten().tolist(), phase.flatten().tolist()
+        ([False, False, True], [1, 2, 0])
+    """
+    batch = tensordict.batch_size
+    prev_phase = tensordict.get(phase_key, None)
+    if prev_phase is None:
+        # Fresh rollout: step 0 for every entry.
+        step = torch.zeros(*batch, 1, dtype=torch.long, device=tensordict.device)
+    else:
+        step = prev_phase + 1
+        is_init = tensordict.get(init_key, None)
+        if is_init is not None:
+            step = torch.where(is_init.reshape(step.shape), torch.zeros_like(step), step)
+    return decides(step, repeat), step % repeat
 
 
 def _as_key_list(keys) -> list[NestedKey]:
@@ -187,19 +224,11 @@ class ActionRepeat(TensorDictModuleBase):
                 f"no init_key={self.init_key!r}, so the schedule would run across resets: "
                 "append TorchRL's InitTracker to the env (env.append_transform(InitTracker()))"
             )
-        prev_phase = tensordict.get(self.phase_key, None)
-        if prev_phase is None:
-            # Fresh rollout: step 0 for every entry.
-            step = torch.zeros(*batch, 1, dtype=torch.long, device=tensordict.device)
-        else:
-            step = prev_phase + 1
-            is_init = tensordict.get(self.init_key, None)
-            if is_init is not None:
-                step = torch.where(is_init.reshape(step.shape), torch.zeros_like(step), step)
-        decide = decides(step, self.repeat)  # [*batch, 1]
-        phase = step % self.repeat  # steps since the last decision
+        # A fresh rollout is step 0, where every entry decides (no cached outputs needed).
+        decide, phase = schedule_step(tensordict, self.repeat, phase_key=self.phase_key,
+                                      init_key=self.init_key)  # [*batch, 1] each
 
-        if prev_phase is None or bool(decide.all()):
+        if bool(decide.all()):
             tensordict = self.policy(tensordict)
         elif bool(decide.any()):
             tensordict = self.policy(tensordict)

@@ -198,6 +198,12 @@ class TrainConfig:
     # -- pruning agents (actor-critic in imagination) -------------------------------------
     repeats: list[int] = _field("I: the repeat i of each pruning agent (algo=mspp).",
                                 paper=[1, 2, 3, 4])
+    dreamer_repeat: int = _field(
+        "algo=dreamer: the repeat i of its one agent, which acts alone (paper Fig. 3; 1 is "
+        "Dreamer): trained with Eq. 19's schedule in imagination, and re-deciding every i "
+        "agent steps in the real env, its action repeated in between.",
+        paper=1, at_least=1,
+    )
     training_repeats: int = _field("G: actor-critic updates per update step.",
                                    paper=5, cpu=1, debug=1, at_least=1)
     imagination_horizon: int = _field("H: imagined steps per actor-critic update.",

@@ -75,7 +75,8 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
     model loss, the agents and the planner by the component's own ``check_arguments`` (see
     [`check_components`][mspp_torchrl.config.check_components]: ``repeats``,
     ``2 <= top_k <= num_candidates``, ``actor_min_std < actor_init_std``, ``kl_balance``,
-    ``planner_proposals``, ...), ``num_candidates >= len(repeats)`` for ``mspp``, ``seq_len``
+    ``planner_proposals``, ...), ``num_candidates >= len(repeats)`` for ``mspp``,
+    ``dreamer_repeat`` 1 unless ``algo=dreamer``, ``seq_len``
     at most the episode length and the replay capacity, ``planner_value``, ``device`` (CUDA
     present when asked for), ``precision`` (``auto``, ``fp32`` or ``bf16``; bf16 on CUDA only
     where supported), ``logger`` (its package installed), ``image_size`` 64 for pixels,
@@ -124,6 +125,10 @@ def validate_config(cfg: TrainConfig, *, check_env: bool = True) -> None:
             "num_candidates", cfg.num_candidates,
             f"must be >= the number of agents ({len(cfg.repeats)})",
         )
+    if cfg.dreamer_repeat != 1 and cfg.algo != "dreamer":
+        raise _fail("dreamer_repeat", cfg.dreamer_repeat,
+                    f"only algo='dreamer' has one agent acting alone (algo={cfg.algo!r}; "
+                    "MSPP's agents are repeats=[...])")
     if cfg.seq_len > cfg.replay_capacity:
         raise _fail("seq_len", cfg.seq_len, f"must be <= replay_capacity ({cfg.replay_capacity})")
     if cfg.planner_value not in PLANNER_VALUES:
