@@ -141,3 +141,23 @@ def test_tiny_study_runs_then_is_not_rerun(study, tmp_path, capsys):
     capsys.readouterr()
     assert study.main(argv) == 0  # the second call finds it finished and only reports
     assert "finished already: dreamer_seed0" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", ["cartpole-balance", "cartpole-swingup", "hopper-hop",
+                                  "cartpole-balance-agents"])
+def test_every_variant_of_a_prepared_study_is_a_valid_config(study, name):
+    from mspp_torchrl.config import parse_overrides, validate_config
+    from mspp_torchrl.runs import agent_repeats
+
+    spec = study.STUDIES[name]
+    repeats = {}
+    for variant, overrides in study.study_variants(spec).items():
+        cfg = parse_overrides(study._merge([
+            f"env={spec['env']}", f"preset={spec['preset']}", *spec["overrides"], *overrides]))
+        validate_config(cfg, check_env=False)
+        repeats[variant] = (cfg.algo, agent_repeats(cfg))
+    if name == "cartpole-balance-agents":  # the paper's Fig. 4 agent sets and Fig. 3 agents
+        assert repeats == {
+            "mspp2": ("mspp", (1, 2)), "mspp3": ("mspp", (1, 2, 3)),
+            "mspp4": ("mspp", (1, 2, 3, 4)), "single2": ("dreamer", (2,)),
+            "single3": ("dreamer", (3,)), "single4": ("dreamer", (4,))}
