@@ -219,7 +219,9 @@ def run_ablation(args) -> dict[str, Any]:
             value_fn=value, discount=cfg.gamma))
         variants["planner, no terminal value"] = run.make_policy(run.make_planner(
             value_fn=None, discount=1.0))
-        variants["actor i=1 alone"] = run.make_policy(run.make_actor_policy())
+        actor = run.make_actor_policy()  # i = 1, or a single-agent run's one agent
+        variants[f"actor i={actor.repeat} alone"] = run.make_policy(
+            actor, decide_every=actor.repeat)
     if args.long_horizon:
         variants[f"planner, horizon {args.long_horizon}"] = run.make_policy(
             run.make_planner(planning_horizon=args.long_horizon))

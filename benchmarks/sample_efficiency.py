@@ -435,7 +435,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
             per_seed_lines.append(
                 f"| {algo} | {r.seed} | {state} | {int(last['step']):,} | {last['value']:.1f} | "
                 f"{evals['value'].max():.1f} |")
-            i = first_agent(scalars)
+            agent_i = first_agent(scalars)
             shares = " / ".join(_fmt(_tail_mean(scalars, f"plan/topk_share_{i}", 10), None, 2)
                                 for i in (1, 2, 3, 4) if f"plan/topk_share_{i}" in scalars)
             diagnostics.append(
@@ -443,11 +443,11 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                 f" | {_fmt(_tail_mean(scalars, 'train/loss_model_reco'), None, 3)}"
                 f" | {_fmt(_tail_mean(scalars, 'train/loss_model_reward'), None, 4)}"
                 f" | {_fmt(_tail_mean(scalars, 'train/kl'), None, 2)}"
-                f" | {_fmt(_tail_mean(scalars, f'train/imagined_return_{i}'), None, 1)}"
+                f" | {_fmt(_tail_mean(scalars, f'train/imagined_return_{agent_i}'), None, 1)}"
                 f" | {_fmt(_tail_mean(scalars, 'plan/predicted_return'), None, 1)}"
                 f" | {_fmt(_tail_mean(scalars, 'train/episode_return'), None, 1)}"
-                f" | {_fmt(_tail_mean(scalars, f'train/actor_std_{i}'), None, 3)}"
-                f" | {_fmt(_tail_mean(scalars, f'train/action_saturated_{i}'), None, 3)}"
+                f" | {_fmt(_tail_mean(scalars, f'train/actor_std_{agent_i}'), None, 3)}"
+                f" | {_fmt(_tail_mean(scalars, f'train/action_saturated_{agent_i}'), None, 3)}"
                 f" | {shares or '–'} |")
     # Reference policies on the same evaluation episodes as the runs (every seed's own).
     refs = study_references(out_dir, config, sorted({r.seed for r in runs})) if config else {}

@@ -162,7 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.act == "planner":
         policy = run.policy
     else:
-        actor = run.make_actor_policy()
+        try:
+            actor = run.make_actor_policy()
+        except ValueError as err:  # an MSPP run without agent i = 1
+            parser.error(f"--act=actor: {err}")
         policy = run.make_policy(actor, decide_every=actor.repeat)
     steps = run.checkpoint["state"].get("env_steps")
     print(f"mspp-eval: {args.run_dir} (algo={cfg.algo}, env={cfg.env}, {steps} env steps), "

@@ -6,7 +6,9 @@ TorchRL's ``env.rollout``, `Collector` and
 `MultiSyncCollector` (Algorithm 2, lines 19-21). At step t:
 
 ========================  =============================================================
-reads                     ``observation`` o_t, ``is_init``, ``belief`` h_t (carried)
+reads                     ``observation`` o_t, ``is_init``, ``belief`` h_t (carried); with
+                          ``decide_every > 1`` also ``("action_repeat", "phase")`` and
+                          ``("action_repeat", "action")`` (written back, carried)
 ``belief``                h_t as used: zero where ``is_init`` (or absent at the first step)
 ``state``                 s_t = posterior q(s | h_t, e(o_t)): mean (deterministic) or a
                           sample (exploring)
@@ -218,7 +220,9 @@ class ActorPolicy(TensorDictModuleBase):
     Args:
         agents: a [`PruningActors`][mspp_torchrl.objectives.PruningActors] or an object whose
             ``.actors`` is one (e.g. ``PruningActorsLoss``).
-        repeat: which agent acts: the one with this repeat i (Dreamer: 1).
+        repeat: which agent acts: the one with this repeat i (Dreamer: 1). ``ActorPolicy``
+            itself answers every call; to hold its actions for i steps, as the agent was
+            trained, wrap it in ``RealWorldPolicy(decide_every=i)`` (or ``ActionRepeat``).
         exploration_noise: std of the Gaussian noise added while exploring.
         low: lower action bound ``[A]`` (default -1).
         high: upper action bound ``[A]`` (default 1).
@@ -336,7 +340,8 @@ class RealWorldPolicy(TensorDictModuleBase):
             frame skip, observation shape or action size; the message names both values. At
             construction: a ``decide_every`` that is not an integer >= 1, or > 1 with a
             planner that writes metrics.
-        KeyError: (in ``forward``) the observation entry is missing; the message names it.
+        KeyError: (in ``forward``) the observation entry is missing, or with
+            ``decide_every > 1`` the ``is_init`` entry; the message names it.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -492,6 +497,12 @@ class RealWorldPolicy(TensorDictModuleBase):
     def _repeated_action(self, tensordict: TensorDictBase, state: torch.Tensor,
                          belief: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """a_t: the planner's where Eq. 19's schedule decides, a_{t-1} elsewhere (Eq. 2)."""
+        if self.is_init_key not in tensordict.keys(include_nested=True):
+            # Without episode starts the schedule would run straight across resets.
+            raise KeyError(
+                f"decide_every={self.decide_every}: the tensordict has no "
+                f"is_init_key={self.is_init_key!r}, so the schedule cannot restart at episode "
+                "starts: append TorchRL's InitTracker to the env (make_env does)")
         decide, phase = schedule_step(tensordict, self.decide_every, phase_key=self.phase_key,
                                       init_key=self.is_init_key)  # [*batch, 1]
         if bool(decide.all()):  # every episode start, so no decided action is needed here

@@ -104,12 +104,14 @@ def schedule_step(tensordict: TensorDictBase, repeat: int, *, phase_key: NestedK
     """
     batch = tensordict.batch_size
     prev_phase = tensordict.get(phase_key, None)
+    is_init = tensordict.get(init_key, None)
     if prev_phase is None:
-        # Fresh rollout: step 0 for every entry.
-        step = torch.zeros(*batch, 1, dtype=torch.long, device=tensordict.device)
+        # Fresh rollout: step 0 for every entry (on is_init's device where the tensordict has
+        # none, e.g. a collector's).
+        device = tensordict.device or (None if is_init is None else is_init.device)
+        step = torch.zeros(*batch, 1, dtype=torch.long, device=device)
     else:
         step = prev_phase + 1
-        is_init = tensordict.get(init_key, None)
         if is_init is not None:
             step = torch.where(is_init.reshape(step.shape), torch.zeros_like(step), step)
     return decides(step, repeat), step % repeat

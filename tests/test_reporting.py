@@ -678,3 +678,29 @@ def test_evaluation_frames_of_a_pixel_env_at_another_size_leave_the_returns_alon
     assert plain["returns"] == small["returns"] == big["returns"]
     assert small["frames"].shape == (21, 3, 64, 64)  # the observations themselves
     assert big["frames"].shape == (21, 3, 96, 96)
+
+
+def test_fields_added_later_group_old_runs_with_new_ones_and_unread_fields_name_nothing(
+        tmp_path):
+    from mspp_torchrl.config import PRESETS, make_config
+    from mspp_torchrl.reporting.scalars import ADDED_FIELDS
+
+    for preset in PRESETS:  # the value every earlier run ran with is each preset's default
+        cfg = make_config(preset)
+        assert {k: getattr(cfg, k) for k in ADDED_FIELDS} == ADDED_FIELDS
+    old = _configured_run(tmp_path, "old", [1.0, 3.0], algo="dreamer")
+    config = json.loads((old / "config.json").read_text())
+    del config["dreamer_repeat"], config["overlap_collection"]  # written before the fields
+    (old / "config.json").write_text(json.dumps(config))
+    new = _configured_run(tmp_path, "new", [3.0, 5.0], algo="dreamer", seed=1)
+    single3 = _configured_run(tmp_path, "s3", [7.0, 9.0], algo="dreamer", dreamer_repeat=3)
+    mspp2 = _configured_run(tmp_path, "m2", [2.0, 2.0], repeats=[1, 2])
+    curves = aggregate_runs([old, new, single3, mspp2])
+    # dreamer_repeat tells the dreamer groups apart; MSPP's one group needs no field (the
+    # fields an algorithm does not read, repeats for dreamer, dreamer_repeat for mspp, none).
+    assert sorted(curves) == ["dreamer, dreamer_repeat=1", "dreamer, dreamer_repeat=3", "mspp"]
+    assert curves["dreamer, dreamer_repeat=1"]["mean"].tolist() == [2.0, 4.0]
+    assert curves["dreamer, dreamer_repeat=1"].attrs["seeds"] == [0, 1]
+    mspp3 = _configured_run(tmp_path, "m3", [4.0, 4.0], repeats=[1, 2, 3])
+    assert sorted(aggregate_runs([new, mspp2, mspp3])) == [
+        "dreamer", "mspp, repeats=[1,2,3]", "mspp, repeats=[1,2]"]

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -18,6 +20,15 @@ from mspp_torchrl.policy import make_real_world_policy
 from mspp_torchrl.world_model import RSSMWorldModel
 
 OBS, ACT, STATE, BELIEF = 5, 1, 4, 8  # cartpole-balance: 5 observations, 1 action
+
+
+@pytest.fixture(autouse=True)
+def _torch_settings():
+    """Training sets torch's threads and deterministic mode: give the next tests theirs back."""
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    yield
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(deterministic)
 
 
 class CountingPlanner(nn.Module):
@@ -103,6 +114,11 @@ def test_bad_decide_every_is_named():
         with pytest.raises(ValueError, match=rf"^decide_every must be an integer >= 1, got "
                                               rf"{bad!r}$"):
             make_real_world_policy(wm, CountingPlanner(), decide_every=bad)
+    # Without episode starts the schedule would run across resets.
+    td = TensorDict({"observation": torch.randn(2, OBS), "belief": torch.zeros(2, BELIEF)}, [2])
+    with pytest.raises(KeyError, match=r"decide_every=2: the tensordict has no "
+                                       r"is_init_key='is_init'"):
+        make_real_world_policy(wm, CountingPlanner(), decide_every=2)(td)
     planner = MSPPPlanner(world_model=wm, proposal="gaussian", num_candidates=8, top_k=2)
     with pytest.raises(ValueError, match=r"^decide_every=2: MSPPPlanner writes metrics"):
         make_real_world_policy(wm, planner, decide_every=2)
@@ -148,3 +164,35 @@ def test_a_single_agent_run_collects_repeated_actions_and_trains_its_agent():
         assert run.agents.decision[0].tolist()[:4] == [True, False, True, False]
     finally:
         run.close()
+
+
+@pytest.mark.slow
+def test_a_single_agent_run_resumes_exactly_and_mspp_eval_acts_as_it_does(tmp_path, capsys):
+    from mspp_torchrl import pipeline
+    from mspp_torchrl.evaluate import main as eval_main
+    from mspp_torchrl.pipeline import train
+
+    def cfg(name, **kw):
+        return make_config("debug", algo="dreamer", dreamer_repeat=2, eval_episodes=2,
+                           video=False, progress=False, runs_root=str(tmp_path), name=name, **kw)
+
+    def scalars(run_dir):
+        root = run_dir / "metrics" / "scalars"
+        return {str(p.relative_to(root)): p.read_text() for p in sorted(root.rglob("*.csv"))
+                if p.relative_to(root).parts[0] != "time"}
+
+    whole = train(cfg("whole"))
+    assert whole["status"] == "finished"
+    assert train(cfg("cut", stop_after_episodes=4))["status"] == "stopped"
+    assert pipeline.main([f"resume={tmp_path / 'cut'}"]) == 0
+    # The agent is agent i = 2 (its metrics are named by its repeat), and stopping and resuming
+    # changes no number.
+    assert "train/imagined_return_2.csv" in scalars(tmp_path / "whole")
+    assert scalars(tmp_path / "cut") == scalars(tmp_path / "whole")
+    # mspp-eval --act actor acts as the run does (its one agent, every 2 steps): its episodes.
+    out = tmp_path / "eval.json"
+    assert eval_main([str(tmp_path / "whole"), "--episodes", "2", "--act", "actor",
+                      "--no-reference", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())["results"]["actor"]
+    assert result["returns"] == whole["final_eval"]["returns"]
+    capsys.readouterr()

@@ -133,8 +133,9 @@ class TrainConfig:
     # -- what to run -----------------------------------------------------------------------
     env: str = _field("Task, 'dmc:<domain>-<task>' or 'gym:<EnvId>'.", "dmc:cartpole-balance")
     algo: str = _field(
-        "'mspp' (pruning agents + fused CEM planner), 'dreamer' (one agent, i = 1, acts "
-        "with its actor) or 'planet' (no agents, CEM from N(0, I)).",
+        "'mspp' (pruning agents + fused CEM planner), 'dreamer' (one agent, i = "
+        "dreamer_repeat, 1: Dreamer, acts with its actor) or 'planet' (no agents, CEM from "
+        "N(0, I)).",
         "mspp",
     )
     preset: str = _field("Defaults to start from: 'paper', 'cpu' or 'debug'.", DEFAULT_PRESET)

@@ -49,6 +49,13 @@ _FIRST_FIELDS = ("preset", "frame_skip", "total_env_steps", "from_pixels")
 # What a group's description always states (the rest of the config is what the preset sets).
 _DESCRIBED = ("preset", "frame_skip", "total_env_steps")
 _MISSING = "?"
+#: Config fields added after runs were committed, with the value every run made before them ran
+#: with (their config has no entry); a run's own entry wins. Each is the field's default in every
+#: preset (``tests/test_reporting.py`` checks it against the config).
+ADDED_FIELDS = {"overlap_collection": False, "dreamer_repeat": 1}
+# Fields an algorithm does not read: they never split its runs or name its groups.
+_NOT_READ_BY = {"mspp": {"dreamer_repeat"}, "dreamer": {"repeats"},
+                "planet": {"repeats", "dreamer_repeat"}}
 
 _RUN_NAME = re.compile(r"^(?P<env>.+)_(?P<algo>[^_]+)_seed(?P<seed>\d+)(?:_(?P<stamp>.*))?$")
 
@@ -313,8 +320,12 @@ def _group_runs(run_dirs: Sequence[PathLike]) -> list[dict[str, Any]]:
     entries = []
     for run_dir in run_dirs:
         info = run_info(run_dir)
-        config = {k: v for k, v in _run_config(Path(run_dir)).items()
-                  if k not in NOT_GROUPED and k not in ("algo", "env")}
+        config = _run_config(Path(run_dir))
+        if config:  # a field added after the run was made: the value it ran with
+            config = {**ADDED_FIELDS, **config}
+        config = {k: v for k, v in config.items()
+                  if k not in NOT_GROUPED and k not in ("algo", "env")
+                  and k not in _NOT_READ_BY.get(info["algo"], ())}
         entries.append((Path(run_dir), info, config))
     order: list[str] = []  # field names, first-seen order, the usual ones first
     for _, _, config in entries:
@@ -333,7 +344,11 @@ def _group_runs(run_dirs: Sequence[PathLike]) -> list[dict[str, Any]]:
     found = list(groups.values())
     # The fields that tell groups apart; those that only follow the preset (one value per
     # preset among these groups) are said by the preset alone.
-    differ = [k for k in order if len({_frozen(g["values"][k]) for g in found}) > 1]
+    def reads(g: dict[str, Any], key: str) -> bool:
+        return key not in _NOT_READ_BY.get(g["algo"], ())
+
+    differ = [k for k in order
+              if len({_frozen(g["values"][k]) for g in found if reads(g, k)}) > 1]
     if "preset" in differ:
         def follows_preset(key: str) -> bool:
             per_preset: dict[Any, set] = {}
@@ -345,7 +360,7 @@ def _group_runs(run_dirs: Sequence[PathLike]) -> list[dict[str, Any]]:
         differ = ["preset", *(k for k in differ if k != "preset" and not follows_preset(k))]
     single_env = len({g["env"] for g in found}) <= 1
     for g in found:
-        g["fields"] = {k: g["values"][k] for k in differ}
+        g["fields"] = {k: g["values"][k] for k in differ if reads(g, k)}
         g["settings"] = {k: g["values"].get(k, _MISSING) for k in _DESCRIBED}
         label = _group_key(g["algo"], g["env"], single_env)
         g["label"] = ", ".join([label, *(f"{k}={_show(v)}" for k, v in g["fields"].items())])
