@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import read_scalars
 
 from mspp_torchrl import pipeline
 from mspp_torchrl.acting import ActingProcess, acting_weights, episode_request, first_acting_rng
@@ -24,7 +25,6 @@ from mspp_torchrl.replay import make_sequence_replay
 from mspp_torchrl.runs import build_run
 from mspp_torchrl.session import LoopState
 
-SCALARS = Path("metrics") / "scalars"
 UPDATE_STEP = pipeline.update_step  # the loop's, before any test wraps it
 
 
@@ -157,10 +157,6 @@ def test_overlap_config_errors_name_the_field():
 
 # ---------------------------------------------------------------------------------------------
 # Whole runs (in this process: the interrupt is a SIGINT sent at a chosen update step)
-def read_scalars(run_dir: Path) -> dict[str, str]:
-    root = run_dir / SCALARS
-    return {str(p.relative_to(root)): p.read_text() for p in sorted(root.rglob("*.csv"))}
-
 
 def train_debug(monkeypatch, *extra: str, interrupt_at: int | None = None) -> int:
     def update_step(*args, **kwargs):

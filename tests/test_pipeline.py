@@ -13,13 +13,13 @@ from pathlib import Path
 import imageio.v2 as imageio
 import pytest
 import torch
+from helpers import SCALARS, read_scalars
 
 from mspp_torchrl.checkpoint import load_checkpoint
 from mspp_torchrl.diagnostics import reference_returns
 from mspp_torchrl.precision import cpu_features
 from mspp_torchrl.runs import eval_seed
 
-SCALARS = Path("metrics") / "scalars"
 SUMMARY_FIELDS = {
     "config", "versions", "git_commit", "device", "cpu", "wall_time_s", "env_steps",
     "final_eval", "paths",
@@ -32,11 +32,6 @@ def run_cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
          *args],
         capture_output=True, text=True, timeout=timeout,
     )
-
-
-def read_scalars(run_dir: Path) -> dict[str, str]:
-    root = run_dir / SCALARS
-    return {str(p.relative_to(root)): p.read_text() for p in sorted(root.rglob("*.csv"))}
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ import json
 
 import pytest
 import torch
+from helpers import read_scalars
 from tensordict import TensorDict
 from torch import nn
 from torchrl.collectors import Collector
@@ -177,9 +178,7 @@ def test_a_single_agent_run_resumes_exactly_and_mspp_eval_acts_as_it_does(tmp_pa
                            video=False, progress=False, runs_root=str(tmp_path), name=name, **kw)
 
     def scalars(run_dir):
-        root = run_dir / "metrics" / "scalars"
-        return {str(p.relative_to(root)): p.read_text() for p in sorted(root.rglob("*.csv"))
-                if p.relative_to(root).parts[0] != "time"}
+        return read_scalars(run_dir, timing=False)
 
     whole = train(cfg("whole"))
     assert whole["status"] == "finished"
