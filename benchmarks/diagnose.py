@@ -8,6 +8,11 @@ where one exists) on a task's evaluation episodes::
 
     python benchmarks/diagnose.py references --env dmc:cartpole-balance --episodes 10
 
+``--hold 2 3 4`` adds each reference policy holding its action for 2, 3 and 4 agent steps
+(``ActionRepeat``): the ceiling of the control rate of a single pruning agent i acting alone
+(``algo=dreamer dreamer_repeat=i``), e.g. whether the scripted controller still balances when it
+re-decides only every i agent steps.
+
 ``oracle``: ``MSPPPlanner`` planning with the true simulator
 (``mspp_torchrl.diagnostics.OracleModel``) for one or more planner settings, so a setting is
 judged with learning taken out. ``--value zero-rollout`` adds a crude terminal value (the
@@ -18,7 +23,8 @@ discounted return of 100 steps of the zero action from the plan's last state)::
 
 ``run RUN_DIR``: a trained run's world model and agents acted with several policies on the
 run's evaluation episodes (its planner as trained, the planner with and without the agents'
-terminal value, agent i = 1's actor alone, optionally a longer horizon, a wider search or
+terminal value, agent i = 1's actor alone (a single-agent run's agent i, every i steps and
+every step), optionally a longer horizon, a wider search or
 other planner arguments), the reference policies on the same episodes, and the action-contrast
 check of the world model::
 
@@ -105,8 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
     task.add_argument("--seed", type=int, default=eval_seed(0),
                       help="initial-state seed (default: a seed-0 run's evaluation seed)")
     fmt = argparse.ArgumentDefaultsHelpFormatter
-    sub.add_parser("references", parents=[common, task], formatter_class=fmt,
-                   help="reference policies on a task's evaluation episodes")
+    refs = sub.add_parser("references", parents=[common, task], formatter_class=fmt,
+                          help="reference policies on a task's evaluation episodes")
+    refs.add_argument("--hold", type=_positive("--hold"), nargs="+", default=[],
+                      help="also each policy holding its action for these many agent steps")
     oracle = sub.add_parser("oracle", parents=[common, task], formatter_class=fmt,
                             help="the planner with the true simulator as its model")
     oracle.add_argument("--candidates", type=_positive("--candidates"), default=100, help="J")
@@ -149,13 +157,22 @@ def _row(name: str, result: dict[str, Any], seconds: float, note: str = "") -> s
             f"{seconds:.0f} s){note}")
 
 
-def references(env, episodes: int, seed: int) -> dict[str, Any]:
-    """Every reference policy of ``env`` on the episodes of ``seed``."""
+def references(env, episodes: int, seed: int, holds: list[int] | None = None
+               ) -> dict[str, Any]:
+    """Every reference policy of ``env`` on the episodes of ``seed``; for each ``hold`` i > 1
+    also each policy re-deciding every i agent steps (``"<name>, held i"``)."""
     from mspp_torchrl.diagnostics import reference_policies
     from mspp_torchrl.evaluate import evaluate_policy
+    from mspp_torchrl.transforms import ActionRepeat
 
-    out = {}
+    policies = {}
     for name, policy in reference_policies(env).items():
+        policies[name] = policy
+        for hold in holds or []:
+            if hold > 1:
+                policies[f"{name}, held {hold}"] = ActionRepeat(policy, repeat=hold)
+    out = {}
+    for name, policy in policies.items():
         t0 = time.time()
         result = evaluate_policy(env, policy, episodes, seed=seed)
         result.pop("frames")
@@ -222,6 +239,8 @@ def run_ablation(args) -> dict[str, Any]:
         actor = run.make_actor_policy()  # i = 1, or a single-agent run's one agent
         variants[f"actor i={actor.repeat} alone"] = run.make_policy(
             actor, decide_every=actor.repeat)
+        if actor.repeat > 1:  # the same actor asked at every step instead of every i
+            variants[f"actor i={actor.repeat}, every step"] = run.make_policy(actor)
     if args.long_horizon:
         variants[f"planner, horizon {args.long_horizon}"] = run.make_policy(
             run.make_planner(planning_horizon=args.long_horizon))
@@ -290,7 +309,8 @@ def main(argv: list[str] | None = None) -> int:
         env = make_env(args.env, frame_skip=args.frame_skip, seed=args.seed)
         print(f"{args.env}, frame skip {args.frame_skip}, {args.episodes} episodes, "
               f"seed {args.seed}")
-        result: dict[str, Any] = {"references": references(env, args.episodes, args.seed)}
+        result: dict[str, Any] = {"references": references(env, args.episodes, args.seed,
+                                                           args.hold)}
         env.close()
     elif args.command == "oracle":
         print(f"{args.env}, frame skip {args.frame_skip}, oracle planner, {args.episodes} "

@@ -113,11 +113,16 @@ def test_run_planner_overrides_name_a_planner_argument(diagnose, capsys):
 
 def test_references_subcommand(diagnose, tmp_path):
     out = tmp_path / "ref.json"
-    assert diagnose.main(["references", "--episodes", "1", "--frame-skip", "8", "--json",
-                          str(out)]) == 0
+    assert diagnose.main(["references", "--episodes", "1", "--frame-skip", "8", "--hold", "1",
+                          "4", "--json", str(out)]) == 0
     refs = json.loads(out.read_text())["references"]
-    assert set(refs) == {"zero", "random", "scripted"}
+    assert set(refs) == {"zero", "random", "scripted", "zero, held 4", "random, held 4",
+                         "scripted, held 4"}
     assert refs["scripted"]["mean"] > refs["zero"]["mean"] > refs["random"]["mean"]
+    # Holding the zero action changes nothing; the scripted controller re-deciding every
+    # 4 agent steps (32 simulator steps) loses the pole.
+    assert refs["zero, held 4"]["returns"] == refs["zero"]["returns"]
+    assert refs["scripted, held 4"]["mean"] < refs["scripted"]["mean"] - 300
 
 
 def test_oracle_subcommand_is_deterministic(diagnose, tmp_path):
