@@ -114,7 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
     refs = sub.add_parser("references", parents=[common, task], formatter_class=fmt,
                           help="reference policies on a task's evaluation episodes")
     refs.add_argument("--hold", type=_positive("--hold"), nargs="+", default=[],
-                      help="also each policy holding its action for these many agent steps")
+                      help="also each policy holding its action for these many agent steps "
+                           "(1: the policies as they are, not repeated)")
     oracle = sub.add_parser("oracle", parents=[common, task], formatter_class=fmt,
                             help="the planner with the true simulator as its model")
     oracle.add_argument("--candidates", type=_positive("--candidates"), default=100, help="J")

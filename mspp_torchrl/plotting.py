@@ -7,7 +7,8 @@ Usage::
 Each ``RUN_DIR`` is a run directory (with ``metrics/scalars/*.csv``) or a folder whose
 immediate sub-folders are run directories (e.g. ``runs/``). Runs are grouped by everything that
 makes them comparable: algo, env and every config field but the bookkeeping ones (seed, name,
-device, ...; see [`aggregate_runs`][mspp_torchrl.reporting.aggregate_runs]), so a debug-preset
+device, ...) and those the algo does not read (see
+[`aggregate_runs`][mspp_torchrl.reporting.aggregate_runs]), so a debug-preset
 run and a cpu-preset run never share a curve. The grouping is printed, one line per curve (its
 label, as in the legend, its runs and seeds, and its preset, frame skip and budget), then the
 output path. Exit status: 0 on success, 2 on bad input (a missing directory, a directory

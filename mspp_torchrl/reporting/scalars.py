@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 __all__ = [
+    "ADDED_FIELDS",
     "EVAL_MEAN",
     "EVAL_STD",
     "NOT_GROUPED",
@@ -37,7 +38,9 @@ TOPK_PREFIX = "plan/topk_share_"
 
 #: Config fields that never split runs into groups: bookkeeping (where and how a run was run, and
 #: how often it was evaluated or saved), not what was trained. Every other field of a run's
-#: config (``summary.json``'s, else ``config.json``) does.
+#: config (``summary.json``'s, else ``config.json``) does, but for the fields its algo does not
+#: read (``repeats`` of a dreamer run, ``dreamer_repeat`` of an mspp run, both for planet); a
+#: field the run's config lacks (made before it existed) counts as ``ADDED_FIELDS`` says.
 NOT_GROUPED = frozenset({
     "seed", "name", "runs_root", "resume", "stop_after_episodes", "progress", "num_threads",
     "device", "logger", "video", "video_size", "checkpoint_every", "eval_every",
@@ -322,7 +325,7 @@ def _group_runs(run_dirs: Sequence[PathLike]) -> list[dict[str, Any]]:
         info = run_info(run_dir)
         config = _run_config(Path(run_dir))
         if config:  # a field added after the run was made: the value it ran with
-            config = {**ADDED_FIELDS, **config}
+            config = {**config, **{k: v for k, v in ADDED_FIELDS.items() if k not in config}}
         config = {k: v for k, v in config.items()
                   if k not in NOT_GROUPED and k not in ("algo", "env")
                   and k not in _NOT_READ_BY.get(info["algo"], ())}
@@ -353,8 +356,9 @@ def _group_runs(run_dirs: Sequence[PathLike]) -> list[dict[str, Any]]:
         def follows_preset(key: str) -> bool:
             per_preset: dict[Any, set] = {}
             for g in found:
-                per_preset.setdefault(_frozen(g["values"]["preset"]), set()).add(
-                    _frozen(g["values"][key]))
+                if reads(g, key):
+                    per_preset.setdefault(_frozen(g["values"]["preset"]), set()).add(
+                        _frozen(g["values"][key]))
             return all(len(v) == 1 for v in per_preset.values())
 
         differ = ["preset", *(k for k in differ if k != "preset" and not follows_preset(k))]
@@ -408,7 +412,9 @@ def aggregate_runs(
     Runs are grouped by everything that makes them comparable: ``algo`` and ``env`` (from
     [`run_info`][mspp_torchrl.reporting.run_info]) and every field of their config
     (``summary.json``'s, else ``config.json``) but the bookkeeping ones of
-    ``mspp_torchrl.reporting.scalars.NOT_GROUPED`` (seed, name, device, ...): runs
+    ``mspp_torchrl.reporting.scalars.NOT_GROUPED`` (seed, name, device, ...) and those the
+    run's algo does not read (``repeats`` of a dreamer run, ``dreamer_repeat`` of an mspp
+    run; a field older runs lack counts as its ``ADDED_FIELDS`` value): runs
     that differ only in their seed form one group, a ``preset=debug`` run never joins a
     ``preset=cpu`` one, nor a run with another ``frame_skip`` or ``total_env_steps``. A
     group's key is its algo (``"<algo> [<env>]"`` when the runs cover several envs), then the
