@@ -113,12 +113,60 @@ def _fail(message: str) -> int:
     return 2
 
 
+def _evaluate_loaded(run, args: argparse.Namespace) -> int:
+    """``main`` after the run is loaded: act, print, write; the exit status."""
+    from mspp_torchrl.diagnostics import reference_policies
+    from mspp_torchrl.envs import video_fps
+    from mspp_torchrl.reporting import write_video
+
+    cfg = run.cfg
+    if args.act == "actor" and run.agents is None:
+        return _fail(f"--act=actor: the run {str(args.run_dir)!r} (algo=planet) has no actor; "
+                     "act with --act planner")
+    torch.set_num_threads(max(cfg.num_threads, 1) if cfg.num_threads else torch.get_num_threads())
+    seed = run.eval_seed if args.seed is None else args.seed
+    if args.act == "planner":
+        policy = run.policy
+    else:
+        try:
+            actor = run.make_actor_policy()
+        except ValueError as err:  # an MSPP run without agent i = 1
+            return _fail(f"--act=actor: the run {str(args.run_dir)!r} has no agent i = 1 "
+                         f"({err}); act with --act planner")
+        policy = run.make_policy(actor, decide_every=actor.repeat)
+    steps = run.checkpoint["state"].get("env_steps")
+    print(f"mspp-eval: {args.run_dir} (algo={cfg.algo}, env={cfg.env}, {steps} env steps), "
+          f"{args.episodes} deterministic episodes, seed {seed}")
+    result = evaluate_policy(run.eval_env, policy, args.episodes, seed=seed,
+                             record=args.video is not None)
+    frames = result.pop("frames")
+    print(f"  {args.act:<10} return {result['mean']:8.1f} +- {result['std']:.1f}")
+    results: dict[str, Any] = {args.act: result}
+    if not args.no_reference:
+        for name, ref in reference_policies(run.eval_env).items():
+            res = evaluate_policy(run.eval_env, ref, args.episodes, seed=seed)
+            res.pop("frames")
+            results[name] = res
+            print(f"  {name:<10} return {res['mean']:8.1f} +- {res['std']:.1f}  (reference)")
+    if args.video is not None and frames is not None:
+        write_video(frames, args.video, fps=video_fps(run.eval_env), overwrite=False)
+        print(f"  video: {args.video}")
+    if args.json is not None:
+        payload = {"run_dir": str(args.run_dir), "algo": cfg.algo, "env": cfg.env,
+                   "env_steps": steps, "seed": seed, "episodes": args.episodes,
+                   "act": args.act, "results": results}
+        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+        print(f"  json: {args.json}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """The ``mspp-eval`` console script (see the module docstring); returns the exit status.
 
     A bad ``--device``, a directory that is not a run, a damaged or foreign ``checkpoint.pt``,
-    or a ``config.json`` that does not fit the checkpoint is one ``mspp-eval: ...`` line on
-    stderr and exit status 2 (usage errors are argparse's, also status 2).
+    a ``config.json`` that does not fit the checkpoint, or ``--act actor`` on a run without
+    agent i = 1 (``algo=planet``, or MSPP ``repeats`` without 1) is one ``mspp-eval: ...``
+    line on stderr and exit status 2 (usage errors are argparse's, also status 2).
 
     Examples:
         >>> import contextlib, io, tempfile
@@ -145,53 +193,16 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         return _fail(f"--{err}")
 
-    from mspp_torchrl.diagnostics import reference_policies
-    from mspp_torchrl.envs import video_fps
-    from mspp_torchrl.reporting import write_video
     from mspp_torchrl.runs import load_run
 
     try:
         run = load_run(args.run_dir, device=args.device)
     except (ConfigError, CheckpointError) as err:
         return _fail(str(err))
-    cfg = run.cfg
-    if args.act == "actor" and run.agents is None:
-        parser.error(f"--act=actor: the run {str(args.run_dir)!r} (algo=planet) has no actor")
-    torch.set_num_threads(max(cfg.num_threads, 1) if cfg.num_threads else torch.get_num_threads())
-    seed = run.eval_seed if args.seed is None else args.seed
-    if args.act == "planner":
-        policy = run.policy
-    else:
-        try:
-            actor = run.make_actor_policy()
-        except ValueError as err:  # an MSPP run without agent i = 1
-            parser.error(f"--act=actor: {err}")
-        policy = run.make_policy(actor, decide_every=actor.repeat)
-    steps = run.checkpoint["state"].get("env_steps")
-    print(f"mspp-eval: {args.run_dir} (algo={cfg.algo}, env={cfg.env}, {steps} env steps), "
-          f"{args.episodes} deterministic episodes, seed {seed}")
-    result = evaluate_policy(run.eval_env, policy, args.episodes, seed=seed,
-                             record=args.video is not None)
-    frames = result.pop("frames")
-    print(f"  {args.act:<10} return {result['mean']:8.1f} +- {result['std']:.1f}")
-    results: dict[str, Any] = {args.act: result}
-    if not args.no_reference:
-        for name, ref in reference_policies(run.eval_env).items():
-            res = evaluate_policy(run.eval_env, ref, args.episodes, seed=seed)
-            res.pop("frames")
-            results[name] = res
-            print(f"  {name:<10} return {res['mean']:8.1f} +- {res['std']:.1f}  (reference)")
-    if args.video is not None and frames is not None:
-        write_video(frames, args.video, fps=video_fps(run.eval_env), overwrite=False)
-        print(f"  video: {args.video}")
-    if args.json is not None:
-        payload = {"run_dir": str(args.run_dir), "algo": cfg.algo, "env": cfg.env,
-                   "env_steps": steps, "seed": seed, "episodes": args.episodes,
-                   "act": args.act, "results": results}
-        args.json.write_text(json.dumps(payload, indent=2) + "\n")
-        print(f"  json: {args.json}")
-    run.close()
-    return 0
+    try:
+        return _evaluate_loaded(run, args)
+    finally:
+        run.close()
 
 
 if __name__ == "__main__":

@@ -135,6 +135,27 @@ def test_mspp_eval_cli_with_a_damaged_checkpoint_exits_2_without_traceback(train
                      "torch.load: OSError: [Errno 22] Invalid argument); nothing was loaded"]
 
 
+@pytest.mark.parametrize(("overrides", "says"), [
+    ({"algo": "planet"}, "(algo=planet) has no actor; act with --act planner"),
+    ({"repeats": [2, 3]}, "has no agent i = 1 (repeat=1: the agents' repeats are (2, 3)); act "
+                          "with --act planner"),
+], ids=["planet", "repeats-2-3"])
+def test_mspp_eval_act_actor_without_agent_one_exits_2_with_one_line(tmp_path, capsys,
+                                                                     overrides, says):
+    from mspp_torchrl.evaluate import main
+    from mspp_torchrl.pipeline import train
+
+    cfg = make_config("debug", total_env_steps=150, seed_episodes=1, eval_episodes=1,
+                      runs_root=str(tmp_path), name="run", progress=False, video=False,
+                      **overrides)
+    assert train(cfg)["status"] == "finished"
+    capsys.readouterr()
+    run = tmp_path / "run"
+    assert main([str(run), "--act", "actor", "--episodes", "1", "--no-reference"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line == f"mspp-eval: --act=actor: the run {str(run)!r} {says}"
+
+
 def test_mspp_eval_help_gives_each_default_once(capsys):
     from mspp_torchrl.evaluate import main
 
