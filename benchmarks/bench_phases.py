@@ -16,6 +16,15 @@ combination of ``--precisions`` (``fp32``, ``bf16``), ``--compile`` (``off``, ``
 (the agents' imagination runs from N start states; named ``<precision>@starts<N>``), each
 ratio also given against the first value (``ratio_vs_first_starts``).
 
+``--flops`` adds how much of the CPU's matrix throughput each phase uses: the matmul
+GFLOP of one call of each phase (``torch.utils.flop_counter``: ``mm``, ``addmm``, ``bmm``,
+``baddbmm`` and convolutions, forward and backward; counted once on an eager variant, since
+they depend on the shapes only), the CPU's fp32 matmul rate at each thread count (a square
+``[--peak-size]`` product, median of 5), and for every timed pair the achieved GFLOP/s and
+its share of that rate. A share well below 1 says the phase is bound by something other
+than its products (call overhead, elementwise maths, memory); the products alone would take
+``GFLOP / rate`` seconds.
+
 Every variant starts from the same weights (same seed). Before timing, each variant is
 called ``--warmup`` times; the first call of a compiled variant compiles, and its seconds
 (minus the variant's median) are reported as the compile warm-up. Then ``--repeats`` rounds
@@ -30,6 +39,7 @@ Usage::
     python benchmarks/bench_phases.py --compile off on --json out.json
     python benchmarks/bench_phases.py --preset debug --repeats 1 --threads 1   # a smoke run
     python benchmarks/bench_phases.py --precisions fp32 --phases update --starts 128 32
+    python benchmarks/bench_phases.py --precisions fp32 --flops      # share of the matmul rate
 """
 
 from __future__ import annotations
@@ -73,6 +83,7 @@ class Variant:
 
     def __init__(self, args, precision: str, compiled: bool, starts: int | None = None):
         self.name = f"{precision}{'+compile' if compiled else ''}"
+        self.compiled, self.starts = compiled, starts
         extra = {}
         if starts is not None:
             self.name += f"@starts{starts}"
@@ -112,6 +123,34 @@ def timed(fn: Callable[[], None]) -> float:
     return time.perf_counter() - t0
 
 
+def matmul_gflop(fn: Callable[[], None]) -> float:
+    """Matmul GFLOP of one call of ``fn`` (forward and backward products and convolutions)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() / 1e9
+
+
+def matmul_rate(size: int, threads: int, device: torch.device, repeats: int = 5) -> float:
+    """The fp32 GFLOP/s of a square ``[size, size] @ [size, size]`` product at ``threads``
+    torch threads: the machine's matrix throughput that the phases are compared with."""
+    torch.set_num_threads(threads)
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(size, size, generator=g).to(device)
+    b = torch.randn(size, size, generator=g).to(device)
+    for _ in range(2):
+        a @ b
+    _sync(device)
+    seconds = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        _sync(device)
+        seconds.append(time.perf_counter() - t0)
+    return 2 * size**3 / statistics.median(seconds) / 1e9
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
@@ -129,6 +168,10 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:<n>)")
     p.add_argument("--starts", type=int, nargs="+", default=None,
                    help="imagination_starts values to time (default: the preset's)")
+    p.add_argument("--flops", action="store_true",
+                   help="count each phase's matmul GFLOP and compare with the CPU's matmul rate")
+    p.add_argument("--peak-size", type=int, default=2048,
+                   help="side of the square product that measures the matmul rate (--flops)")
     p.add_argument("--json", type=str, default=None, help="write every figure to this file")
     args = p.parse_args(argv)
     for name in ("act_steps", "repeats"):
@@ -140,6 +183,8 @@ def main(argv: list[str] | None = None) -> dict:
         p.error(f"--threads={args.threads}: every count must be >= 1")
     if args.starts is not None and any(n < 1 for n in args.starts):
         p.error(f"--starts={args.starts}: every count must be >= 1")
+    if args.peak_size < 1:
+        p.error(f"--peak-size={args.peak_size}: must be >= 1")
     threads_before = torch.get_num_threads()
 
     result: dict = {
@@ -180,6 +225,21 @@ def main(argv: list[str] | None = None) -> dict:
             for phase in args.phases:
                 calls = [timed(getattr(v, phase)) for _ in range(args.warmup)]
                 result["warmup_s"][f"{phase}/{v.name}"] = calls
+        if args.flops:
+            result["gflop"], result["matmul_rate_gflops"] = {}, {}
+            for v in variants:
+                for phase in args.phases:
+                    key = f"{phase}/{v.name}"
+                    eager = next((e for e in variants if not e.compiled and e.starts == v.starts),
+                                 None)
+                    twin = f"{phase}/{eager.name}" if eager is not None else None
+                    if twin in result["gflop"]:
+                        result["gflop"][key] = result["gflop"][twin]
+                    elif not v.compiled:
+                        result["gflop"][key] = matmul_gflop(getattr(v, phase))
+            for t in args.threads:
+                result["matmul_rate_gflops"][str(t)] = matmul_rate(
+                    args.peak_size, t, variants[0].device)
         pairs = [(phase, v, t) for phase in args.phases for v in variants for t in args.threads]
         times: dict[str, list[float]] = {f"{ph}/{v.name}/{t}": [] for ph, v, t in pairs}
         for r in range(args.repeats):
@@ -207,6 +267,15 @@ def main(argv: list[str] | None = None) -> dict:
         one = f"{phase}/{name}/{args.threads[0]}"
         if key != one:
             result["ratio_vs_one_thread"][key] = value / med[one]
+    if args.flops:
+        result["achieved_gflops"], result["share_of_matmul_rate"] = {}, {}
+        for key, value in med.items():
+            phase, name, t = key.split("/")
+            gflop = result["gflop"].get(f"{phase}/{name}")
+            if gflop is not None:
+                result["achieved_gflops"][key] = gflop / value
+                result["share_of_matmul_rate"][key] = (
+                    gflop / value / result["matmul_rate_gflops"][t])
     for key, calls in result["warmup_s"].items():
         steady = med.get(f"{key}/{args.threads[0]}")
         if "+compile" in key and calls and steady is not None:
@@ -235,9 +304,15 @@ def _report(r: dict) -> None:
             extra.append(f"{r['ratio_vs_one_thread'][key]:.2f}x one thread")
         if key in r.get("ratio_vs_first_starts", {}):
             extra.append(f"{r['ratio_vs_first_starts'][key]:.2f}x the first --starts")
+        if key in r.get("achieved_gflops", {}):
+            extra.append(f"{r['gflop']['/'.join(key.split('/')[:2])]:.2f} GFLOP, "
+                         f"{r['achieved_gflops'][key]:.1f} GFLOP/s = "
+                         f"{r['share_of_matmul_rate'][key]:.2f} of the matmul rate")
         print(f"  {key:28s} {value:8.3f} s (min {r['min_s'][key]:.3f})  {', '.join(extra)}")
     for key, value in r.get("compile_warmup_s", {}).items():
         print(f"  compile warm-up {key}: {value:.1f} s")
+    for t, rate in r.get("matmul_rate_gflops", {}).items():
+        print(f"  fp32 matmul rate, {t} thread(s): {rate:.1f} GFLOP/s")
 
 
 if __name__ == "__main__":

@@ -323,11 +323,43 @@ def test_bench_phases_times_each_imagination_starts_value(capsys):
     assert "x the first --starts" in capsys.readouterr().out
 
 
+def test_bench_phases_counts_matmul_flops_by_hand():
+    bench = _load("bench_phases")
+    a = torch.randn(3, 4, requires_grad=True)
+    b = torch.randn(4, 5, requires_grad=True)
+    # Forward a @ b: 2 * 3 * 4 * 5 = 120 flops; backward: grad_a = g @ b^T and grad_b = a^T @ g,
+    # 120 each.
+    assert bench.matmul_gflop(lambda: (a @ b).sum().backward()) * 1e9 == pytest.approx(360)
+    with torch.no_grad():
+        assert bench.matmul_gflop(lambda: torch.bmm(a.expand(2, 3, 4), b.expand(2, 4, 5))
+                                  ) * 1e9 == pytest.approx(240)
+        assert bench.matmul_gflop(lambda: a + 1.0) == 0.0  # elementwise ops are not counted
+
+
+def test_bench_phases_share_of_the_matmul_rate(capsys):
+    bench = _load("bench_phases")
+    result = bench.main(["--preset", "debug", "--threads", "1", "--repeats", "1", "--warmup",
+                         "0", "--precisions", "fp32", "bf16", "--starts", "8", "2",
+                         "--act-steps", "2", "--flops", "--peak-size", "64"])
+    gflop, rate = result["gflop"], result["matmul_rate_gflops"]["1"]
+    assert _positive(rate)
+    # Counted once per shape: bf16 reuses fp32's count; 4 start states imagine fewer products.
+    assert gflop["update/bf16@starts8"] == gflop["update/fp32@starts8"]
+    assert 0 < gflop["update/fp32@starts2"] < gflop["update/fp32@starts8"]
+    assert gflop["act/fp32@starts8"] == gflop["act/fp32@starts2"] > 0  # acting imagines nothing
+    for key, seconds in result["median_s"].items():
+        count = gflop["/".join(key.split("/")[:2])]
+        assert result["achieved_gflops"][key] == pytest.approx(count / seconds)
+        assert result["share_of_matmul_rate"][key] == pytest.approx(count / seconds / rate)
+    assert "of the matmul rate" in capsys.readouterr().out
+
+
 def test_bench_phases_refuses_bad_sizes(capsys):
     bench = _load("bench_phases")
     for argv, message in ((["--repeats", "0"], "--repeats=0: must be >= 1"),
                           (["--threads", "0"], "--threads=[0]: every count must be >= 1"),
-                          (["--starts", "0"], "--starts=[0]: every count must be >= 1")):
+                          (["--starts", "0"], "--starts=[0]: every count must be >= 1"),
+                          (["--peak-size", "0"], "--peak-size=0: must be >= 1")):
         with pytest.raises(SystemExit) as exit_info:
             bench.main(argv)
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
