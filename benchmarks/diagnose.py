@@ -14,9 +14,11 @@ where one exists) on a task's evaluation episodes::
 re-decides only every i agent steps.
 
 ``oracle``: ``MSPPPlanner`` planning with the true simulator
-(``mspp_torchrl.diagnostics.OracleModel``) for one or more planner settings, so a setting is
-judged with learning taken out. ``--value zero-rollout`` adds a crude terminal value (the
-discounted return of 100 steps of the zero action from the plan's last state)::
+(``mspp_torchrl.diagnostics.OracleModel`` for DMC tasks, ``GymOracleModel`` for Gymnasium
+MuJoCo tasks, whose every candidate runs through the task's own ``step``: slower) for one or
+more planner settings, so a setting is judged with learning taken out. ``--value
+zero-rollout`` adds a crude terminal value (the discounted return of 100 steps of the zero
+action from the plan's last state)::
 
     python benchmarks/diagnose.py oracle --env dmc:cartpole-balance --episodes 2 \\
         --candidates 100 --top-k 10 --optim-steps 4 --horizon 8 --value none zero-rollout
@@ -184,14 +186,19 @@ def references(env, episodes: int, seed: int, holds: list[int] | None = None
 
 def oracle_settings(args) -> dict[str, Any]:
     """The oracle planner for every (horizon, value) pair of the arguments."""
-    from mspp_torchrl.diagnostics import OracleModel, OraclePolicy, rollout_value_fn
+    from mspp_torchrl.diagnostics import OraclePolicy, oracle_model, rollout_value_fn
     from mspp_torchrl.envs import make_env
     from mspp_torchrl.evaluate import evaluate_policy
     from mspp_torchrl.planners import MSPPPlanner
     from mspp_torchrl.world_model import RSSMWorldModelEnv
 
     env = make_env(args.env, frame_skip=args.frame_skip, seed=args.seed)
-    oracle = OracleModel(env)
+    try:
+        oracle = oracle_model(env)
+    except ValueError as err:  # a Gymnasium task without MuJoCo physics (Pendulum, ...)
+        env.close()
+        print(f"diagnose.py: error: --env {args.env}: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     out = {}
     for horizon in args.horizon:
         for value in args.value:
@@ -215,6 +222,8 @@ def oracle_settings(args) -> dict[str, Any]:
             out[name] = dict(result, seconds=time.time() - t0, horizon=horizon, value=value)
             print(_row(name, result, out[name]["seconds"]), flush=True)
     env.close()
+    if hasattr(oracle, "close"):
+        oracle.close()
     return out
 
 
@@ -301,8 +310,9 @@ def main(argv: list[str] | None = None) -> int:
                 kind = backend(args.env).kind
             except ValueError as err:
                 parser.error(f"--env {args.env}: {err}")
-            if kind != "dmc":
-                parser.error(f"--env {args.env}: the oracle supports DMC tasks only")
+            if kind not in ("dmc", "gym"):
+                parser.error(f"--env {args.env}: the oracle supports DMC and Gymnasium MuJoCo "
+                             "tasks only")
     torch.set_num_threads(args.threads)
     if args.command == "references":
         from mspp_torchrl.envs import make_env

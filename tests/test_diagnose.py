@@ -136,11 +136,22 @@ def test_oracle_subcommand_is_deterministic(diagnose, tmp_path):
     assert ra[next(iter(ra))]["returns"] == rb[next(iter(rb))]["returns"]
 
 
+def test_oracle_subcommand_on_a_gymnasium_mujoco_task(diagnose, tmp_path):
+    out = tmp_path / "cheetah.json"
+    assert diagnose.main(["oracle", "--env", "gym:HalfCheetah-v5", "--episodes", "1",
+                          "--frame-skip", "8", "--candidates", "8", "--top-k", "2",
+                          "--optim-steps", "1", "--horizon", "2", "--limit", "3", "--json",
+                          str(out)]) == 0
+    (row,) = json.loads(out.read_text())["oracle"].values()
+    assert len(row["returns"]) == 1 and row["horizon"] == 2
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
         (["oracle", "--top-k", "500"], "--top-k 500: must lie in [2, --candidates (100)]"),
-        (["oracle", "--env", "gym:Hopper-v5"], "--env gym:Hopper-v5: the oracle supports DMC"),
+        (["oracle", "--env", "gym:Pendulum-v1", "--limit", "1"],
+         "--env gym:Pendulum-v1: env must be a Gymnasium MuJoCo env of make_env"),
         (["references", "--seed", "-1"], "--seed -1: must lie in [0, 2**32)"),
         (["run", "nowhere"], "run_dir nowhere: no checkpoint.pt there"),
         (["run", "nowhere", "--wide-search", "10", "20"], "--wide-search 10 20: need 2 <= K <= J"),

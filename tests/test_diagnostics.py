@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from mspp_torchrl.diagnostics import (
+    GymOracleModel,
     OracleModel,
     OraclePolicy,
     RandomPolicy,
@@ -14,6 +15,7 @@ from mspp_torchrl.diagnostics import (
     action_sequences,
     contrast_scores,
     model_returns,
+    oracle_model,
     reference_policies,
     rollout_value_fn,
 )
@@ -151,7 +153,75 @@ def test_oracle_refuses_gym_tasks():
     env = make_env("gym:Pendulum-v1", frame_skip=1, seed=0)
     with pytest.raises(ValueError, match="DMC env"):
         OracleModel(env)
+    # A Gymnasium task without MuJoCo physics has no oracle at all.
+    with pytest.raises(ValueError, match=r"^env must be a Gymnasium MuJoCo env of make_env"):
+        oracle_model(env)
     env.close()
+
+
+def _random_actions(env, steps: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(steps, *env.action_spec.shape, generator=g) * 2 - 1
+
+
+@pytest.mark.parametrize("frame_skip", [1, 3])
+def test_gym_oracle_steps_bit_for_bit_like_the_real_env(frame_skip, tmp_path, monkeypatch):
+    """HalfCheetah-v5: the oracle's next states equal the real env's exactly, its rewards to
+    float32 rounding (the env's reward is float32), over 40 random agent steps."""
+    monkeypatch.chdir(tmp_path)
+    env = make_env("gym:HalfCheetah-v5", frame_skip=frame_skip, seed=4)
+    oracle = oracle_model(env)
+    # Its private env's MuJoCo warnings (HalfCheetah's deprecated settotalmass) go to logging.
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert isinstance(oracle, GymOracleModel) and oracle.frame_skip == frame_skip
+    try:
+        td = env.reset()
+        state, belief = oracle.physics_state(env).unsqueeze(0), torch.zeros(1, 1)
+        for a in _random_actions(env, 40, seed=1):
+            td = env.step(td.set("action", a))
+            _, _, state, belief = oracle.prior_step(state, belief, a.view(1, -1))
+            assert torch.equal(state[0], oracle.physics_state(env))
+            assert float(belief) == pytest.approx(float(td["next", "reward"]), abs=1e-4)
+            td = td["next"]
+        # Rows are independent: two rows from the same state with different actions, and a
+        # row whose actions repeat the first's, in one call.
+        start = oracle.physics_state(env).unsqueeze(0).expand(3, -1)
+        acts = _random_actions(env, 5, seed=2).unsqueeze(0).repeat(3, 1, 1)
+        acts[1] = -acts[1]
+        last, rewards = oracle.rollout(start, acts)
+        assert torch.equal(last[0], last[2]) and torch.equal(rewards[0], rewards[2])
+        assert not torch.equal(rewards[0], rewards[1])
+    finally:
+        env.close()
+        oracle.close()
+
+
+def test_gym_oracle_terminates_as_the_real_env_and_stays_put():
+    """Hopper-v5 falls under random actions: the oracle's alive flag drops at the same agent
+    step as the env's ``terminated``, with the same reward, and the row then earns 0."""
+    env = make_env("gym:Hopper-v5", frame_skip=4, seed=0)
+    oracle = oracle_model(env)
+    try:
+        td = env.reset()
+        state, belief = oracle.physics_state(env).unsqueeze(0), torch.zeros(1, 1)
+        steps = 0
+        for a in _random_actions(env, 100, seed=0):
+            steps += 1
+            td = env.step(td.set("action", a))
+            _, _, state, belief = oracle.prior_step(state, belief, a.view(1, -1))
+            assert float(belief) == pytest.approx(float(td["next", "reward"]), abs=1e-4)
+            done = bool(td["next", "terminated"])
+            assert float(state[0, -1]) == (0.0 if done else 1.0)
+            if done:
+                break
+            td = td["next"]
+        assert done and steps < 100
+        later, rewards = oracle.rollout(state, _random_actions(env, 3, seed=5).unsqueeze(0))
+        assert torch.equal(later, state) and torch.equal(rewards, torch.zeros(1, 3,
+                                                                              dtype=torch.float64))
+    finally:
+        env.close()
+        oracle.close()
 
 
 # -- action contrast ----------------------------------------------------------------------------

@@ -3,7 +3,8 @@
 * [`reference_policies`][mspp_torchrl.diagnostics.reference_policies] (zero action, uniform
   random, a scripted controller where one is easy): the floor a learned agent must beat, on
   the same evaluation episodes;
-* [`OracleModel`][mspp_torchrl.diagnostics.OracleModel] and
+* [`OracleModel`][mspp_torchrl.diagnostics.OracleModel] (DMC),
+  [`GymOracleModel`][mspp_torchrl.diagnostics.GymOracleModel] (Gymnasium MuJoCo) and
   [`OraclePolicy`][mspp_torchrl.diagnostics.OraclePolicy]: the planner with the true simulator
   as its model, so a planner setting is judged with learning taken out;
 * [`action_contrast`][mspp_torchrl.diagnostics.action_contrast]: whether a trained world model
@@ -20,7 +21,13 @@ from mspp_torchrl.diagnostics.contrast import (
     contrast_scores,
     model_returns,
 )
-from mspp_torchrl.diagnostics.oracle import OracleModel, OraclePolicy, rollout_value_fn
+from mspp_torchrl.diagnostics.oracle import (
+    GymOracleModel,
+    OracleModel,
+    OraclePolicy,
+    oracle_model,
+    rollout_value_fn,
+)
 from mspp_torchrl.diagnostics.reference import (
     CartpoleController,
     RandomPolicy,
@@ -31,6 +38,7 @@ from mspp_torchrl.diagnostics.reference import (
 
 __all__ = [
     "CartpoleController",
+    "GymOracleModel",
     "OracleModel",
     "OraclePolicy",
     "RandomPolicy",
@@ -39,6 +47,7 @@ __all__ = [
     "action_sequences",
     "contrast_scores",
     "model_returns",
+    "oracle_model",
     "reference_policies",
     "reference_returns",
     "rollout_value_fn",

@@ -16,10 +16,16 @@ planner, reading the env's physics state at every step;
 [`rollout_value_fn`][mspp_torchrl.diagnostics.rollout_value_fn] is a crude terminal value for
 it (the discounted return of a fixed action held for a number of steps).
 
-Only DMC tasks (whose reward is a function of the physics state and the control) are
-supported. The single-pole cartpole tasks use a vectorised copy of the task's reward (checked
+DMC tasks (whose reward is a function of the physics state and the control) use
+``OracleModel``: the single-pole cartpole tasks a vectorised copy of the task's reward (checked
 against the task's own ``get_reward`` in the tests); other DMC tasks fall back to setting the
-physics state row by row and calling ``get_reward`` (exact, but slower).
+physics state row by row and calling ``get_reward`` (exact, but slower). Gymnasium's MuJoCo
+tasks (``gym:HalfCheetah-v5``, ``gym:Ant-v5``, ``gym:Hopper-v5``, ...), whose reward and
+termination are computed inside ``step``, use
+[`GymOracleModel`][mspp_torchrl.diagnostics.GymOracleModel]: every candidate is stepped by
+the task's own ``step`` on a private copy of the env (exact rewards and terminations, one
+Python call per simulator step). [`oracle_model`][mspp_torchrl.diagnostics.oracle_model]
+picks the one for an env.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-__all__ = ["OracleModel", "OraclePolicy", "rollout_value_fn"]
+__all__ = ["GymOracleModel", "OracleModel", "OraclePolicy", "oracle_model", "rollout_value_fn"]
 
 
 def _dmc_parts(env: Any):
@@ -201,6 +207,150 @@ class OracleModel(nn.Module):
         return belief
 
 
+class GymOracleModel(OracleModel):
+    """A Gymnasium MuJoCo task's true dynamics, reward and termination behind the planner's
+    world-model interface (as [`OracleModel`][mspp_torchrl.diagnostics.OracleModel] for DMC).
+
+    The "state" is MuJoCo's integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel,
+    actuator state, the solver's warm start, controls and applied forces, so a step from it
+    repeats the real env's step bit for bit) followed by an *alive* flag (1, or 0 once the
+    task has terminated: an unhealthy Ant or Hopper). Every row is stepped by the task's own
+    ``step`` on a private copy of the env (``gymnasium.make`` of the same id, unwrapped), so
+    rewards and terminations are the task's own, summed over the frame skip and stopped at a
+    termination as [`make_env`][mspp_torchrl.envs.make_env] does; after a termination a row
+    stays where it is and earns 0.
+
+    Args:
+        env: an env of [`make_env`][mspp_torchrl.envs.make_env] for a ``gym:`` MuJoCo task
+            (state observations); its frame skip and action rescaling are used.
+
+    Attributes:
+        state_dim: size of the integration state, plus 1 (the alive flag).
+        belief_dim: 1 (the carried reward).
+        action_dim: the task's action size.
+        frame_skip: agent-level frame skip of ``env``.
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> env = make_env("gym:HalfCheetah-v5", frame_skip=2, seed=0)
+        >>> oracle = GymOracleModel(env)
+        >>> td = env.reset()
+        >>> s = oracle.physics_state(env).unsqueeze(0)
+        >>> action = torch.full((1, 6), 0.5)
+        >>> td = env.step(td.set("action", action[0]))
+        >>> _, _, s1, r = oracle.prior_step(s, torch.zeros(1, 1), action)
+        >>> bool(torch.isclose(r[0, 0], td["next", "reward"][0].double(), atol=1e-4))
+        True
+        >>> bool(torch.equal(s1[0], oracle.physics_state(env)))  # the same next state
+        True
+        >>> env.close(); oracle.close()
+    """
+
+    def __init__(self, env: Any):
+        nn.Module.__init__(self)
+        import gymnasium as gym
+        import mujoco
+
+        from mspp_torchrl.envs import base_env
+        from mspp_torchrl.envs.gym import _mujoco_warnings_to_logging
+
+        base = base_env(env)
+        real = getattr(getattr(base, "_env", None), "unwrapped", None)
+        if base.kind != "gym" or not hasattr(real, "data") or not hasattr(real, "model"):
+            raise ValueError(
+                f"env must be a Gymnasium MuJoCo env of make_env ('gym:HalfCheetah-v5', ...), "
+                f"got a {base.kind!r} env ({type(real).__name__})"
+            )
+        self._real = real
+        with _mujoco_warnings_to_logging():  # not into MUJOCO_LOG.TXT in the working dir
+            self._sim = gym.make(real.spec.id).unwrapped  # stepped by the planner, not the env
+        self._sim.reset(seed=0)
+        self._spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        self._n_mj = int(mujoco.mj_stateSize(self._sim.model, self._spec))
+        self.state_dim = self._n_mj + 1
+        self.belief_dim = 1
+        self.action_dim = int(self._sim.model.nu)
+        self.frame_skip = int(base.frame_skip)
+        self._scale = np.asarray(base.action_scale, dtype=np.float64)
+        self._offset = np.asarray(base.action_offset, dtype=np.float64)
+        self._rescale = bool(base.rescales_actions)
+        self._dtype = base._act_dtype
+
+    def close(self) -> None:
+        """Closes the private copy of the env."""
+        self._sim.close()
+
+    def physics_state(self, env: Any | None = None) -> torch.Tensor:
+        """The current integration state of ``env`` (default: the env given at
+        construction), with the alive flag 1."""
+        import mujoco
+
+        from mspp_torchrl.envs import base_env
+
+        real = self._real if env is None else base_env(env)._env.unwrapped
+        state = np.empty(self.state_dim)
+        mujoco.mj_getState(real.model, real.data, state[:-1], self._spec)
+        state[-1] = 1.0
+        return torch.from_numpy(state)
+
+    @torch.no_grad()
+    def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor,
+                                                                         torch.Tensor]:
+        """Agent steps of every row, one row after the other through the task's ``step``.
+
+        Args:
+            state: ``[rows, state_dim]`` states (integration state and alive flag).
+            actions: ``[rows, steps, action_dim]`` actions in [-1, 1] (clipped, then mapped
+                to the action box as the env does), each held for the frame skip.
+
+        Returns:
+            The last states ``[rows, state_dim]`` and the rewards of every agent step
+            ``[rows, steps]`` (float64, on ``state``'s device).
+        """
+        import mujoco
+
+        rows, steps = actions.shape[:2]
+        s = state.reshape(rows, self.state_dim).detach().to("cpu", torch.float64).numpy()
+        a = np.clip(actions.detach().to("cpu", torch.float64).numpy(), -1.0, 1.0)
+        if self._rescale:
+            a = a * self._scale + self._offset
+        a = a.astype(self._dtype)
+        sim, model, data = self._sim, self._sim.model, self._sim.data
+        last, reward = s.copy(), np.zeros((rows, steps))
+        for i in range(rows):
+            if last[i, -1] < 0.5:  # terminated: absorbing, no reward
+                continue
+            mujoco.mj_setState(model, data, np.ascontiguousarray(s[i, :-1]), self._spec)
+            mujoco.mj_forward(model, data)  # positions-derived quantities the reward reads
+            alive = True
+            for t in range(steps):
+                for _ in range(self.frame_skip):
+                    _, r, terminated, _, _ = sim.step(a[i, t])
+                    reward[i, t] += r
+                    if terminated:
+                        alive = False
+                        break
+                if not alive:
+                    break
+            mujoco.mj_getState(model, data, last[i, :-1], self._spec)
+            last[i, -1] = float(alive)
+        return (torch.from_numpy(last).to(state.device),
+                torch.from_numpy(reward).to(state.device))
+
+
+def oracle_model(env: Any) -> OracleModel:
+    """The oracle of ``env``'s task: [`OracleModel`][mspp_torchrl.diagnostics.OracleModel]
+    for a ``dmc:`` task, [`GymOracleModel`][mspp_torchrl.diagnostics.GymOracleModel] for a
+    Gymnasium MuJoCo task.
+
+    Raises:
+        ValueError: the task is neither (e.g. ``gym:Pendulum-v1``, which has no MuJoCo state).
+    """
+    from mspp_torchrl.envs import base_env
+
+    return OracleModel(env) if base_env(env).kind == "dmc" else GymOracleModel(env)
+
+
 def rollout_value_fn(
     oracle: OracleModel, *, steps: int = 100, discount: float = 0.99, action: float = 0.0
 ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
@@ -238,7 +388,8 @@ def rollout_value_fn(
 
 
 class OraclePolicy(TensorDictModuleBase):
-    """Acts in a DMC env with a planner whose model is the env's own physics.
+    """Acts in a DMC or Gymnasium MuJoCo env with a planner whose model is the env's own
+    physics.
 
     At every step the env's current physics state is read (exactly, with ``mj_getState``)
     and handed to ``planner.plan(state, belief)``; the observation is not used.
@@ -247,7 +398,8 @@ class OraclePolicy(TensorDictModuleBase):
         env: the env the policy acts in (the one whose ``rollout`` calls it).
         planner: an [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] over an
             [`OracleModel`][mspp_torchrl.diagnostics.OracleModel] of the same task
-            (``proposal="gaussian"``: its candidates start from N(0, I)).
+            (or a [`GymOracleModel`][mspp_torchrl.diagnostics.GymOracleModel]) of the same
+            task (``proposal="gaussian"``: its candidates start from N(0, I)).
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
