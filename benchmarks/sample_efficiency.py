@@ -81,9 +81,19 @@ STUDIES: dict[str, dict] = {
             **{f"single{i}": ["algo=dreamer", f"dreamer_repeat={i}"] for i in (2, 3, 4)},
         },
     },
+    # The paper's other tasks (Fig. 4), at the same budget of 100k simulator steps (12,500
+    # agent steps at the cpu preset's frame skip 8); Gymnasium v5 stands in for Gym's v2.
     "hopper-hop": {
-        "env": "dmc:hopper-hop", "preset": "cpu", "total_env_steps": 100_000,
-        "report_steps": [25_000, 50_000, 100_000], "overrides": [],
+        "env": "dmc:hopper-hop", "preset": "cpu", "total_env_steps": 12_500,
+        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
+    },
+    "halfcheetah": {
+        "env": "gym:HalfCheetah-v5", "preset": "cpu", "total_env_steps": 12_500,
+        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
+    },
+    "ant": {
+        "env": "gym:Ant-v5", "preset": "cpu", "total_env_steps": 12_500,
+        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
     },
     "paper-pixels": {
         "env": "dmc:cartpole-balance", "preset": "paper", "total_env_steps": 500_000,

@@ -143,8 +143,15 @@ def test_tiny_study_runs_then_is_not_rerun(study, tmp_path, capsys):
     assert "finished already: dreamer_seed0" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("name", ["cartpole-balance", "cartpole-swingup", "hopper-hop",
-                                  "cartpole-balance-agents"])
+CPU_STUDIES = ["cartpole-balance", "cartpole-swingup", "hopper-hop", "halfcheetah", "ant",
+               "cartpole-balance-agents"]
+
+
+def test_the_variant_check_covers_every_prepared_study(study):
+    assert sorted(study.STUDIES) == sorted([*CPU_STUDIES, "paper-pixels"])
+
+
+@pytest.mark.parametrize("name", [*CPU_STUDIES, "paper-pixels"])
 def test_every_variant_of_a_prepared_study_is_a_valid_config(study, name):
     from mspp_torchrl.config import parse_overrides, validate_config
     from mspp_torchrl.runs import agent_repeats
@@ -156,6 +163,8 @@ def test_every_variant_of_a_prepared_study_is_a_valid_config(study, name):
             f"env={spec['env']}", f"preset={spec['preset']}", *spec["overrides"], *overrides]))
         validate_config(cfg, check_env=False)
         repeats[variant] = (cfg.algo, agent_repeats(cfg))
+        if spec["preset"] == "cpu":  # every cpu-preset study: 100k simulator steps
+            assert spec["total_env_steps"] * cfg.frame_skip == 100_000
     if name == "cartpole-balance-agents":  # the paper's Fig. 4 agent sets and Fig. 3 agents
         assert repeats == {
             "mspp2": ("mspp", (1, 2)), "mspp3": ("mspp", (1, 2, 3)),
