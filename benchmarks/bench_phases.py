@@ -19,9 +19,10 @@ ratio also given against the first value (``ratio_vs_first_starts``).
 ``--flops`` adds how much of the CPU's matrix throughput each phase uses: the matmul
 GFLOP of one call of each phase (``torch.utils.flop_counter``: ``mm``, ``addmm``, ``bmm``,
 ``baddbmm`` and convolutions, forward and backward; counted once on an eager variant, since
-they depend on the shapes only), the CPU's fp32 matmul rate at each thread count (a square
+they depend on the shapes only), the device's fp32 matmul rate at each thread count (a square
 ``[--peak-size]`` product, median of 5), and for every timed pair the achieved GFLOP/s and
-its share of that rate. A share well below 1 says the phase is bound by something other
+its share of that rate (a bf16 variant's share is of the fp32 rate: above 1 where bf16
+products are faster). A share well below 1 says the phase is bound by something other
 than its products (call overhead, elementwise maths, memory); the products alone would take
 ``GFLOP / rate`` seconds.
 
@@ -132,6 +133,21 @@ def matmul_gflop(fn: Callable[[], None]) -> float:
     return counter.get_total_flops() / 1e9
 
 
+def phase_gflop(variants: list, phases: list[str],
+                count: Callable[[Callable[[], None]], float]) -> dict[str, float]:
+    """``{"<phase>/<variant>": GFLOP}``: ``count`` of one call of every eager variant's phase,
+    reused for the variants of the same ``starts`` (the products depend on the shapes only:
+    bf16 and compiled variants do the same ones); the eager ones are counted first, whatever
+    the order of the list."""
+    out = {f"{phase}/{v.name}": count(getattr(v, phase))
+           for v in variants if not v.compiled for phase in phases}
+    for v in variants:
+        eager = next(e for e in variants if not e.compiled and e.starts == v.starts)
+        for phase in phases:
+            out[f"{phase}/{v.name}"] = out[f"{phase}/{eager.name}"]
+    return out
+
+
 def matmul_rate(size: int, threads: int, device: torch.device, repeats: int = 5) -> float:
     """The fp32 GFLOP/s of a square ``[size, size] @ [size, size]`` product at ``threads``
     torch threads: the machine's matrix throughput that the phases are compared with."""
@@ -169,7 +185,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--starts", type=int, nargs="+", default=None,
                    help="imagination_starts values to time (default: the preset's)")
     p.add_argument("--flops", action="store_true",
-                   help="count each phase's matmul GFLOP and compare with the CPU's matmul rate")
+                   help="count each phase's matmul GFLOP and compare with the device's fp32 "
+                        "matmul rate")
     p.add_argument("--peak-size", type=int, default=2048,
                    help="side of the square product that measures the matmul rate (--flops)")
     p.add_argument("--json", type=str, default=None, help="write every figure to this file")
@@ -185,6 +202,9 @@ def main(argv: list[str] | None = None) -> dict:
         p.error(f"--starts={args.starts}: every count must be >= 1")
     if args.peak_size < 1:
         p.error(f"--peak-size={args.peak_size}: must be >= 1")
+    if args.flops and "off" not in args.compile:
+        p.error(f"--flops with --compile {' '.join(args.compile)}: the products are counted on "
+                "the eager variants; add --compile off")
     threads_before = torch.get_num_threads()
 
     result: dict = {
@@ -226,17 +246,8 @@ def main(argv: list[str] | None = None) -> dict:
                 calls = [timed(getattr(v, phase)) for _ in range(args.warmup)]
                 result["warmup_s"][f"{phase}/{v.name}"] = calls
         if args.flops:
-            result["gflop"], result["matmul_rate_gflops"] = {}, {}
-            for v in variants:
-                for phase in args.phases:
-                    key = f"{phase}/{v.name}"
-                    eager = next((e for e in variants if not e.compiled and e.starts == v.starts),
-                                 None)
-                    twin = f"{phase}/{eager.name}" if eager is not None else None
-                    if twin in result["gflop"]:
-                        result["gflop"][key] = result["gflop"][twin]
-                    elif not v.compiled:
-                        result["gflop"][key] = matmul_gflop(getattr(v, phase))
+            result["gflop"] = phase_gflop(variants, args.phases, matmul_gflop)
+            result["matmul_rate_gflops"] = {}
             for t in args.threads:
                 result["matmul_rate_gflops"][str(t)] = matmul_rate(
                     args.peak_size, t, variants[0].device)
@@ -307,7 +318,7 @@ def _report(r: dict) -> None:
         if key in r.get("achieved_gflops", {}):
             extra.append(f"{r['gflop']['/'.join(key.split('/')[:2])]:.2f} GFLOP, "
                          f"{r['achieved_gflops'][key]:.1f} GFLOP/s = "
-                         f"{r['share_of_matmul_rate'][key]:.2f} of the matmul rate")
+                         f"{r['share_of_matmul_rate'][key]:.2f} of the fp32 matmul rate")
         print(f"  {key:28s} {value:8.3f} s (min {r['min_s'][key]:.3f})  {', '.join(extra)}")
     for key, value in r.get("compile_warmup_s", {}).items():
         print(f"  compile warm-up {key}: {value:.1f} s")

@@ -222,8 +222,7 @@ def oracle_settings(args) -> dict[str, Any]:
             out[name] = dict(result, seconds=time.time() - t0, horizon=horizon, value=value)
             print(_row(name, result, out[name]["seconds"]), flush=True)
     env.close()
-    if hasattr(oracle, "close"):
-        oracle.close()
+    oracle.close()
     return out
 
 

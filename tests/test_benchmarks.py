@@ -336,22 +336,51 @@ def test_bench_phases_counts_matmul_flops_by_hand():
         assert bench.matmul_gflop(lambda: a + 1.0) == 0.0  # elementwise ops are not counted
 
 
-def test_bench_phases_share_of_the_matmul_rate(capsys):
+def test_bench_phases_share_of_the_matmul_rate(capsys, monkeypatch):
     bench = _load("bench_phases")
-    result = bench.main(["--preset", "debug", "--threads", "1", "--repeats", "1", "--warmup",
-                         "0", "--precisions", "fp32", "bf16", "--starts", "8", "2",
+    rates = {1: 50.0, 2: 80.0}  # a different rate per thread count: each pair uses its own
+    monkeypatch.setattr(bench, "matmul_rate", lambda size, threads, device: rates[threads])
+    result = bench.main(["--preset", "debug", "--threads", "1", "2", "--repeats", "1",
+                         "--warmup", "0", "--precisions", "fp32", "bf16", "--starts", "8", "2",
                          "--act-steps", "2", "--flops", "--peak-size", "64"])
-    gflop, rate = result["gflop"], result["matmul_rate_gflops"]["1"]
-    assert _positive(rate)
-    # Counted once per shape: bf16 reuses fp32's count; 4 start states imagine fewer products.
+    gflop = result["gflop"]
+    assert result["matmul_rate_gflops"] == {"1": 50.0, "2": 80.0}
+    # Counted once per shape: bf16 reuses fp32's count; 2 start states imagine fewer products
+    # than 8.
     assert gflop["update/bf16@starts8"] == gflop["update/fp32@starts8"]
     assert 0 < gflop["update/fp32@starts2"] < gflop["update/fp32@starts8"]
     assert gflop["act/fp32@starts8"] == gflop["act/fp32@starts2"] > 0  # acting imagines nothing
+    assert len(result["median_s"]) == 16
     for key, seconds in result["median_s"].items():
-        count = gflop["/".join(key.split("/")[:2])]
+        count, threads = gflop["/".join(key.split("/")[:2])], int(key.split("/")[2])
         assert result["achieved_gflops"][key] == pytest.approx(count / seconds)
-        assert result["share_of_matmul_rate"][key] == pytest.approx(count / seconds / rate)
-    assert "of the matmul rate" in capsys.readouterr().out
+        assert result["share_of_matmul_rate"][key] == pytest.approx(
+            count / seconds / rates[threads])
+    assert "of the fp32 matmul rate" in capsys.readouterr().out
+
+
+def test_bench_phases_counts_eager_variants_first_and_shares_their_counts():
+    bench = _load("bench_phases")
+
+    class Stub:
+        def __init__(self, name, compiled, starts):
+            self.name, self.compiled, self.starts = name, compiled, starts
+            self.update = lambda: (name, "update")
+
+    counted = []
+
+    def count(fn):
+        name, _ = fn()
+        counted.append(name)
+        return 3.0 if name.endswith("starts8") else 2.0
+
+    # Compiled variants listed before their eager twins (--compile on off).
+    variants = [Stub("fp32+compile@starts8", True, 8), Stub("fp32@starts8", False, 8),
+                Stub("fp32+compile@starts2", True, 2), Stub("fp32@starts2", False, 2)]
+    out = bench.phase_gflop(variants, ["update"], count)
+    assert out == {"update/fp32+compile@starts8": 3.0, "update/fp32@starts8": 3.0,
+                   "update/fp32+compile@starts2": 2.0, "update/fp32@starts2": 2.0}
+    assert counted == ["fp32@starts8", "fp32@starts2"]  # each eager variant once, no compiled
 
 
 def test_bench_phases_refuses_bad_sizes(capsys):
@@ -359,7 +388,10 @@ def test_bench_phases_refuses_bad_sizes(capsys):
     for argv, message in ((["--repeats", "0"], "--repeats=0: must be >= 1"),
                           (["--threads", "0"], "--threads=[0]: every count must be >= 1"),
                           (["--starts", "0"], "--starts=[0]: every count must be >= 1"),
-                          (["--peak-size", "0"], "--peak-size=0: must be >= 1")):
+                          (["--peak-size", "0"], "--peak-size=0: must be >= 1"),
+                          (["--flops", "--compile", "on"],
+                           "--flops with --compile on: the products are counted on the eager "
+                           "variants; add --compile off")):
         with pytest.raises(SystemExit) as exit_info:
             bench.main(argv)
         assert exit_info.value.code == 2 and message in capsys.readouterr().err

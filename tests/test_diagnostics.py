@@ -154,7 +154,9 @@ def test_oracle_refuses_gym_tasks():
     with pytest.raises(ValueError, match="DMC env"):
         OracleModel(env)
     # A Gymnasium task without MuJoCo physics has no oracle at all.
-    with pytest.raises(ValueError, match=r"^env must be a Gymnasium MuJoCo env of make_env"):
+    with pytest.raises(ValueError, match=r"^env must be a Gymnasium MuJoCo env of make_env \("
+                                         r"'gym:HalfCheetah-v5', \.\.\.\), got a 'gym' env of "
+                                         r"'Pendulum-v1', which has no MuJoCo model$"):
         oracle_model(env)
     env.close()
 
@@ -196,6 +198,27 @@ def test_gym_oracle_steps_bit_for_bit_like_the_real_env(frame_skip, tmp_path, mo
         oracle.close()
 
 
+def test_gym_oracle_rewards_read_the_positions_the_real_env_holds():
+    """Ant-v5's forward reward reads the torso position MuJoCo computed inside the previous
+    physics step (one substep behind qpos): carried in the state, its rewards are the env's to
+    float32 rounding (recomputing the positions from qpos was off by up to 0.05 per step)."""
+    env = make_env("gym:Ant-v5", frame_skip=2, seed=0)
+    oracle = oracle_model(env)
+    try:
+        td = env.reset()
+        state, belief = oracle.physics_state(env).unsqueeze(0), torch.zeros(1, 1)
+        for a in _random_actions(env, 30, seed=3) * 0.3:  # small pushes: it stays up
+            td = env.step(td.set("action", a))
+            _, _, state, belief = oracle.prior_step(state, belief, a.view(1, -1))
+            assert torch.equal(state[0], oracle.physics_state(env))
+            assert float(belief) == pytest.approx(float(td["next", "reward"]), abs=1e-4)
+            assert not bool(td["next", "done"])
+            td = td["next"]
+    finally:
+        env.close()
+        oracle.close()
+
+
 def test_gym_oracle_terminates_as_the_real_env_and_stays_put():
     """Hopper-v5 falls under random actions: the oracle's alive flag drops at the same agent
     step as the env's ``terminated``, with the same reward, and the row then earns 0."""
@@ -209,6 +232,7 @@ def test_gym_oracle_terminates_as_the_real_env_and_stays_put():
             steps += 1
             td = env.step(td.set("action", a))
             _, _, state, belief = oracle.prior_step(state, belief, a.view(1, -1))
+            assert torch.equal(state[0, :-1], oracle.physics_state(env)[:-1])
             assert float(belief) == pytest.approx(float(td["next", "reward"]), abs=1e-4)
             done = bool(td["next", "terminated"])
             assert float(state[0, -1]) == (0.0 if done else 1.0)

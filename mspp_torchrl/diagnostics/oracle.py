@@ -23,8 +23,8 @@ physics state row by row and calling ``get_reward`` (exact, but slower). Gymnasi
 tasks (``gym:HalfCheetah-v5``, ``gym:Ant-v5``, ``gym:Hopper-v5``, ...), whose reward and
 termination are computed inside ``step``, use
 [`GymOracleModel`][mspp_torchrl.diagnostics.GymOracleModel]: every candidate is stepped by
-the task's own ``step`` on a private copy of the env (exact rewards and terminations, one
-Python call per simulator step). [`oracle_model`][mspp_torchrl.diagnostics.oracle_model]
+the task's own ``step`` on a private copy of the env (the task's rewards and terminations,
+one Python call per simulator step). [`oracle_model`][mspp_torchrl.diagnostics.oracle_model]
 picks the one for an env.
 """
 
@@ -64,7 +64,37 @@ def _cartpole_reward(task: Any) -> Callable[[np.ndarray, np.ndarray, np.ndarray]
     return reward
 
 
-class OracleModel(nn.Module):
+class _Oracle(nn.Module):
+    """What the planner calls on an oracle: one agent step of every row and the carried
+    reward. Subclasses set ``state_dim``, ``belief_dim``, ``action_dim``, ``frame_skip`` and
+    define ``physics_state`` and ``rollout``."""
+
+    def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor,
+                                                                         torch.Tensor]:
+        raise NotImplementedError
+
+    def prior_step(
+        self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor,
+        noise: torch.Tensor | None = None,
+    ) -> tuple[None, None, torch.Tensor, torch.Tensor]:
+        """One agent step of every row: ``(None, None, next_state, reward [*batch, 1])``.
+
+        ``belief`` and ``noise`` are ignored (the dynamics are deterministic).
+        """
+        batch = state.shape[:-1]
+        last, reward = self.rollout(state.reshape(-1, self.state_dim),
+                                    action.reshape(-1, 1, self.action_dim))
+        return None, None, last.reshape(*batch, -1), reward.reshape(*batch, 1)
+
+    def reward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        """The reward of the step that led to ``state`` (carried in ``belief``)."""
+        return belief
+
+    def close(self) -> None:
+        """Frees what the oracle holds (nothing for a DMC oracle)."""
+
+
+class OracleModel(_Oracle):
     """A DMC task's true dynamics and reward behind the world-model interface of the planner.
 
     Args:
@@ -189,43 +219,32 @@ class OracleModel(nn.Module):
         last = torch.from_numpy(np.ascontiguousarray(states[:, -1])).to(state.device)
         return last, torch.from_numpy(reward).to(state.device)
 
-    def prior_step(
-        self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor,
-        noise: torch.Tensor | None = None,
-    ) -> tuple[None, None, torch.Tensor, torch.Tensor]:
-        """One agent step of every row: ``(None, None, next_state, reward [*batch, 1])``.
-
-        ``belief`` and ``noise`` are ignored (the dynamics are deterministic).
-        """
-        batch = state.shape[:-1]
-        last, reward = self.rollout(state.reshape(-1, self.state_dim),
-                                    action.reshape(-1, 1, self.action_dim))
-        return None, None, last.reshape(*batch, -1), reward.reshape(*batch, 1)
-
-    def reward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
-        """The reward of the step that led to ``state`` (carried in ``belief``)."""
-        return belief
-
-
-class GymOracleModel(OracleModel):
+class GymOracleModel(_Oracle):
     """A Gymnasium MuJoCo task's true dynamics, reward and termination behind the planner's
     world-model interface (as [`OracleModel`][mspp_torchrl.diagnostics.OracleModel] for DMC).
 
-    The "state" is MuJoCo's integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel,
-    actuator state, the solver's warm start, controls and applied forces, so a step from it
-    repeats the real env's step bit for bit) followed by an *alive* flag (1, or 0 once the
-    task has terminated: an unhealthy Ant or Hopper). Every row is stepped by the task's own
-    ``step`` on a private copy of the env (``gymnasium.make`` of the same id, unwrapped), so
-    rewards and terminations are the task's own, summed over the frame skip and stopped at a
-    termination as [`make_env`][mspp_torchrl.envs.make_env] does; after a termination a row
-    stays where it is and earns 0.
+    Every row is stepped by the task's own ``step`` on a private copy of the env
+    (``gymnasium.make`` of the same id, unwrapped), so rewards and terminations are the task's
+    own, summed over the frame skip and stopped at a termination as
+    [`make_env`][mspp_torchrl.envs.make_env] does; after a termination a row stays where it
+    is and earns 0. The "state" of a row is
+
+    * MuJoCo's integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel, actuator state,
+      the solver's warm start, controls, applied forces), so a step from it repeats the real
+      env's step bit for bit;
+    * the body positions ``xpos`` and centres of mass ``xipos`` as the real env holds them
+      between steps: MuJoCo computes them at the start of its last physics step, one substep
+      behind qpos, and a task may read them before it simulates (Ant-v5's forward reward
+      reads the torso's ``xpos``, Humanoid-v5's its ``xipos`` centre of mass), so they are
+      carried, not recomputed;
+    * an *alive* flag: 1, or 0 once the task has terminated (an unhealthy Ant or Hopper).
 
     Args:
         env: an env of [`make_env`][mspp_torchrl.envs.make_env] for a ``gym:`` MuJoCo task
             (state observations); its frame skip and action rescaling are used.
 
     Attributes:
-        state_dim: size of the integration state, plus 1 (the alive flag).
+        state_dim: size of the integration state + 6 x the number of bodies + 1.
         belief_dim: 1 (the carried reward).
         action_dim: the task's action size.
         frame_skip: agent-level frame skip of ``env``.
@@ -247,7 +266,7 @@ class GymOracleModel(OracleModel):
     """
 
     def __init__(self, env: Any):
-        nn.Module.__init__(self)
+        super().__init__()
         import gymnasium as gym
         import mujoco
 
@@ -257,19 +276,27 @@ class GymOracleModel(OracleModel):
         base = base_env(env)
         real = getattr(getattr(base, "_env", None), "unwrapped", None)
         if base.kind != "gym" or not hasattr(real, "data") or not hasattr(real, "model"):
+            task = getattr(getattr(real, "spec", None), "id", None)
             raise ValueError(
-                f"env must be a Gymnasium MuJoCo env of make_env ('gym:HalfCheetah-v5', ...), "
-                f"got a {base.kind!r} env ({type(real).__name__})"
+                "env must be a Gymnasium MuJoCo env of make_env ('gym:HalfCheetah-v5', ...), "
+                f"got a {base.kind!r} env"
+                + (f" of {task!r}, which has no MuJoCo model" if task else
+                   f" ({type(base).__name__})")
             )
         self._real = real
         with _mujoco_warnings_to_logging():  # not into MUJOCO_LOG.TXT in the working dir
             self._sim = gym.make(real.spec.id).unwrapped  # stepped by the planner, not the env
         self._sim.reset(seed=0)
+        model = self._sim.model
         self._spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        self._n_mj = int(mujoco.mj_stateSize(self._sim.model, self._spec))
-        self.state_dim = self._n_mj + 1
+        n_mj, n_pos = int(mujoco.mj_stateSize(model, self._spec)), 3 * int(model.nbody)
+        # State layout: integration state, xpos, xipos, alive flag.
+        self._mj = slice(0, n_mj)
+        self._xpos = slice(n_mj, n_mj + n_pos)
+        self._xipos = slice(n_mj + n_pos, n_mj + 2 * n_pos)
+        self.state_dim = n_mj + 2 * n_pos + 1
         self.belief_dim = 1
-        self.action_dim = int(self._sim.model.nu)
+        self.action_dim = int(model.nu)
         self.frame_skip = int(base.frame_skip)
         self._scale = np.asarray(base.action_scale, dtype=np.float64)
         self._offset = np.asarray(base.action_offset, dtype=np.float64)
@@ -280,16 +307,21 @@ class GymOracleModel(OracleModel):
         """Closes the private copy of the env."""
         self._sim.close()
 
-    def physics_state(self, env: Any | None = None) -> torch.Tensor:
-        """The current integration state of ``env`` (default: the env given at
-        construction), with the alive flag 1."""
+    def _read(self, model: Any, data: Any, out: np.ndarray) -> None:
+        """Writes ``data``'s state (everything but the alive flag) into ``out``."""
         import mujoco
 
+        mujoco.mj_getState(model, data, out[self._mj], self._spec)
+        out[self._xpos] = data.xpos.reshape(-1)
+        out[self._xipos] = data.xipos.reshape(-1)
+
+    def physics_state(self, env: Any | None = None) -> torch.Tensor:
+        """The current state of ``env`` (default: the env given at construction), alive."""
         from mspp_torchrl.envs import base_env
 
         real = self._real if env is None else base_env(env)._env.unwrapped
         state = np.empty(self.state_dim)
-        mujoco.mj_getState(real.model, real.data, state[:-1], self._spec)
+        self._read(real.model, real.data, state)
         state[-1] = 1.0
         return torch.from_numpy(state)
 
@@ -299,7 +331,7 @@ class GymOracleModel(OracleModel):
         """Agent steps of every row, one row after the other through the task's ``step``.
 
         Args:
-            state: ``[rows, state_dim]`` states (integration state and alive flag).
+            state: ``[rows, state_dim]`` states (see the class).
             actions: ``[rows, steps, action_dim]`` actions in [-1, 1] (clipped, then mapped
                 to the action box as the env does), each held for the frame skip.
 
@@ -320,8 +352,10 @@ class GymOracleModel(OracleModel):
         for i in range(rows):
             if last[i, -1] < 0.5:  # terminated: absorbing, no reward
                 continue
-            mujoco.mj_setState(model, data, np.ascontiguousarray(s[i, :-1]), self._spec)
-            mujoco.mj_forward(model, data)  # positions-derived quantities the reward reads
+            mujoco.mj_setState(model, data, np.ascontiguousarray(s[i, self._mj]), self._spec)
+            mujoco.mj_forward(model, data)  # everything derived from the state ...
+            data.xpos[:] = s[i, self._xpos].reshape(-1, 3)  # ... but the positions as the
+            data.xipos[:] = s[i, self._xipos].reshape(-1, 3)  # real env holds them
             alive = True
             for t in range(steps):
                 for _ in range(self.frame_skip):
@@ -332,13 +366,13 @@ class GymOracleModel(OracleModel):
                         break
                 if not alive:
                     break
-            mujoco.mj_getState(model, data, last[i, :-1], self._spec)
+            self._read(model, data, last[i])
             last[i, -1] = float(alive)
         return (torch.from_numpy(last).to(state.device),
                 torch.from_numpy(reward).to(state.device))
 
 
-def oracle_model(env: Any) -> OracleModel:
+def oracle_model(env: Any) -> OracleModel | GymOracleModel:
     """The oracle of ``env``'s task: [`OracleModel`][mspp_torchrl.diagnostics.OracleModel]
     for a ``dmc:`` task, [`GymOracleModel`][mspp_torchrl.diagnostics.GymOracleModel] for a
     Gymnasium MuJoCo task.
@@ -352,7 +386,8 @@ def oracle_model(env: Any) -> OracleModel:
 
 
 def rollout_value_fn(
-    oracle: OracleModel, *, steps: int = 100, discount: float = 0.99, action: float = 0.0
+    oracle: OracleModel | GymOracleModel, *, steps: int = 100, discount: float = 0.99,
+    action: float = 0.0,
 ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
     """A terminal value for the oracle planner: hold ``action`` for ``steps`` agent steps.
 
@@ -398,8 +433,8 @@ class OraclePolicy(TensorDictModuleBase):
         env: the env the policy acts in (the one whose ``rollout`` calls it).
         planner: an [`MSPPPlanner`][mspp_torchrl.planners.MSPPPlanner] over an
             [`OracleModel`][mspp_torchrl.diagnostics.OracleModel] of the same task
-            (or a [`GymOracleModel`][mspp_torchrl.diagnostics.GymOracleModel]) of the same
-            task (``proposal="gaussian"``: its candidates start from N(0, I)).
+            or a [`GymOracleModel`][mspp_torchrl.diagnostics.GymOracleModel]
+            (``proposal="gaussian"``: its candidates start from N(0, I)).
 
     Examples:
         >>> from mspp_torchrl.envs import make_env
@@ -420,10 +455,10 @@ class OraclePolicy(TensorDictModuleBase):
     def __init__(self, env: Any, planner: nn.Module):
         super().__init__()
         model = getattr(planner, "world_model", None)
-        if not isinstance(model, OracleModel):
+        if not isinstance(model, _Oracle):
             raise ValueError(
-                "planner must plan with an OracleModel (planner.world_model), got "
-                f"{type(model).__name__}"
+                "planner must plan with an OracleModel or GymOracleModel (planner.world_model), "
+                f"got {type(model).__name__}"
             )
         self.env = env
         self.planner = planner
