@@ -10,7 +10,9 @@ report is then written from whatever exists.
 The report (written after the runs, or alone with ``--report-only``):
 
 * ``results/<study>/table.md``: final evaluation return (mean +- std over seeds) per algo,
-  the return at 10k/25k/50k environment steps (or the study's own checkpoints), wall time,
+  the mean over all evaluations of each finished seed (the normalised area under its
+  learning curve: sample efficiency, not only the last point), the return at 10k/25k/50k
+  environment steps (or the study's own checkpoints), wall time,
   per-seed values, diagnostics (world-model losses, imagined returns, top-K shares),
   machine, versions, commit and the exact command;
 * ``results/<study>/sample_efficiency.png``: mean +- std over seeds vs environment steps
@@ -408,7 +410,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
              "values between two evaluations are linearly interpolated; ± is the population "
              "std over seeds.", "",
              f"Command: `{command}`", ""]
-    header = ["algo", "seeds finished", "final eval return",
+    header = ["algo", "seeds finished", "final eval return", "mean over evaluations (AUC)",
               *[f"return at {s:,} steps" for s in steps], "wall time per run (min)"]
     lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     per_seed_lines = []
@@ -421,6 +423,10 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
         summaries = {r.seed: summary_of[r.label] for r in mine}
         finished = [r for r in mine if summaries[r.seed].get("status") == "finished"]
         finals = [summaries[r.seed]["final_eval"]["return_mean"] for r in finished]
+        # Sample efficiency beside the last point: each finished seed's mean return over all
+        # its evaluations (equally spaced in agent steps: the normalised area under its curve).
+        aucs = [float(scalars_of[r.label][reporting.EVAL_MEAN]["value"].mean())
+                for r in finished]
         walls = [summaries[r.seed]["wall_time_s"] / 60 for r in finished]
         curve = curves.get(algo)
         at = []
@@ -433,10 +439,11 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                 at.append(_fmt(float(row["mean"].iloc[0]), float(row["std"].iloc[0]))
                           + ("" if n == len(mine) else f" (n={n})"))
         final = _fmt(float(np.mean(finals)), float(np.std(finals))) if finals else "–"
+        auc = _fmt(float(np.mean(aucs)), float(np.std(aucs))) if aucs else "–"
         wall = _fmt(float(np.mean(walls))) if walls else "–"
         total = len([r for r in runs if r.variant == algo])
-        lines.append(f"| {algo} | {len(finished)}/{total} | {final} | " + " | ".join(at)
-                     + f" | {wall} |")
+        lines.append(f"| {algo} | {len(finished)}/{total} | {final} | {auc} | "
+                     + " | ".join(at) + f" | {wall} |")
         for r in mine:
             scalars = scalars_of[r.label]
             evals = scalars[reporting.EVAL_MEAN]
@@ -464,7 +471,8 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     for ref, per_seed in refs.items():
         values = list(per_seed.values())
         value = _fmt(float(np.mean(values)), float(np.std(values)))
-        lines.append(f"| {ref} (reference) | – | {value}" + " | –" * len(steps) + " | – |")
+        lines.append(f"| {ref} (reference) | – | {value} | {value}" + " | –" * len(steps)
+                     + " | – |")
     if refs:
         best = max(refs, key=lambda k: np.mean(list(refs[k].values())))
         lines += ["", "Reference policies: evaluated on each seed's evaluation episodes (the "

@@ -103,10 +103,12 @@ def test_report_numbers_are_hand_computable(study, tmp_path):
     table = study.write_report("unit", spec, runs, tmp_path / "out", "python x.py").read_text()
     rows = {line.split(" | ")[0].strip("| "): line for line in table.splitlines()
             if line.startswith("| mspp | 2/2") or line.startswith("| dreamer | 0/1")}
-    assert rows["mspp"] == ("| mspp | 2/2 | 850.0 ± 50.0 | 250.0 ± 50.0 | 550.0 ± 50.0 | "
-                            "850.0 ± 50.0 | 10.0 |")
-    # Dreamer: 10k interpolated 50 + 100 * 2500/17500; 50k not reached yet.
-    assert rows["dreamer"].startswith("| dreamer | 0/1 | – | 64.3 ± 0.0 | 150.0 ± 0.0 | – |")
+    # Mean over all evaluations: (100 + 300 + 500 + 800) / 4 = 425 and 525: 475 +- 50.
+    assert rows["mspp"] == ("| mspp | 2/2 | 850.0 ± 50.0 | 475.0 ± 50.0 | 250.0 ± 50.0 | "
+                            "550.0 ± 50.0 | 850.0 ± 50.0 | 10.0 |")
+    # Dreamer: 10k interpolated 50 + 100 * 2500/17500; 50k not reached yet; no finished seed
+    # for the final return and its mean over evaluations.
+    assert rows["dreamer"].startswith("| dreamer | 0/1 | – | – | 64.3 ± 0.0 | 150.0 ± 0.0 | – |")
     assert "0.75 / 0.25" in table  # top-K shares of the MSPP runs
     # Actor health of agent i = 1 (mean of the last 5 values), then the top-K shares.
     assert "| 0.125 | 0.500 | 0.75 / 0.25 |" in table
@@ -116,6 +118,7 @@ def test_report_numbers_are_hand_computable(study, tmp_path):
     zero = sum(refs["zero"].values()) / 2
     assert 650 < zero < 850 and min(refs["scripted"].values()) > 990
     assert f"| zero (reference) | – | {zero:.1f} ± " in table
+    assert "mean over evaluations (AUC)" in table.splitlines()[6]
     assert "Best: **scripted**" in table
     assert "Command: `python x.py`" in table
     out = tmp_path / "out"
