@@ -57,46 +57,32 @@ from mspp_torchrl.precision import cpu_features, cpu_line
 #: the console output are committed, and must not name one machine's folders).
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
+def _cpu_study(env: str, **extra) -> dict:
+    """A study at the cpu preset's budget: 12,500 agent steps = 100k simulator steps at frame
+    skip 8, the return reported at 2,500, 6,250 and 12,500 steps."""
+    return {"env": env, "preset": "cpu", "total_env_steps": 12_500,
+            "report_steps": [2_500, 6_250, 12_500], "overrides": [], **extra}
+
+
 #: The prepared studies. Each is data: the env, the preset, the budget, the steps at which the
 #: table reports the return, and extra overrides. The default runs on a 2-core CPU in hours;
 #: ``paper-pixels`` is the paper's setting (Sec. 4.1-4.2) and needs a GPU.
 STUDIES: dict[str, dict] = {
-    # The cpu preset's budget: 12,500 agent steps = 100k simulator steps at frame skip 8.
-    "cartpole-balance": {
-        "env": "dmc:cartpole-balance", "preset": "cpu", "total_env_steps": 12_500,
-        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
-    },
-    "cartpole-swingup": {
-        "env": "dmc:cartpole-swingup", "preset": "cpu", "total_env_steps": 12_500,
-        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
-        "variants": {"mspp": ["algo=mspp"], "dreamer": ["algo=dreamer"]},
-    },
+    "cartpole-balance": _cpu_study("dmc:cartpole-balance"),
+    "cartpole-swingup": _cpu_study(
+        "dmc:cartpole-swingup", variants={"mspp": ["algo=mspp"], "dreamer": ["algo=dreamer"]}),
     # The paper's Fig. 4 (agent sets {1,2}, {1,2,3}, {1,2,3,4}) and Fig. 3 (one pruning agent i
     # acting alone; i = 1 is Dreamer, the cartpole-balance study's dreamer row) at the cpu preset.
-    "cartpole-balance-agents": {
-        "env": "dmc:cartpole-balance", "preset": "cpu", "total_env_steps": 12_500,
-        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
-        "variants": {
-            "mspp2": ["algo=mspp", "repeats=[1,2]"],
-            "mspp3": ["algo=mspp", "repeats=[1,2,3]"],
-            "mspp4": ["algo=mspp", "repeats=[1,2,3,4]"],
-            **{f"single{i}": ["algo=dreamer", f"dreamer_repeat={i}"] for i in (2, 3, 4)},
-        },
-    },
-    # The paper's other tasks (Fig. 4), at the same budget of 100k simulator steps (12,500
-    # agent steps at the cpu preset's frame skip 8); Gymnasium v5 stands in for Gym's v2.
-    "hopper-hop": {
-        "env": "dmc:hopper-hop", "preset": "cpu", "total_env_steps": 12_500,
-        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
-    },
-    "halfcheetah": {
-        "env": "gym:HalfCheetah-v5", "preset": "cpu", "total_env_steps": 12_500,
-        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
-    },
-    "ant": {
-        "env": "gym:Ant-v5", "preset": "cpu", "total_env_steps": 12_500,
-        "report_steps": [2_500, 6_250, 12_500], "overrides": [],
-    },
+    "cartpole-balance-agents": _cpu_study("dmc:cartpole-balance", variants={
+        "mspp2": ["algo=mspp", "repeats=[1,2]"],
+        "mspp3": ["algo=mspp", "repeats=[1,2,3]"],
+        "mspp4": ["algo=mspp", "repeats=[1,2,3,4]"],
+        **{f"single{i}": ["algo=dreamer", f"dreamer_repeat={i}"] for i in (2, 3, 4)},
+    }),
+    # The paper's other tasks (Fig. 4) at the same budget; Gymnasium v5 stands in for Gym's v2.
+    "hopper-hop": _cpu_study("dmc:hopper-hop"),
+    "halfcheetah": _cpu_study("gym:HalfCheetah-v5"),
+    "ant": _cpu_study("gym:Ant-v5"),
     "paper-pixels": {
         "env": "dmc:cartpole-balance", "preset": "paper", "total_env_steps": 500_000,
         "report_steps": [100_000, 250_000, 500_000],
