@@ -268,10 +268,15 @@ def run_ablation(args) -> dict[str, Any]:
         out["acting"][name] = dict(result, seconds=time.time() - t0)
         print(_row(name, result, out["acting"][name]["seconds"]), flush=True)
     out["references"] = references(run.eval_env, args.episodes, seed)
-    if args.contrast_episodes > 0 and backend(cfg.env).kind == "dmc":
+    check = None
+    if args.contrast_episodes > 0 and backend(cfg.env).kind in ("dmc", "gym"):
         t0 = time.time()
-        check = action_contrast(run, episodes=args.contrast_episodes,
-                                horizon=args.contrast_horizon)
+        try:
+            check = action_contrast(run, episodes=args.contrast_episodes,
+                                    horizon=args.contrast_horizon)
+        except ValueError as err:  # a Gymnasium task without MuJoCo physics: no simulator
+            print(f"  action contrast: not measured ({err})")
+    if check is not None:
         out["contrast"] = check
         print(f"  action contrast, {check['horizon']} steps, {check['starts']} starts x "
               f"{check['sequences']} sequences: rank correlation "

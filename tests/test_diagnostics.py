@@ -314,3 +314,19 @@ def test_action_contrast_of_a_run_replays_its_own_windows():
     assert check["sequence_names"][-1] == "policy" and len(check["true"]) == 9
     # An untrained model has no idea: its rank correlation is far from the simulator's 1.
     assert check["rank_correlation"] < 0.9
+
+
+def test_action_contrast_of_a_gymnasium_run_replays_its_own_windows():
+    """On a Gymnasium MuJoCo task the simulator is GymOracleModel: it replays the policy's own
+    windows to float32 rounding of the env's rewards (the self-check of the physics states)."""
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.diagnostics import action_contrast
+    from mspp_torchrl.runs import build_run
+
+    torch.manual_seed(0)
+    run = build_run(make_config("debug", algo="dreamer", env="gym:HalfCheetah-v5"), envs=False)
+    check = action_contrast(run, episodes=1, horizon=4, every=60)
+    assert check["starts"] == 3 and check["sequences"] == 9  # 125 agent steps: 0, 60, 120
+    assert check["replay_error"] < 1e-3
+    # The constant sequences differ in true return (the ranking has something to rank).
+    assert max(check["true"][:5]) - min(check["true"][:5]) > 0.1

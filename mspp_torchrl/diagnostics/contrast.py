@@ -5,7 +5,8 @@ still rank *other* action sequences wrongly; the planner and the actors then fol
 error. The check: from real states of held-out episodes, roll a fixed set of alternative action
 sequences (constants, uniform noise, the policy's own next actions) through the world model
 (prior mean, mean rewards) and through the true simulator
-([`OracleModel`][mspp_torchrl.diagnostics.OracleModel]), and compare, per start state:
+([`oracle_model`][mspp_torchrl.diagnostics.oracle_model]: DMC or Gymnasium MuJoCo), and compare,
+per start state:
 
 * ``rank_correlation``: Spearman correlation between predicted and true returns over the
   sequences (1: the model ranks them like the simulator; 0 when the model gives every
@@ -16,7 +17,7 @@ sequences (constants, uniform noise, the policy's own next actions) through the 
 * ``mean_abs_error``: mean ``|predicted - true|`` return per sequence.
 
 [`action_contrast`][mspp_torchrl.diagnostics.action_contrast] runs it for a trained
-[`Run`][mspp_torchrl.runs.Run] (DMC tasks, states or pixels);
+[`Run`][mspp_torchrl.runs.Run] (DMC and Gymnasium MuJoCo tasks, states or pixels);
 [`contrast_scores`][mspp_torchrl.diagnostics.contrast_scores] computes the scores of given
 predicted and true returns.
 """
@@ -151,7 +152,7 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
 
     Args:
         run: a [`Run`][mspp_torchrl.runs.Run] (e.g. from
-            [`load_run`][mspp_torchrl.runs.load_run]) of a DMC task.
+            [`load_run`][mspp_torchrl.runs.load_run]) of a DMC or Gymnasium MuJoCo task.
         episodes: held-out episodes to take start states from.
         horizon: steps per sequence (default: the run's planning horizon).
         every: steps between two start states.
@@ -167,12 +168,16 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from mspp_torchrl.diagnostics.oracle import OracleModel
+    from mspp_torchrl.diagnostics.oracle import oracle_model
 
     horizon = run.cfg.planning_horizon if horizon is None else horizon
     seed = run.eval_seed if seed is None else seed
     env = run.make_env(seed)
-    oracle = OracleModel(env)
+    try:
+        oracle = oracle_model(env)
+    except ValueError:
+        env.close()
+        raise
     fixed = action_sequences(horizon, oracle.action_dim, noise=noise, seed=seed)
     latents, physics, sequences, real = [], [], [], []
     with torch.random.fork_rng(devices=[]), set_exploration_type(
@@ -197,6 +202,7 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
                 real.append(float(rewards[t:t + horizon].sum()))
     env.close()
     if not latents:
+        oracle.close()
         raise ValueError(f"horizon={horizon}: longer than every held-out episode")
     s = torch.stack([x[0] for x in latents])
     h = torch.stack([x[1] for x in latents])
@@ -207,8 +213,11 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
         predicted = model_returns(run.world_model, s, h, seqs.to(s.device))
     finally:
         run.world_model.train(was_training)
-    true = model_returns(oracle, torch.stack(physics), torch.zeros(len(physics), 1,
-                                                                   dtype=torch.float64), seqs)
+    try:
+        true = model_returns(oracle, torch.stack(physics),
+                             torch.zeros(len(physics), 1, dtype=torch.float64), seqs)
+    finally:
+        oracle.close()
     out: dict[str, Any] = contrast_scores(predicted, true)
     names = [f"constant {c:+.1f}" for c in (-1.0, -0.5, 0.0, 0.5, 1.0)]
     names += [f"noise {k}" for k in range(noise)] + ["policy"]
