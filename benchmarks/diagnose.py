@@ -228,7 +228,7 @@ def oracle_settings(args) -> dict[str, Any]:
 
 def run_ablation(args) -> dict[str, Any]:
     """Acting ablation, references and action contrast of a trained run."""
-    from mspp_torchrl.diagnostics import action_contrast
+    from mspp_torchrl.diagnostics import NoSimulatorError, action_contrast
     from mspp_torchrl.evaluate import evaluate_policy
     from mspp_torchrl.planners import agents_value_fn
     from mspp_torchrl.runs import load_run
@@ -274,7 +274,8 @@ def run_ablation(args) -> dict[str, Any]:
         try:
             check = action_contrast(run, episodes=args.contrast_episodes,
                                     horizon=args.contrast_horizon)
-        except ValueError as err:  # a Gymnasium task without MuJoCo physics: no simulator
+        except NoSimulatorError as err:  # a Gymnasium task without MuJoCo physics
+            out["contrast"] = {"skipped": str(err)}
             print(f"  action contrast: not measured ({err})")
     if check is not None:
         out["contrast"] = check

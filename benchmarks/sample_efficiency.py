@@ -10,8 +10,8 @@ report is then written from whatever exists.
 The report (written after the runs, or alone with ``--report-only``):
 
 * ``results/<study>/table.md``: final evaluation return (mean +- std over seeds) per algo,
-  the mean over all evaluations of each finished seed (the normalised area under its
-  learning curve: sample efficiency, not only the last point), the return at 10k/25k/50k
+  the plain mean over all evaluations of each finished seed (sample efficiency, not only the
+  last point; the evaluations' steps are those of the run's schedule), the return at 10k/25k/50k
   environment steps (or the study's own checkpoints), wall time,
   per-seed values, diagnostics (world-model losses, imagined returns, top-K shares),
   machine, versions, commit and the exact command;
@@ -56,6 +56,7 @@ from mspp_torchrl.precision import cpu_features, cpu_line
 #: The repository root: paths under it are written relative to it (the report, the command and
 #: the console output are committed, and must not name one machine's folders).
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
 
 def _cpu_study(env: str, **extra) -> dict:
     """A study at the cpu preset's budget: 12,500 agent steps = 100k simulator steps at frame
@@ -396,7 +397,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
              "values between two evaluations are linearly interpolated; ± is the population "
              "std over seeds.", "",
              f"Command: `{command}`", ""]
-    header = ["algo", "seeds finished", "final eval return", "mean over evaluations (AUC)",
+    header = ["algo", "seeds finished", "final eval return", "mean over evaluations",
               *[f"return at {s:,} steps" for s in steps], "wall time per run (min)"]
     lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     per_seed_lines = []
@@ -409,10 +410,11 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
         summaries = {r.seed: summary_of[r.label] for r in mine}
         finished = [r for r in mine if summaries[r.seed].get("status") == "finished"]
         finals = [summaries[r.seed]["final_eval"]["return_mean"] for r in finished]
-        # Sample efficiency beside the last point: each finished seed's mean return over all
-        # its evaluations (equally spaced in agent steps: the normalised area under its curve).
-        aucs = [float(scalars_of[r.label][reporting.EVAL_MEAN]["value"].mean())
-                for r in finished]
+        # Sample efficiency beside the last point: each finished seed's plain mean return over
+        # its evaluations (one value per evaluation step: a resumed run's re-logged one once).
+        means = [float(scalars_of[r.label][reporting.EVAL_MEAN]
+                       .drop_duplicates("step", keep="last")["value"].mean())
+                 for r in finished]
         walls = [summaries[r.seed]["wall_time_s"] / 60 for r in finished]
         curve = curves.get(algo)
         at = []
@@ -425,10 +427,10 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                 at.append(_fmt(float(row["mean"].iloc[0]), float(row["std"].iloc[0]))
                           + ("" if n == len(mine) else f" (n={n})"))
         final = _fmt(float(np.mean(finals)), float(np.std(finals))) if finals else "–"
-        auc = _fmt(float(np.mean(aucs)), float(np.std(aucs))) if aucs else "–"
+        mean_evals = _fmt(float(np.mean(means)), float(np.std(means))) if means else "–"
         wall = _fmt(float(np.mean(walls))) if walls else "–"
         total = len([r for r in runs if r.variant == algo])
-        lines.append(f"| {algo} | {len(finished)}/{total} | {final} | {auc} | "
+        lines.append(f"| {algo} | {len(finished)}/{total} | {final} | {mean_evals} | "
                      + " | ".join(at) + f" | {wall} |")
         for r in mine:
             scalars = scalars_of[r.label]
@@ -457,8 +459,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     for ref, per_seed in refs.items():
         values = list(per_seed.values())
         value = _fmt(float(np.mean(values)), float(np.std(values)))
-        lines.append(f"| {ref} (reference) | – | {value} | {value}" + " | –" * len(steps)
-                     + " | – |")
+        lines.append(f"| {ref} (reference) | – | {value} | –" + " | –" * len(steps) + " | – |")
     if refs:
         best = max(refs, key=lambda k: np.mean(list(refs[k].values())))
         lines += ["", "Reference policies: evaluated on each seed's evaluation episodes (the "

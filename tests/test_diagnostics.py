@@ -8,6 +8,7 @@ import torch
 
 from mspp_torchrl.diagnostics import (
     GymOracleModel,
+    NoSimulatorError,
     OracleModel,
     OraclePolicy,
     RandomPolicy,
@@ -154,7 +155,7 @@ def test_oracle_refuses_gym_tasks():
     with pytest.raises(ValueError, match="DMC env"):
         OracleModel(env)
     # A Gymnasium task without MuJoCo physics has no oracle at all.
-    with pytest.raises(ValueError, match=r"^env must be a Gymnasium MuJoCo env of make_env \("
+    with pytest.raises(NoSimulatorError, match=r"^env must be a Gymnasium MuJoCo env of make_env \("
                                          r"'gym:HalfCheetah-v5', \.\.\.\), got a 'gym' env of "
                                          r"'Pendulum-v1', which has no MuJoCo model$"):
         oracle_model(env)
@@ -330,3 +331,18 @@ def test_action_contrast_of_a_gymnasium_run_replays_its_own_windows():
     assert check["replay_error"] < 1e-3
     # The constant sequences differ in true return (the ranking has something to rank).
     assert max(check["true"][:5]) - min(check["true"][:5]) > 0.1
+
+
+def test_action_contrast_without_a_simulator_closes_the_env():
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.diagnostics import action_contrast
+    from mspp_torchrl.runs import build_run
+
+    run = build_run(make_config("debug", algo="dreamer", env="gym:Pendulum-v1", frame_skip=1),
+                    envs=False)
+    made = []
+    make_env = run.make_env
+    run.make_env = lambda seed: made.append(make_env(seed)) or made[-1]
+    with pytest.raises(NoSimulatorError, match="'Pendulum-v1', which has no MuJoCo model"):
+        action_contrast(run, episodes=1, horizon=3)
+    assert len(made) == 1 and made[0].is_closed

@@ -103,7 +103,8 @@ def test_report_numbers_are_hand_computable(study, tmp_path):
     table = study.write_report("unit", spec, runs, tmp_path / "out", "python x.py").read_text()
     rows = {line.split(" | ")[0].strip("| "): line for line in table.splitlines()
             if line.startswith("| mspp | 2/2") or line.startswith("| dreamer | 0/1")}
-    # Mean over all evaluations: (100 + 300 + 500 + 800) / 4 = 425 and 525: 475 +- 50.
+    # Mean over all evaluations (plain mean): (100 + 300 + 500 + 800) / 4 = 425 and 525:
+    # 475 +- 50.
     assert rows["mspp"] == ("| mspp | 2/2 | 850.0 ± 50.0 | 475.0 ± 50.0 | 250.0 ± 50.0 | "
                             "550.0 ± 50.0 | 850.0 ± 50.0 | 10.0 |")
     # Dreamer: 10k interpolated 50 + 100 * 2500/17500; 50k not reached yet; no finished seed
@@ -118,7 +119,12 @@ def test_report_numbers_are_hand_computable(study, tmp_path):
     zero = sum(refs["zero"].values()) / 2
     assert 650 < zero < 850 and min(refs["scripted"].values()) > 990
     assert f"| zero (reference) | – | {zero:.1f} ± " in table
-    assert "mean over evaluations (AUC)" in table.splitlines()[6]
+    header = next(line for line in table.splitlines() if line.startswith("| algo | seeds"))
+    assert header.split(" | ")[3] == "mean over evaluations"
+    # A reference policy has no curve: no mean over evaluations.
+    assert f"| zero (reference) | – | {zero:.1f} ± " in table
+    zero_row = next(line for line in table.splitlines() if line.startswith("| zero"))
+    assert zero_row.split(" | ")[3] == "–"
     assert "Best: **scripted**" in table
     assert "Command: `python x.py`" in table
     out = tmp_path / "out"
@@ -127,6 +133,21 @@ def test_report_numbers_are_hand_computable(study, tmp_path):
     curves = (out / "curves.csv").read_text().splitlines()
     assert curves[0] == "variant,seed,step,eval_return_mean,eval_return_std"
     assert "mspp,1,12500,400.000,1.000" in curves and len(curves) == 1 + 4 + 4 + 2
+
+
+def test_mean_over_evaluations_counts_a_relogged_evaluation_once(study, tmp_path):
+    run_dir = _fake_run(tmp_path, "dreamer", 0, {1000: 100.0, 2000: 300.0}, 300.0)
+    # A resumed run logs its last evaluation again: the same step, the same value.
+    CSVLogger(exp_name="metrics", log_dir=str(run_dir)).log_scalar("eval/return_mean", 300.0,
+                                                                    step=2000)
+    from mspp_torchrl import reporting
+
+    assert len(reporting.read_scalars(run_dir)["eval/return_mean"]) == 3
+    spec = dict(study.STUDIES["cartpole-balance"], report_steps=[1000, 2000])
+    table = study.write_report("unit", spec, [_run(study, tmp_path, "dreamer", 0)],
+                               tmp_path / "out", "python x.py").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| dreamer"))
+    assert row.split(" | ")[3] == "200.0 ± 0.0"  # (100 + 300) / 2, not (100 + 300 + 300) / 3
 
 
 @pytest.mark.slow

@@ -23,6 +23,7 @@ from mspp_torchrl.diagnostics.contrast import (
 )
 from mspp_torchrl.diagnostics.oracle import (
     GymOracleModel,
+    NoSimulatorError,
     OracleModel,
     OraclePolicy,
     oracle_model,
@@ -39,6 +40,7 @@ from mspp_torchrl.diagnostics.reference import (
 __all__ = [
     "CartpoleController",
     "GymOracleModel",
+    "NoSimulatorError",
     "OracleModel",
     "OraclePolicy",
     "RandomPolicy",

@@ -24,6 +24,7 @@ predicted and true returns.
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import torch
@@ -172,52 +173,46 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
 
     horizon = run.cfg.planning_horizon if horizon is None else horizon
     seed = run.eval_seed if seed is None else seed
-    env = run.make_env(seed)
-    try:
+    with contextlib.ExitStack() as closing:  # the env and the oracle's own env, on every exit
+        env = run.make_env(seed)
+        closing.callback(env.close)
         oracle = oracle_model(env)
-    except ValueError:
-        env.close()
-        raise
-    fixed = action_sequences(horizon, oracle.action_dim, noise=noise, seed=seed)
-    latents, physics, sequences, real = [], [], [], []
-    with torch.random.fork_rng(devices=[]), set_exploration_type(
-        ExplorationType.DETERMINISTIC
-    ), torch.no_grad():
-        torch.manual_seed(seed)
-        for _ in range(episodes):
-            td = env.reset()
-            states = [oracle.physics_state(env)]  # before action t, t = 0..T
+        closing.callback(oracle.close)
+        fixed = action_sequences(horizon, oracle.action_dim, noise=noise, seed=seed)
+        latents, physics, sequences, real = [], [], [], []
+        with torch.random.fork_rng(devices=[]), set_exploration_type(
+            ExplorationType.DETERMINISTIC
+        ), torch.no_grad():
+            torch.manual_seed(seed)
+            for _ in range(episodes):
+                td = env.reset()
+                states = [oracle.physics_state(env)]  # before action t, t = 0..T
 
-            def record(*_args, _states=states) -> None:
-                _states.append(oracle.physics_state(env))
+                def record(*_args, _states=states) -> None:
+                    _states.append(oracle.physics_state(env))
 
-            traj = env.rollout(run.episode_limit, run.policy, tensordict=td, auto_reset=False,
-                               break_when_any_done=True, callback=record)
-            actions = traj.get("action").cpu()
-            rewards = traj.get(("next", "reward")).reshape(-1).double().cpu()
-            for t in range(0, actions.shape[0] - horizon + 1, every):
-                latents.append((traj.get("state")[t], traj.get("belief")[t]))
-                physics.append(states[t])
-                sequences.append(torch.cat([fixed, actions[t:t + horizon].unsqueeze(0)]))
-                real.append(float(rewards[t:t + horizon].sum()))
-    env.close()
-    if not latents:
-        oracle.close()
-        raise ValueError(f"horizon={horizon}: longer than every held-out episode")
-    s = torch.stack([x[0] for x in latents])
-    h = torch.stack([x[1] for x in latents])
-    seqs = torch.stack(sequences)  # [N, S, H, A]
-    was_training = run.world_model.training
-    run.world_model.eval()
-    try:
-        predicted = model_returns(run.world_model, s, h, seqs.to(s.device))
-    finally:
-        run.world_model.train(was_training)
-    try:
+                traj = env.rollout(run.episode_limit, run.policy, tensordict=td,
+                                   auto_reset=False, break_when_any_done=True, callback=record)
+                actions = traj.get("action").cpu()
+                rewards = traj.get(("next", "reward")).reshape(-1).double().cpu()
+                for t in range(0, actions.shape[0] - horizon + 1, every):
+                    latents.append((traj.get("state")[t], traj.get("belief")[t]))
+                    physics.append(states[t])
+                    sequences.append(torch.cat([fixed, actions[t:t + horizon].unsqueeze(0)]))
+                    real.append(float(rewards[t:t + horizon].sum()))
+        if not latents:
+            raise ValueError(f"horizon={horizon}: longer than every held-out episode")
+        s = torch.stack([x[0] for x in latents])
+        h = torch.stack([x[1] for x in latents])
+        seqs = torch.stack(sequences)  # [N, S, H, A]
+        was_training = run.world_model.training
+        run.world_model.eval()
+        try:
+            predicted = model_returns(run.world_model, s, h, seqs.to(s.device))
+        finally:
+            run.world_model.train(was_training)
         true = model_returns(oracle, torch.stack(physics),
                              torch.zeros(len(physics), 1, dtype=torch.float64), seqs)
-    finally:
-        oracle.close()
     out: dict[str, Any] = contrast_scores(predicted, true)
     names = [f"constant {c:+.1f}" for c in (-1.0, -0.5, 0.0, 0.5, 1.0)]
     names += [f"noise {k}" for k in range(noise)] + ["policy"]

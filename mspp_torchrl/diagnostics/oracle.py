@@ -39,7 +39,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-__all__ = ["GymOracleModel", "OracleModel", "OraclePolicy", "oracle_model", "rollout_value_fn"]
+__all__ = ["GymOracleModel", "NoSimulatorError", "OracleModel", "OraclePolicy", "oracle_model",
+           "rollout_value_fn"]
 
 
 def _dmc_parts(env: Any):
@@ -62,6 +63,10 @@ def _cartpole_reward(task: Any) -> Callable[[np.ndarray, np.ndarray, np.ndarray]
         return upright * small_control * small_velocity * centered
 
     return reward
+
+
+class NoSimulatorError(ValueError):
+    """The env's task has no MuJoCo simulator to plan with (e.g. ``gym:Pendulum-v1``)."""
 
 
 class _Oracle(nn.Module):
@@ -277,7 +282,7 @@ class GymOracleModel(_Oracle):
         real = getattr(getattr(base, "_env", None), "unwrapped", None)
         if base.kind != "gym" or not hasattr(real, "data") or not hasattr(real, "model"):
             task = getattr(getattr(real, "spec", None), "id", None)
-            raise ValueError(
+            raise NoSimulatorError(
                 "env must be a Gymnasium MuJoCo env of make_env ('gym:HalfCheetah-v5', ...), "
                 f"got a {base.kind!r} env"
                 + (f" of {task!r}, which has no MuJoCo model" if task else
@@ -378,7 +383,8 @@ def oracle_model(env: Any) -> OracleModel | GymOracleModel:
     Gymnasium MuJoCo task.
 
     Raises:
-        ValueError: the task is neither (e.g. ``gym:Pendulum-v1``, which has no MuJoCo state).
+        NoSimulatorError: a Gymnasium task without MuJoCo physics (e.g. ``gym:Pendulum-v1``).
+        ValueError: any other env that is not a DMC task (``OracleModel``'s check).
     """
     from mspp_torchrl.envs import base_env
 
