@@ -144,9 +144,7 @@ class OracleModel(_Oracle):
         self.action_dim = int(self._model.nu)
         self.frame_skip = int(base.frame_skip)
         self._n_sub = int(getattr(dm_env, "_n_sub_steps", 1))
-        self._scale = torch.as_tensor(base.action_scale, dtype=torch.float64)
-        self._offset = torch.as_tensor(base.action_offset, dtype=torch.float64)
-        self._rescale = bool(base.rescales_actions)
+        self._base = base
         nq, nv = self._model.nq, self._model.nv
         self._qpos = slice(1, 1 + nq)  # FULLPHYSICS layout: time, qpos, qvel, act, ...
         self._qvel = slice(1 + nq, 1 + nq + nv)
@@ -210,10 +208,8 @@ class OracleModel(_Oracle):
 
         rows, steps = actions.shape[:2]
         s = state.reshape(rows, self.state_dim).detach().to("cpu", torch.float64).numpy()
-        a = actions.detach().to("cpu", torch.float64).clamp(-1, 1)
-        if self._rescale:
-            a = a * self._scale + self._offset
-        ctrl = a.numpy()  # [rows, steps, nu]
+        # [rows, steps, nu], mapped to the actuators as the env maps its actions
+        ctrl = self._base.sim_action(actions.detach().to("cpu", torch.float64).numpy())
         per_step = self.frame_skip * self._n_sub
         controls = np.repeat(ctrl, per_step, axis=1)  # every physics step of an agent step
         states, _ = rollout.rollout(self._model, self._data, np.ascontiguousarray(s), controls)
@@ -303,10 +299,7 @@ class GymOracleModel(_Oracle):
         self.belief_dim = 1
         self.action_dim = int(model.nu)
         self.frame_skip = int(base.frame_skip)
-        self._scale = np.asarray(base.action_scale, dtype=np.float64)
-        self._offset = np.asarray(base.action_offset, dtype=np.float64)
-        self._rescale = bool(base.rescales_actions)
-        self._dtype = base._act_dtype
+        self._base = base
 
     def close(self) -> None:
         """Closes the private copy of the env."""
@@ -348,10 +341,9 @@ class GymOracleModel(_Oracle):
 
         rows, steps = actions.shape[:2]
         s = state.reshape(rows, self.state_dim).detach().to("cpu", torch.float64).numpy()
-        a = np.clip(actions.detach().to("cpu", torch.float64).numpy(), -1.0, 1.0)
-        if self._rescale:
-            a = a * self._scale + self._offset
-        a = a.astype(self._dtype)
+        # Mapped to the action box and cast as the real env does (GymEnv._sim_step).
+        a = self._base.sim_action(actions.detach().to("cpu", torch.float64).numpy()).astype(
+            self._base._act_dtype)
         sim, model, data = self._sim, self._sim.model, self._sim.data
         last, reward = s.copy(), np.zeros((rows, steps))
         for i in range(rows):

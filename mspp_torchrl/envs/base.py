@@ -253,6 +253,24 @@ class FrameSkipEnv(EnvBase):
         """
         return self._rescale
 
+    def sim_action(self, action: np.ndarray) -> np.ndarray:
+        """The simulator's action for agent actions ``[..., A]``: clipped to [-1, 1], then
+        mapped to the task's action box when
+        [`rescales_actions`][mspp_torchrl.envs.FrameSkipEnv.rescales_actions] (float64). What
+        ``step`` applies, and what the oracles apply to their candidates.
+
+        Examples:
+            >>> from mspp_torchrl.envs import base_env, make_env
+            >>> base = base_env(make_env("gym:Pendulum-v1", frame_skip=1, seed=0))
+            >>> base.sim_action(np.array([[0.5], [3.0]])).tolist()  # box [-2, 2]
+            [[1.0], [2.0]]
+            >>> base.close()
+        """
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        if self._rescale:
+            action = action * self._act_scale + self._act_offset
+        return action
+
     def dm_control_env(self) -> Any:
         """The dm_control ``Environment`` inside a DMC env (its ``physics`` and ``task``).
 
@@ -320,10 +338,8 @@ class FrameSkipEnv(EnvBase):
             raise RuntimeError(
                 "step() called before reset() or after the episode ended; call reset() first."
             )
-        action = tensordict.get("action").detach().to("cpu", torch.float64).numpy()
-        action = np.clip(action.reshape(-1), -1.0, 1.0)
-        if self._rescale:
-            action = action * self._act_scale + self._act_offset
+        action = self.sim_action(
+            tensordict.get("action").detach().to("cpu", torch.float64).numpy().reshape(-1))
         reward = 0.0
         terminated = truncated = False
         for _ in range(self.frame_skip):
