@@ -377,6 +377,14 @@ def oracle_model(env: Any) -> OracleModel | GymOracleModel:
     Raises:
         NoSimulatorError: a Gymnasium task without MuJoCo physics (e.g. ``gym:Pendulum-v1``).
         ValueError: any other env that is not a DMC task (``OracleModel``'s check).
+
+    Examples:
+        >>> from mspp_torchrl.envs import make_env
+        >>> env = make_env("gym:Hopper-v5", frame_skip=4, seed=0)
+        >>> oracle = oracle_model(env)
+        >>> type(oracle).__name__, oracle.frame_skip
+        ('GymOracleModel', 4)
+        >>> oracle.close(); env.close()
     """
     from mspp_torchrl.envs import base_env
 
