@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from mspp_torchrl import reporting
-from mspp_torchrl.config import RESUMABLE_OVERRIDES
+from mspp_torchrl.config import RESUMABLE_OVERRIDES, make_config
 from mspp_torchrl.precision import cpu_features, cpu_line
 
 #: The repository root: paths under it are written relative to it (the report, the command and
@@ -58,11 +58,17 @@ from mspp_torchrl.precision import cpu_features, cpu_line
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
+def _cpu_budget(env: str) -> dict:
+    """The cpu preset's budget on ``env`` (100k simulator steps: 12,500 agent steps at frame
+    skip 8, 25,000 at the frame skip 4 of its task table on HalfCheetah), the return reported
+    at a fifth, half and all of it."""
+    total = make_config("cpu", env=env).total_env_steps
+    return {"total_env_steps": total, "report_steps": [total // 5, total // 2, total]}
+
+
 def _cpu_study(env: str, **extra) -> dict:
-    """A study at the cpu preset's budget: 12,500 agent steps = 100k simulator steps at frame
-    skip 8, the return reported at 2,500, 6,250 and 12,500 steps."""
-    return {"env": env, "preset": "cpu", "total_env_steps": 12_500,
-            "report_steps": [2_500, 6_250, 12_500], "overrides": [], **extra}
+    """A study at the cpu preset's budget on ``env`` (`_cpu_budget`)."""
+    return {"env": env, "preset": "cpu", **_cpu_budget(env), "overrides": [], **extra}
 
 
 #: The prepared studies. Each is data: the env, the preset, the budget, the steps at which the
@@ -539,6 +545,8 @@ def main(argv: list[str] | None = None) -> int:
     spec = dict(STUDIES[args.study])
     if args.env:
         spec["env"] = args.env
+        if spec["preset"] == "cpu":  # the budget of the env's frame skip (its task table)
+            spec.update(_cpu_budget(args.env))
     name = args.name or (args.study if not args.env else
                          f"{args.study}_{args.env.replace(':', '-')}")
     out_dir = args.results_dir / name

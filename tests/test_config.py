@@ -19,6 +19,7 @@ from mspp_torchrl.config import (
     FIELDS,
     PRESETS,
     RESUMABLE_OVERRIDES,
+    TASK_SETTINGS,
     ConfigError,
     TrainConfig,
     component_kwargs,
@@ -92,6 +93,49 @@ def test_cli_overrides_win_over_the_preset_in_any_order():
     assert parse_overrides([]).from_pixels is False
     assert parse_overrides(["repeats=[1,3]"]).repeats == [1, 3]
     assert parse_overrides(["env=gym:HalfCheetah-v5"]).env == "gym:HalfCheetah-v5"
+
+
+def test_task_settings_apply_after_the_preset_and_lose_to_explicit_fields(tmp_path):
+    cheetah = "gym:HalfCheetah-v5"
+    for cfg in (make_config("cpu", env=cheetah), parse_overrides([f"env={cheetah}"]),
+                parse_overrides([f"env={cheetah}", "preset=cpu"]),
+                config_from_dict({"env": cheetah})):
+        assert (cfg.frame_skip, cfg.total_env_steps) == (4, 25_000)
+        assert cfg.batch_size == PRESETS["cpu"]["batch_size"]  # the rest is the preset's
+    # A field given explicitly wins, field by field, wherever it stands on the line.
+    cfg = parse_overrides(["frame_skip=8", f"env={cheetah}"])
+    assert (cfg.frame_skip, cfg.total_env_steps) == (8, 25_000)
+    assert make_config("cpu", env=cheetah, total_env_steps=100).frame_skip == 4
+    # Only the named preset's table, only the env named exactly.
+    assert make_config("paper", env=cheetah).frame_skip == PRESETS["paper"]["frame_skip"] == 2
+    assert make_config("debug", env=cheetah).total_env_steps == PRESETS["debug"]["total_env_steps"]
+    for env in ("gym:HalfCheetah-v4", "gym:Ant-v5", "dmc:cartpole-balance"):
+        assert make_config("cpu", env=env).frame_skip == 8
+    # A run resumes with the values it started with (a run from before the table keeps 8).
+    old = config_to_dict(make_config("cpu", env=cheetah, frame_skip=8, total_env_steps=12_500))
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    resumed = parse_overrides([f"resume={tmp_path}"])
+    assert (resumed.frame_skip, resumed.total_env_steps) == (8, 12_500)
+
+
+@pytest.mark.parametrize(("preset", "env"), [
+    (preset, env) for preset, table in TASK_SETTINGS.items() for env in table])
+def test_every_task_setting_is_valid_keeps_the_budget_and_is_documented(preset, env):
+    values = TASK_SETTINGS[preset][env]
+    assert preset in PRESETS and set(values) <= set(FIELDS)
+    cfg = make_config(preset, env=env)
+    validate_config(cfg, check_env=False)
+    # The same budget in simulator steps as the preset's on any other task.
+    base = PRESETS[preset]
+    assert (cfg.frame_skip * cfg.total_env_steps
+            == base["frame_skip"] * base["total_env_steps"])
+    # One row of the task table of docs/guides/presets.md names the entry and every value.
+    page = (ROOT / "docs" / "guides" / "presets.md").read_text()
+    rows = [line for line in page.splitlines()
+            if line.startswith(f"| `{preset}` | `{env}` |")]
+    assert len(rows) == 1, f"one row for {preset} / {env} in docs/guides/presets.md"
+    for name, value in values.items():
+        assert f"`{name}={value}`" in rows[0]
 
 
 def test_config_round_trips_through_a_dict():

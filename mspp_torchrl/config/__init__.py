@@ -7,8 +7,9 @@ overrides::
     mspp-train env=dmc:cartpole-balance algo=dreamer seed=3 preset=cpu total_env_steps=20000
 
 ``env=dmc:cartpole-balance`` needs no quoting: ``:`` and ``-`` are legal in an unquoted
-Hydra value. A preset (``paper``, ``cpu``, ``debug``; `PRESETS`) sets the fields it holds; every
-field given explicitly on the command line (or as a keyword of
+Hydra value. A preset (``paper``, ``cpu``, ``debug``; `PRESETS`) sets the fields it holds,
+then its per-task values for the env (`TASK_SETTINGS`: the ``cpu`` preset's frame skip 4 on
+HalfCheetah); every field given explicitly on the command line (or as a keyword of
 [`make_config`][mspp_torchrl.config.make_config]) wins over the preset, wherever it appears on the
 line. Without ``preset=`` the ``cpu`` preset runs, and the dataclass defaults (what
 ``mspp-train --help`` shows) are its values.
@@ -44,6 +45,7 @@ from mspp_torchrl.config.fields import (
     PRECISION_CHOICES,
     PRESETS,
     RESUMABLE_OVERRIDES,
+    TASK_SETTINGS,
     ConfigError,
     TrainConfig,
 )
@@ -70,6 +72,7 @@ __all__ = [
     "ConfigError",
     "TrainConfig",
     "RESUMABLE_OVERRIDES",
+    "TASK_SETTINGS",
     "check_components",
     "component_kwargs",
     "config_from_dict",

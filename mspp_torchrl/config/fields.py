@@ -31,6 +31,7 @@ __all__ = [
     "PRECISION_CHOICES",
     "PRESETS",
     "RESUMABLE_OVERRIDES",
+    "TASK_SETTINGS",
     "ConfigError",
     "TrainConfig",
 ]
@@ -145,12 +146,15 @@ class TrainConfig:
                                paper=True, cpu=False, debug=False)
     image_size: int = _field("Frame height and width (the world model needs 64).",
                              paper=64, at_least=16)
-    frame_skip: int = _field("Simulator steps per agent step (env action repeat).",
-                             paper=2, cpu=8, debug=8, at_least=1)
+    frame_skip: int = _field(
+        "Simulator steps per agent step (env action repeat); the cpu preset's task table "
+        "(TASK_SETTINGS) sets 4 for gym:HalfCheetah-v5.",
+        paper=2, cpu=8, debug=8, at_least=1)
     # -- budget and schedule (Algorithm 2) ------------------------------------------------
     total_env_steps: int = _field(
         "Training budget in agent steps of training episodes (seed episodes included, "
-        "evaluation episodes not). Training stops after the episode that reaches it.",
+        "evaluation episodes not). Training stops after the episode that reaches it. The cpu "
+        "preset's is 100k simulator steps on every task (25,000 on gym:HalfCheetah-v5).",
         paper=500_000, cpu=12_500, debug=750, at_least=1, resumable=True,
     )
     seed_episodes: int = _field("S: random-action episodes collected first.",
@@ -380,4 +384,28 @@ PRESETS: dict[str, dict[str, Any]] = {
 ``paper`` is the paper's setting (Sec. 4 and its reference code), ``cpu`` (the default) state
 observations sized for a 2-core CPU (100 episodes of cartpole-balance in about an hour),
 ``debug`` a few seconds; ``cpu`` and ``debug`` are layered on ``paper``.
+"""
+
+TASK_SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
+    "cpu": {
+        # The oracle planner (the true simulator as its model, the cpu preset's J, U, H) scores
+        # 6.9 at frame skip 8 and 1093.2 at frame skip 4 (docs/guides/presets.md, "Per-task
+        # settings"): 8 is too coarse a control rate for HalfCheetah. The budget stays 100k
+        # simulator steps.
+        "gym:HalfCheetah-v5": {"frame_skip": 4, "total_env_steps": 25_000},
+    },
+}
+"""Per-task values of a preset, ``{preset: {env: {field: value}}}``: applied after the preset,
+to the fields a run does not set itself, on the env named exactly (one recipe for every task;
+an entry only where a measurement shows the need, each in ``docs/guides/presets.md``).
+
+Examples:
+    >>> from mspp_torchrl.config import make_config
+    >>> cfg = make_config("cpu", env="gym:HalfCheetah-v5")
+    >>> cfg.frame_skip, cfg.total_env_steps, cfg.frame_skip * cfg.total_env_steps
+    (4, 25000, 100000)
+    >>> make_config("cpu", env="gym:HalfCheetah-v5", frame_skip=8).frame_skip  # explicit wins
+    8
+    >>> make_config("paper", env="gym:HalfCheetah-v5").frame_skip  # the cpu preset's table only
+    2
 """

@@ -24,6 +24,7 @@ from mspp_torchrl.config.fields import (
     FIELDS,
     PRESETS,
     RESUMABLE_OVERRIDES,
+    TASK_SETTINGS,
     ConfigError,
     TrainConfig,
 )
@@ -194,7 +195,9 @@ def _apply_preset(cfg: TrainConfig, explicit) -> TrainConfig:
     preset = cfg.preset
     if preset not in PRESETS:
         raise _fail("preset", preset, f"unknown preset; choose one of {', '.join(PRESETS)}")
-    values = {k: v for k, v in PRESETS[preset].items() if k not in explicit}
+    # The preset, then its per-task values for this env; explicit fields win over both.
+    values = {**PRESETS[preset], **TASK_SETTINGS.get(preset, {}).get(cfg.env, {})}
+    values = {k: v for k, v in values.items() if k not in explicit}
     values = {k: list(v) if isinstance(v, list) else v for k, v in values.items()}
     return dataclasses.replace(cfg, **values)
 
