@@ -73,6 +73,26 @@ def test_run_ablation_reproduces_the_runs_final_evaluation(diagnose, dreamer_run
 
 
 @pytest.mark.slow
+def test_run_ablation_of_a_single_pruning_agent_acts_as_it_was_trained(diagnose, tmp_path):
+    from mspp_torchrl.pipeline import train
+
+    cfg = make_config("debug", algo="dreamer", dreamer_repeat=2, eval_every=1000,
+                      eval_episodes=1, video=False, progress=False,
+                      runs_root=str(tmp_path), name="single2")
+    summary = train(cfg)
+    out = tmp_path / "diag.json"
+    assert diagnose.main(["run", str(tmp_path / "single2"), "--episodes", "1",
+                          "--contrast-episodes", "1", "--json", str(out)]) == 0
+    acting = json.loads(out.read_text())["acting"]
+    assert {"as trained", "actor i=2 alone", "actor i=2, every step"} <= set(acting)
+    # Agent i = 2 re-deciding every 2 agent steps is how the run acted: its own evaluation.
+    final = summary["final_eval"]["returns"]
+    assert acting["as trained"]["returns"] == acting["actor i=2 alone"]["returns"] == final
+    # Asked at every step instead, the same actor acts (and scores) differently.
+    assert acting["actor i=2, every step"]["returns"] != final
+
+
+@pytest.mark.slow
 def test_mspp_eval_matches_the_run_and_prints_the_references(dreamer_run, tmp_path, capsys):
     run_dir, summary = dreamer_run
     out = tmp_path / "eval.json"
