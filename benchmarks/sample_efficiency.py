@@ -50,7 +50,12 @@ from pathlib import Path
 import numpy as np
 
 from mspp_torchrl import reporting
-from mspp_torchrl.config import RESUMABLE_OVERRIDES, make_config
+from mspp_torchrl.config import (
+    RESUMABLE_OVERRIDES,
+    ConfigError,
+    config_to_dict,
+    parse_overrides,
+)
 from mspp_torchrl.precision import cpu_features, cpu_line
 
 #: The repository root: paths under it are written relative to it (the report, the command and
@@ -58,11 +63,23 @@ from mspp_torchrl.precision import cpu_features, cpu_line
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def _cpu_budget(env: str) -> dict:
-    """The cpu preset's budget on ``env`` (100k simulator steps: 12,500 agent steps at frame
-    skip 8, 25,000 at the frame skip 4 of its task table on HalfCheetah), the return reported
-    at a fifth, half and all of it."""
-    total = make_config("cpu", env=env).total_env_steps
+def _merge(overrides: list[str]) -> list[str]:
+    """``key=value`` overrides, a later one replacing an earlier one with the same key."""
+    merged: dict[str, str] = {}
+    for item in overrides:
+        key, sep, _ = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"override {item!r}: expected KEY=VALUE")
+        merged.pop(key, None)
+        merged[key] = item
+    return list(merged.values())
+
+
+def _cpu_budget(env: str, overrides: list[str] = ()) -> dict:
+    """The cpu preset's budget on ``env`` with ``overrides`` (without any, 100k simulator
+    steps: 12,500 agent steps at frame skip 8, 25,000 at the frame skip 4 of the preset's task
+    table on HalfCheetah), the return reported at a fifth, half and all of it."""
+    total = parse_overrides(_merge([f"env={env}", "preset=cpu", *overrides])).total_env_steps
     return {"total_env_steps": total, "report_steps": [total // 5, total // 2, total]}
 
 
@@ -224,6 +241,30 @@ def _status(run: Run) -> str:
     if (run.run_dir / "checkpoint.pt").is_file():
         return "resume"
     return "stale" if run.run_dir.exists() else "fresh"
+
+
+#: Fields in which a run's saved config may differ from the study's command: where the run
+#: lives, and what a resume may change.
+_NOT_COMPARED = {"name", "runs_root", "resume", *RESUMABLE_OVERRIDES}
+
+
+def settings_mismatch(run: Run) -> str | None:
+    """Where an existing run directory's ``config.json`` differs from what the study runs
+    (made before the study's settings changed, e.g. a task table entry), or None. Only a
+    run with a checkpoint or finished is compared (one without is moved aside anyway); such a
+    run stops the study before anything starts, and ``--report-only`` warns about it."""
+    path = run.run_dir / "config.json"
+    if _status(run) not in ("finished", "resume") or not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        return f"unreadable config.json ({err})"
+    wanted = config_to_dict(parse_overrides(run.overrides))
+    for key, value in wanted.items():
+        if key not in _NOT_COMPARED and key in saved and saved[key] != value:
+            return f"{key}={saved[key]!r} where the study runs {key}={value!r}"
+    return None
 
 
 def _command(run: Run, status: str) -> list[str]:
@@ -525,18 +566,6 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     return table
 
 
-def _merge(overrides: list[str]) -> list[str]:
-    """``key=value`` overrides, a later one replacing an earlier one with the same key."""
-    merged: dict[str, str] = {}
-    for item in overrides:
-        key, sep, _ = item.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"override {item!r}: expected KEY=VALUE")
-        merged.pop(key, None)
-        merged[key] = item
-    return list(merged.values())
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.workers < 1:
@@ -545,8 +574,13 @@ def main(argv: list[str] | None = None) -> int:
     spec = dict(STUDIES[args.study])
     if args.env:
         spec["env"] = args.env
-        if spec["preset"] == "cpu":  # the budget of the env's frame skip (its task table)
-            spec.update(_cpu_budget(args.env))
+    if spec["preset"] == "cpu":  # the budget at the env's frame skip (its task table, --)
+        try:
+            spec.update(_cpu_budget(spec["env"], [*spec["overrides"], *args.overrides]))
+        except ConfigError as err:
+            print(f"{err} (in the study's settings or the overrides after --)",
+                  file=sys.stderr)
+            return 2
     name = args.name or (args.study if not args.env else
                          f"{args.study}_{args.env.replace(':', '-')}")
     out_dir = args.results_dir / name
@@ -569,6 +603,13 @@ def main(argv: list[str] | None = None) -> int:
         for variant in chosen for seed in args.seeds
     ]
     command = display_command(list(argv if argv is not None else sys.argv[1:]))
+    mismatched = [(run, why) for run in runs if (why := settings_mismatch(run))]
+    for run, why in mismatched:
+        print(f"{display_path(run.run_dir)}: made with other settings than this study's: "
+              f"{why}; move it aside (or pass --name for a new study directory)",
+              file=sys.stderr)
+    if mismatched and not args.report_only:
+        return 2
     if args.dry_run:
         for run in _order(runs):
             print(f"{run.label} [{_status(run)}]: {shlex.join(_command(run, _status(run)))}")

@@ -51,6 +51,7 @@ from mspp_torchrl.config import (
     config_to_dict,
     help_text,
     parse_overrides,
+    task_settings_note,
     validate_config,
 )
 from mspp_torchrl.envs import episodes_end_early
@@ -246,6 +247,9 @@ def train(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
 def _train(cfg: TrainConfig, run_dir: Path, resuming: bool) -> dict[str, Any]:
     """[`train`][mspp_torchrl.pipeline.train] in a locked run directory."""
     print(f"mspp-train: run directory {run_dir}", file=sys.stderr, flush=True)
+    note = task_settings_note(cfg)
+    if note:  # a per-task value of the preset (docs/guides/presets.md, "Per-task settings")
+        print(f"mspp-train: {note}", file=sys.stderr, flush=True)
     seed_everything(cfg, resolve_device(cfg.device))
     run = build_run(cfg)  # after seeding: the initial weights depend on cfg.seed only
     optimizers = make_optimizers(run)

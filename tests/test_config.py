@@ -102,10 +102,12 @@ def test_task_settings_apply_after_the_preset_and_lose_to_explicit_fields(tmp_pa
                 config_from_dict({"env": cheetah})):
         assert (cfg.frame_skip, cfg.total_env_steps) == (4, 25_000)
         assert cfg.batch_size == PRESETS["cpu"]["batch_size"]  # the rest is the preset's
-    # A field given explicitly wins, field by field, wherever it stands on the line.
+    # A field given explicitly wins, wherever it stands on the line. The entry's budget counts
+    # agent steps of its frame skip: with another frame skip the preset's budget stands.
     cfg = parse_overrides(["frame_skip=8", f"env={cheetah}"])
-    assert (cfg.frame_skip, cfg.total_env_steps) == (8, 25_000)
-    assert make_config("cpu", env=cheetah, total_env_steps=100).frame_skip == 4
+    assert (cfg.frame_skip, cfg.total_env_steps) == (8, PRESETS["cpu"]["total_env_steps"])
+    cfg = make_config("cpu", env=cheetah, total_env_steps=100)
+    assert (cfg.frame_skip, cfg.total_env_steps) == (4, 100)
     # Only the named preset's table, only the env named exactly.
     assert make_config("paper", env=cheetah).frame_skip == PRESETS["paper"]["frame_skip"] == 2
     assert make_config("debug", env=cheetah).total_env_steps == PRESETS["debug"]["total_env_steps"]

@@ -206,3 +206,36 @@ def test_a_cpu_study_on_another_env_takes_that_tasks_budget(study, tmp_path, cap
             "--env", env, "--dry-run"]
     assert study.main(argv) == 0
     assert f" total_env_steps={total} " in capsys.readouterr().out
+
+
+def test_a_run_directory_made_with_other_settings_is_named_and_not_resumed(
+        study, tmp_path, capsys):
+    from mspp_torchrl.config import config_to_dict, parse_overrides
+
+    run = _run(study, tmp_path)
+    assert study.settings_mismatch(run) is None  # nothing there yet
+    run.run_dir.mkdir(parents=True)
+    (run.run_dir / "checkpoint.pt").write_bytes(b"x")
+    saved = config_to_dict(parse_overrides(run.overrides))
+    (run.run_dir / "config.json").write_text(json.dumps(saved))
+    assert study.settings_mismatch(run) is None  # the same settings: resumed
+    # Resumable fields (here the budget) may differ; a field of the run's identity may not.
+    (run.run_dir / "config.json").write_text(json.dumps({**saved, "total_env_steps": 7}))
+    assert study.settings_mismatch(run) is None
+    (run.run_dir / "config.json").write_text(json.dumps({**saved, "frame_skip": 2}))
+    assert study.settings_mismatch(run) == "frame_skip=2 where the study runs frame_skip=8"
+
+    # The study refuses to start before anything runs, naming the directory and the field.
+    cheetah = tmp_path / "halfcheetah" / "runs" / "mspp_seed0"
+    cheetah.mkdir(parents=True)
+    (cheetah / "checkpoint.pt").write_bytes(b"x")
+    old = config_to_dict(parse_overrides(["env=gym:HalfCheetah-v5", "frame_skip=8"]))
+    (cheetah / "config.json").write_text(json.dumps(old))
+    argv = ["--study", "halfcheetah", "--variants", "mspp", "--seeds", "0",
+            "--results-dir", str(tmp_path)]
+    assert study.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "mspp_seed0: made with other settings" in err
+    assert "frame_skip=8 where the study runs frame_skip=4" in err
+    assert not (tmp_path / "halfcheetah" / "logs").exists()  # nothing was started
+    assert (cheetah / "checkpoint.pt").read_bytes() == b"x"  # nor moved or overwritten

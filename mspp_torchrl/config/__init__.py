@@ -55,6 +55,7 @@ from mspp_torchrl.config.parsing import (
     default_run_name,
     make_config,
     parse_overrides,
+    task_settings_note,
 )
 from mspp_torchrl.config.text import fields_markdown, help_text
 from mspp_torchrl.config.validation import validate_config
@@ -82,5 +83,6 @@ __all__ = [
     "config_to_dict",
     "make_config",
     "parse_overrides",
+    "task_settings_note",
     "validate_config",
 ]

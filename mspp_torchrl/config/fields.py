@@ -106,7 +106,8 @@ class TrainConfig:
     """Every setting of a training run (see ``docs/guides/presets.md`` for the table).
 
     The defaults are the default preset's values (``cpu``): ``TrainConfig()`` is what
-    ``mspp-train`` runs without overrides.
+    ``mspp-train`` runs without overrides (on an env of the preset's task table,
+    `TASK_SETTINGS`, build it with ``make_config``, which applies the table).
     [`make_config`][mspp_torchrl.config.make_config] (and the command line) apply the named
     preset, then the explicit overrides. Each field's metadata holds its help text
     (``"help"``), its value in every preset (``"presets"``, for the fields the presets set)
@@ -396,16 +397,23 @@ TASK_SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 """Per-task values of a preset, ``{preset: {env: {field: value}}}``: applied after the preset,
-to the fields a run does not set itself, on the env named exactly (one recipe for every task;
-an entry only where a measurement shows the need, each in ``docs/guides/presets.md``).
+to the fields a run does not set itself, on the env named exactly (``gym:HalfCheetah-v4`` has
+no entry; one recipe for every task, an entry only where a measurement shows the need, each in
+``docs/guides/presets.md``). An entry's ``total_env_steps`` counts agent steps of its
+``frame_skip``, so it applies only where that frame skip does: with ``frame_skip`` given
+explicitly, the preset's budget stands. [`make_config`][mspp_torchrl.config.make_config], the
+command line and [`config_from_dict`][mspp_torchrl.config.config_from_dict] apply it;
+``TrainConfig(...)`` itself does not (its defaults are the ``cpu`` preset's on every env), nor
+does a resumed run (its saved values stand). Do not change it at run time.
 
 Examples:
     >>> from mspp_torchrl.config import make_config
     >>> cfg = make_config("cpu", env="gym:HalfCheetah-v5")
     >>> cfg.frame_skip, cfg.total_env_steps, cfg.frame_skip * cfg.total_env_steps
     (4, 25000, 100000)
-    >>> make_config("cpu", env="gym:HalfCheetah-v5", frame_skip=8).frame_skip  # explicit wins
-    8
+    >>> cfg = make_config("cpu", env="gym:HalfCheetah-v5", frame_skip=8)  # explicit wins
+    >>> cfg.frame_skip, cfg.total_env_steps  # and the preset's budget with it
+    (8, 12500)
     >>> make_config("paper", env="gym:HalfCheetah-v5").frame_skip  # the cpu preset's table only
     2
 """

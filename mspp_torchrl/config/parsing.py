@@ -30,7 +30,7 @@ from mspp_torchrl.config.fields import (
 )
 
 __all__ = ["config_from_dict", "config_to_dict", "default_run_name", "make_config",
-           "parse_overrides"]
+           "parse_overrides", "task_settings_note"]
 
 _CONFIG_NAME = "mspp_train"
 
@@ -195,8 +195,12 @@ def _apply_preset(cfg: TrainConfig, explicit) -> TrainConfig:
     preset = cfg.preset
     if preset not in PRESETS:
         raise _fail("preset", preset, f"unknown preset; choose one of {', '.join(PRESETS)}")
-    # The preset, then its per-task values for this env; explicit fields win over both.
-    values = {**PRESETS[preset], **TASK_SETTINGS.get(preset, {}).get(cfg.env, {})}
+    # The preset, then its per-task values for this env; explicit fields win over both. An
+    # entry's budget counts agent steps of its frame skip: it goes where that frame skip goes.
+    task = dict(TASK_SETTINGS.get(preset, {}).get(cfg.env, {}))
+    if "frame_skip" in explicit:
+        task.pop("total_env_steps", None)
+    values = {**PRESETS[preset], **task}
     values = {k: v for k, v in values.items() if k not in explicit}
     values = {k: list(v) if isinstance(v, list) else v for k, v in values.items()}
     return dataclasses.replace(cfg, **values)
@@ -312,3 +316,23 @@ def default_run_name(cfg: TrainConfig, now: str) -> str:
     env = cfg.env.replace(":", "-").replace(os.sep, "-")
     return f"{env}_{cfg.algo}_seed{cfg.seed}_{now}"
 
+
+
+def task_settings_note(cfg: TrainConfig) -> str | None:
+    """One line naming the preset's task settings (`TASK_SETTINGS`) that ``cfg`` runs with, or
+    None where it has no entry or departs from it (``mspp-train`` prints it at the start, so
+    that a run at another frame skip than the preset's says why).
+
+    Examples:
+        >>> task_settings_note(make_config("cpu", env="gym:HalfCheetah-v5"))
+        "the cpu preset's task settings for gym:HalfCheetah-v5: frame_skip=4 total_env_steps=25000"
+        >>> task_settings_note(make_config("cpu", env="gym:HalfCheetah-v5", frame_skip=8)) is None
+        True
+        >>> task_settings_note(make_config("cpu")) is None
+        True
+    """
+    task = TASK_SETTINGS.get(cfg.preset, {}).get(cfg.env, {})
+    if not task or any(getattr(cfg, name) != value for name, value in task.items()):
+        return None
+    values = " ".join(f"{name}={value}" for name, value in task.items())
+    return f"the {cfg.preset} preset's task settings for {cfg.env}: {values}"
