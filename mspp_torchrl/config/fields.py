@@ -390,7 +390,7 @@ observations sized for a 2-core CPU (100 episodes of cartpole-balance in about a
 TASK_SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
     "cpu": {
         # The oracle planner (the true simulator as its model, the cpu preset's J, U, H) scores
-        # 6.9 at frame skip 8 and 1093.2 at frame skip 4 (docs/guides/presets.md, "Per-task
+        # 6.9 at frame skip 8 and 810.1 at frame skip 4 (docs/guides/presets.md, "Per-task
         # settings"): 8 is too coarse a control rate for HalfCheetah. The budget stays 100k
         # simulator steps.
         "gym:HalfCheetah-v5": {"frame_skip": 4, "total_env_steps": 25_000},
