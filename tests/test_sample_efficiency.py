@@ -239,3 +239,11 @@ def test_a_run_directory_made_with_other_settings_is_named_and_not_resumed(
     assert "frame_skip=8 where the study runs frame_skip=4" in err
     assert not (tmp_path / "halfcheetah" / "logs").exists()  # nothing was started
     assert (cheetah / "checkpoint.pt").read_bytes() == b"x"  # nor moved or overwritten
+
+
+def test_a_bad_override_after_the_separator_exits_2_naming_it(study, tmp_path, capsys):
+    argv = ["--results-dir", str(tmp_path), "--study", "halfcheetah", "--dry-run",
+            "--", "total_env_steps=abc"]
+    assert study.main(argv) == 2
+    assert "total_env_steps='abc': expected an integer" in capsys.readouterr().err
+    assert not (tmp_path / "halfcheetah").exists()
