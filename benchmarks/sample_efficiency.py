@@ -78,7 +78,7 @@ def _merge(overrides: list[str]) -> list[str]:
 def _cpu_budget(env: str, overrides: list[str] = ()) -> dict:
     """The cpu preset's budget on ``env`` with ``overrides`` (without any, 100k simulator
     steps: 12,500 agent steps at frame skip 8, 25,000 at the frame skip 4 of the preset's task
-    table on HalfCheetah), the return reported at a fifth, half and all of it."""
+    table on HalfCheetah and Ant), the return reported at a fifth, half and all of it."""
     total = parse_overrides(_merge([f"env={env}", "preset=cpu", *overrides])).total_env_steps
     return {"total_env_steps": total, "report_steps": [total // 5, total // 2, total]}
 

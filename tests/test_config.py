@@ -111,7 +111,7 @@ def test_task_settings_apply_after_the_preset_and_lose_to_explicit_fields(tmp_pa
     # Only the named preset's table, only the env named exactly.
     assert make_config("paper", env=cheetah).frame_skip == PRESETS["paper"]["frame_skip"] == 2
     assert make_config("debug", env=cheetah).total_env_steps == PRESETS["debug"]["total_env_steps"]
-    for env in ("gym:HalfCheetah-v4", "gym:Ant-v5", "dmc:cartpole-balance"):
+    for env in ("gym:HalfCheetah-v4", "gym:Ant-v4", "dmc:hopper-hop", "dmc:cartpole-balance"):
         assert make_config("cpu", env=env).frame_skip == 8
     # A run resumes with the values it started with (a run from before the table keeps 8).
     old = config_to_dict(make_config("cpu", env=cheetah, frame_skip=8, total_env_steps=12_500))

@@ -194,12 +194,13 @@ def test_every_variant_of_a_prepared_study_is_a_valid_config(study, name):
             "mspp2": ("mspp", (1, 2)), "mspp3": ("mspp", (1, 2, 3)),
             "mspp4": ("mspp", (1, 2, 3, 4)), "single2": ("dreamer", (2,)),
             "single3": ("dreamer", (3,)), "single4": ("dreamer", (4,))}
-    if name == "halfcheetah":  # the cpu preset's task table: frame skip 4, the same budget
+    if name in ("halfcheetah", "ant"):  # the cpu preset's task table: frame skip 4, same budget
         assert (cfg.frame_skip, spec["total_env_steps"]) == (4, 25_000)
         assert spec["report_steps"] == [5_000, 12_500, 25_000]
 
 
 @pytest.mark.parametrize(("env", "total"), [("gym:HalfCheetah-v5", 25_000),
+                                            ("gym:Ant-v5", 25_000),
                                             ("dmc:walker-walk", 12_500)])
 def test_a_cpu_study_on_another_env_takes_that_tasks_budget(study, tmp_path, capsys, env, total):
     argv = ["--results-dir", str(tmp_path), "--variants", "mspp", "--seeds", "0",

@@ -9,7 +9,7 @@ overrides::
 ``env=dmc:cartpole-balance`` needs no quoting: ``:`` and ``-`` are legal in an unquoted
 Hydra value. A preset (``paper``, ``cpu``, ``debug``; `PRESETS`) sets the fields it holds,
 then its per-task values for the env (`TASK_SETTINGS`: the ``cpu`` preset's frame skip 4 on
-HalfCheetah); every field given explicitly on the command line (or as a keyword of
+HalfCheetah and Ant); every field given explicitly on the command line (or as a keyword of
 [`make_config`][mspp_torchrl.config.make_config]) wins over the preset, wherever it appears on the
 line. Without ``preset=`` the ``cpu`` preset runs, and the dataclass defaults (what
 ``mspp-train --help`` shows) are its values.

@@ -149,13 +149,14 @@ class TrainConfig:
                              paper=64, at_least=16)
     frame_skip: int = _field(
         "Simulator steps per agent step (env action repeat); the cpu preset's task table "
-        "(TASK_SETTINGS) sets 4 for gym:HalfCheetah-v5.",
+        "(TASK_SETTINGS) sets 4 for gym:HalfCheetah-v5 and gym:Ant-v5.",
         paper=2, cpu=8, debug=8, at_least=1)
     # -- budget and schedule (Algorithm 2) ------------------------------------------------
     total_env_steps: int = _field(
         "Training budget in agent steps of training episodes (seed episodes included, "
         "evaluation episodes not). Training stops after the episode that reaches it. The cpu "
-        "preset's is 100k simulator steps on every task (25,000 on gym:HalfCheetah-v5).",
+        "preset's is 100k simulator steps on every task (25,000 on gym:HalfCheetah-v5 and "
+        "gym:Ant-v5).",
         paper=500_000, cpu=12_500, debug=750, at_least=1, resumable=True,
     )
     seed_episodes: int = _field("S: random-action episodes collected first.",
@@ -394,6 +395,9 @@ TASK_SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
         # settings"): 8 is too coarse a control rate for HalfCheetah. The budget stays 100k
         # simulator steps.
         "gym:HalfCheetah-v5": {"frame_skip": 4, "total_env_steps": 25_000},
+        # Ant: the same oracle scores 230.6 at frame skip 8, below the zero action's 993.2, and
+        # 1033.3 at frame skip 4 (results/paper-tasks/): the finer control rate again.
+        "gym:Ant-v5": {"frame_skip": 4, "total_env_steps": 25_000},
     },
 }
 """Per-task values of a preset, ``{preset: {env: {field: value}}}``: applied after the preset,
