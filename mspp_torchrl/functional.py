@@ -13,6 +13,7 @@ def lambda_return(
     *,
     gamma: float,
     lmbda: float,
+    continuation: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """TD(lambda) targets ``V_lambda`` of paper Eq. 17-18 over a finite imagined horizon.
 
@@ -32,6 +33,10 @@ def lambda_return(
         gamma: discount factor in [0, 1].
         lmbda: lambda in [0, 1]; 0 gives one-step targets, 1 the discounted sum of rewards
             plus the discounted bootstrap value.
+        continuation: optional ``[..., T, 1]`` probabilities ``c(s_{t+1})`` that the episode
+            goes on after ``s_{t+1}`` (a world model's continuation head; DreamerV2): the
+            discount of step t becomes ``gamma * c(s_{t+1})``, so nothing after a terminal
+            latent counts. ``None`` is ``c = 1`` (the paper's Eq. 17-18).
 
     Returns:
         ``[..., T, 1]`` targets, ``V_lambda(s_t)`` at index t.
@@ -46,6 +51,10 @@ def lambda_return(
         >>> lambda_return(r, v, gamma=0.5, lmbda=0.5)  # V_1 = 2 + 10; V_0 = 1 + 0.5 (5 + 6)
         tensor([[ 6.5000],
                 [12.0000]])
+        >>> c = torch.tensor([[0.0], [1.0]])  # the episode ends at s_1: V_0 = r_0
+        >>> lambda_return(r, v, gamma=0.5, lmbda=0.5, continuation=c)
+        tensor([[ 1.],
+                [12.]])
     """
     if reward.shape != next_value.shape:
         raise ValueError(
@@ -61,6 +70,13 @@ def lambda_return(
     if not 0.0 <= lmbda <= 1.0:
         raise ValueError(f"lmbda must lie in [0, 1], got {lmbda!r}")
     horizon = reward.shape[-2]
+    if continuation is not None:
+        if continuation.shape != reward.shape:
+            raise ValueError(
+                f"continuation must have the shape of reward {tuple(reward.shape)}, got "
+                f"{tuple(continuation.shape)}"
+            )
+        return _lambda_return_continued(reward, next_value, gamma * continuation, lmbda)
     # Fold the (1 - lambda) bootstrap of every step in first: one fused op over the horizon.
     blended = reward + gamma * (1.0 - lmbda) * next_value
     targets = []
@@ -73,3 +89,19 @@ def lambda_return(
         targets.append(last)
     return torch.stack(targets[::-1], dim=-2)
 
+
+
+def _lambda_return_continued(reward: torch.Tensor, next_value: torch.Tensor,
+                             discount: torch.Tensor, lmbda: float) -> torch.Tensor:
+    """``lambda_return`` with a per-step discount ``[..., T, 1]``:
+    ``V_t = r_t + d_t ((1 - lmbda) v(s_{t+1}) + lmbda V_{t+1})``, ``V_T = v(s_T)``."""
+    blended = reward + discount * (1.0 - lmbda) * next_value
+    targets = []
+    last = next_value[..., -1, :]
+    for t in reversed(range(reward.shape[-2])):
+        if t == reward.shape[-2] - 1:
+            last = reward[..., t, :] + discount[..., t, :] * last
+        else:
+            last = blended[..., t, :] + discount[..., t, :] * lmbda * last
+        targets.append(last)
+    return torch.stack(targets[::-1], dim=-2)

@@ -366,8 +366,9 @@ def test_precision_auto_is_resolved_per_device_and_reaches_every_component():
 
 #: What every preset resolved to before the presets became complete data (issue 20): the
 #: redesign may not change a number. Changed since, with no effect on learning: video_size (new),
-#: video (debug: false), overlap_collection (new, off everywhere), dreamer_repeat (new, 1:
-#: Dreamer); and num_threads (cpu: 0, issue 21), which changes float rounding only.
+#: video (debug: false), overlap_collection and continue_head (new, off everywhere),
+#: dreamer_repeat (new, 1: Dreamer); and num_threads (cpu: 0, issue 21), which changes float
+#: rounding only.
 PRESET_VALUES = json.loads((ROOT / "tests" / "data" / "preset_values.json").read_text())
 
 

@@ -454,6 +454,9 @@ def test_only_deciding_actors_run_and_everything_equals_the_all_actors_path(
     for key in out["old"].keys():  # losses, returns, entropy and actor-health metrics
         assert check(out["new"][key], out["old"][key]), key
     for field in imag["old"]._fields:
+        if getattr(imag["old"], field) is None:  # continuation: no head in either model
+            assert getattr(imag["new"], field) is None, field
+            continue
         assert check(getattr(imag["new"], field), getattr(imag["old"], field)), field
     for (name, p_new), p_old in zip(new.named_parameters(), old.parameters()):
         assert check(p_new.grad, p_old.grad), name

@@ -25,6 +25,7 @@ COMPONENT_ARGUMENTS: dict[str, dict[str, tuple[str, ...]]] = {
     "world_model": {
         "state_dim": ("state_dim",), "belief_dim": ("belief_dim",),
         "hidden_dim": ("hidden_dim",), "embedding_dim": ("embedding_dim",),
+        "continue_head": ("continue_head",),
     },
     # mspp_torchrl.world_model.WorldModelLoss
     "world_model_loss": {

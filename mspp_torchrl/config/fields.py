@@ -201,6 +201,13 @@ class TrainConfig:
         "posterior is pulled to it); null: the plain KL of Eq. 1.",
         paper=None,
     )
+    continue_head: bool = _field(
+        "Also learn whether the episode goes on after each latent (DreamerV2's continuation "
+        "head, not in the paper) and weigh imagined and planned rewards by it, for tasks that "
+        "end early (Ant, Hopper falling); false: the paper's model, whose imagined episodes "
+        "never end.",
+        paper=False,
+    )
     model_lr: float = _field("Adam learning rate of the world model.", paper=1e-3, positive=True)
     # -- pruning agents (actor-critic in imagination) -------------------------------------
     repeats: list[int] = _field("I: the repeat i of each pruning agent (algo=mspp).",

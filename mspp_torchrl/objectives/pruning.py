@@ -52,7 +52,9 @@ class Imagination(NamedTuple):
     ``entropy`` the mean action entropy of each agent over its decision steps (differentiable
     when the loss has an entropy bonus) and ``health`` the ``[4, n_agents]`` actor-health
     means over decision steps: pre-tanh mean, pre-tanh std, ``|a|`` and the share of
-    saturated actions (``|a| > 0.99``).
+    saturated actions (``|a| > 0.99``). ``continuation`` (a world model with a continuation
+    head, else ``None``) holds ``c(s_1) .. c(s_H)``, the probability that the imagined episode
+    goes on after each new latent.
     """
 
     state: torch.Tensor
@@ -64,6 +66,7 @@ class Imagination(NamedTuple):
     decision: torch.Tensor
     entropy: torch.Tensor
     health: torch.Tensor | None = None
+    continuation: torch.Tensor | None = None
 
 
 class PruningActorsLoss(LossModule):
@@ -85,7 +88,12 @@ class PruningActorsLoss(LossModule):
       decision (Theorem 2, "leapfrog"); actor outputs at other steps receive zero gradient.
     - ``loss_value_<i>`` (Eq. 21): ``mean(0.5 * (v(s_tau) - sg(V_lambda(s_tau)))^2)`` for
       ``tau = 0 .. H-1`` on detached states.
-    - Detached metrics: ``imagined_return_<i>`` (mean ``V_lambda(s_0)``), ``entropy_<i>``
+    - For a world model with a continuation head (``RSSMWorldModel(continue_head=True)``, not
+      in the paper; DreamerV2's discount weighting): the targets discount step tau by
+      ``gamma * c(s_{tau+1})`` and both losses weigh step tau by ``c(s_1) ... c(s_tau)``
+      (detached), the probability that the imagined episode still runs there.
+    - Detached metrics: ``imagined_return_<i>`` (mean ``V_lambda(s_0)``), with a continuation
+      head ``imagined_alive_<i>`` (mean ``c(s_1) ... c(s_H)``), ``entropy_<i>``
       (mean entropy of the squashed action distribution at decision steps, one-sample
       estimate, [`squashed_entropy`][mspp_torchrl.objectives.squashed_entropy]) and the
       actor health at decision steps: ``actor_loc_<i>`` / ``actor_std_<i>`` (mean pre-tanh
@@ -372,6 +380,7 @@ class PruningActorsLoss(LossModule):
         decide_fn, heads_fn = self._step_functions()
 
         states, beliefs, actions, rewards, next_values, values = [s], [h], [], [], [], []
+        continuations = []
         entropy = torch.zeros(n, device=s.device)
         # Actor health at decision steps (detached sums; divided by the decision count below).
         health = torch.zeros(4, n, device=s.device)
@@ -403,7 +412,9 @@ class PruningActorsLoss(LossModule):
                                   else health.index_add(1, index, step))
                 # v(s_tau) on the detached state (regression input of Eq. 21), one step of the
                 # frozen prior, the mean reward and v(s_{tau+1}) of the new latent.
-                value, s, h, reward, next_value = heads_fn(s, h, action, prior_noise[:, :, tau])
+                value, s, h, reward, next_value, cont = heads_fn(s, h, action,
+                                                                 prior_noise[:, :, tau])
+                continuations.append(cont)
                 values.append(value)
                 rewards.append(reward)
                 next_values.append(next_value)
@@ -422,6 +433,7 @@ class PruningActorsLoss(LossModule):
             self.decision,
             entropy,
             health / count,
+            None if continuations[0] is None else torch.stack(continuations, dim=-2),
         )
 
     def _schedule(self, device: torch.device) -> list[tuple[slice | torch.Tensor | None,
@@ -473,7 +485,8 @@ class PruningActorsLoss(LossModule):
     def _heads(self, s: torch.Tensor, h: torch.Tensor, action: torch.Tensor,
                noise: torch.Tensor):
         """``v(sg(s_tau))``, the next latent ``s_{tau+1}, h_{tau+1}`` of the frozen prior, its
-        mean reward and its value with the value parameters held out (all float32)."""
+        mean reward, its value with the value parameters held out and its continuation
+        (``None`` without a continuation head; all float32)."""
         wm = self.world_model
         value = self.values(s.detach(), h.detach(), agent_dim=True).float()
         _, _, s, h = wm.prior_step(s, h, action, noise)
@@ -482,16 +495,28 @@ class PruningActorsLoss(LossModule):
         # one pass over the stacked [n, N, H] sequence (smaller buffers).
         reward = wm.reward(s, h).float()
         next_value = self.values(s, h, agent_dim=True, frozen=True).float()
-        return value, s, h, reward, next_value
+        # A model without a continuation head (or without the method: a look-alike with
+        # prior_step and reward only) imagines episodes that never end.
+        cont = wm.continuation(s, h) if hasattr(wm, "continuation") else None
+        return value, s, h, reward, next_value, None if cont is None else cont.float()
 
     def losses(self, imagination: Imagination) -> TensorDict:
         """``forward``'s output for an [`Imagination`][mspp_torchrl.objectives.Imagination]."""
         # Targets from the mean rewards and v(s_1..s_H): gradients reach the states (Dreamer's
         # actor gradient through the dynamics) but not the value parameters.
+        cont = imagination.continuation
         target = lambda_return(
-            imagination.reward, imagination.next_value, gamma=self.gamma, lmbda=self.lmbda
+            imagination.reward, imagination.next_value, gamma=self.gamma, lmbda=self.lmbda,
+            continuation=cont,
         )
-        actor_loss = -target.mean(dim=(1, 2, 3))  # Eq. 20, one entry per agent
+        if cont is None:
+            actor_loss = -target.mean(dim=(1, 2, 3))  # Eq. 20, one entry per agent
+        else:
+            # With a continuation head (DreamerV2): step tau counts with the probability that
+            # the imagined episode is still running at s_tau, c(s_1) ... c(s_tau) (detached).
+            alive = torch.cat([torch.ones_like(cont[:, :, :1]),
+                               cont[:, :, :-1].detach().cumprod(dim=2)], dim=2)
+            actor_loss = -(alive * target).mean(dim=(1, 2, 3))
         if self.return_norm:
             # Deviation (DreamerV3): divide the objective by max(1, S), S an EMA of the 5-95
             # percentile range of the targets, so the entropy weight does not depend on the
@@ -509,7 +534,10 @@ class PruningActorsLoss(LossModule):
         if self.entropy_coef > 0:  # deviation: entropy bonus (docs/deviations.md)
             actor_loss = actor_loss - self.entropy_coef * imagination.entropy
         value = imagination.value
-        value_loss = (0.5 * (value - target.detach()).pow(2)).mean(dim=(1, 2, 3))  # Eq. 21
+        value_loss = 0.5 * (value - target.detach()).pow(2)  # Eq. 21
+        if cont is not None:
+            value_loss = alive * value_loss
+        value_loss = value_loss.mean(dim=(1, 2, 3))
         imagined_return = target[:, :, 0].detach().mean(dim=(1, 2))
         out = {}
         for k, r in enumerate(self.repeats):
@@ -517,6 +545,8 @@ class PruningActorsLoss(LossModule):
             out[f"loss_value_{r}"] = value_loss[k]
             out[f"imagined_return_{r}"] = imagined_return[k]
             out[f"entropy_{r}"] = imagination.entropy[k].detach()
+            if cont is not None:  # the chance an imagined episode runs to the horizon
+                out[f"imagined_alive_{r}"] = cont[k].detach().prod(dim=-2).mean()
             if imagination.health is not None:
                 for name, row in zip(HEALTH_METRICS, imagination.health):
                     out[f"{name}_{r}"] = row[k]

@@ -54,7 +54,10 @@ class MSPPPlanner(MPCPlannerBase):
     * every candidate is rolled through the prior and scored by
       ``R = sum_{tau=1..H} discount^(tau-1) r(s_tau, h_tau)`` with the reward head's *mean*
       (lines 7, 13; ``discount=1`` is the paper's plain sum), plus
-      ``discount^H value_fn(s_H, h_H)`` when a ``value_fn`` is given;
+      ``discount^H value_fn(s_H, h_H)`` when a ``value_fn`` is given; for a world model with a
+      continuation head (not in the paper) each reward and the terminal value are weighed by
+      the probability that the imagined episode has not ended before them
+      ([`rollout`][mspp_torchrl.world_model.rollout.rollout]);
     * the top K (line 16) refit the diagonal Gaussian: mu their mean (line 17), sigma their
       standard deviation with the 1/(K-1) normalisation (lines 18-19), clamped to
       ``[min_std, max_std]``; with ``smoothing`` alpha < 1 (Eq. 29) the refit is blended with
@@ -355,24 +358,17 @@ class MSPPPlanner(MPCPlannerBase):
             )
         return loc, scale
 
-    def terminal_value(self, total: torch.Tensor, state: torch.Tensor,
-                       belief: torch.Tensor) -> torch.Tensor:
-        """``total + discount^H value_fn(s_H, h_H)`` (``total`` without a ``value_fn``)."""
-        if self.value_fn is None:
-            return total
-        value = self.value_fn(state, belief).reshape(-1)
-        return total + self.discount**self.planning_horizon * value
-
     def score(self, s0: torch.Tensor, h0: torch.Tensor, actions: torch.Tensor,
               sample: bool) -> torch.Tensor:
         """Scores ``[H, N, C, A]`` action sequences from ``[N, dim]`` latents: ``[N, C]``."""
         horizon, n, cands, adim = actions.shape
         model = self.fused if self.fused is not None else PriorStep(
             self.world_model, precision=self.precision)
-        total, state, belief = rollout(
+        total, _, _ = rollout(
             model.step_fn(sample=sample), repeat_rows(s0, cands), repeat_rows(h0, cands),
-            horizon, actions.reshape(horizon, n * cands, adim), discount=self.discount)
-        return self.terminal_value(total, state, belief).view(n, cands)
+            horizon, actions.reshape(horizon, n * cands, adim), discount=self.discount,
+            value_fn=self.value_fn)
+        return total.view(n, cands)
 
     # ----------------------------------------------------------------------------------------
     # Algorithm 1

@@ -64,7 +64,7 @@ class Proposal(abc.ABC):
     from the planner: its sizes (``planning_horizon``,
     ``num_candidates``, ``action_dim``), ``clip``, the agents (``actors``, ``agent_params``,
     ``agent_of_candidate``, ``n_agents``) and, to score while rolling out, ``world_model``,
-    ``sample_prior``, ``discount``, ``precision`` and ``terminal_value``.
+    ``sample_prior``, ``discount``, ``precision`` and ``value_fn``.
 
     Attributes:
         name: the key in ``PROPOSALS``.
@@ -198,9 +198,10 @@ class AgentRolloutProposal(Proposal):
 
         step = PriorStep(planner.world_model, precision=planner.precision).step_fn(
             sample=planner.sample_prior)
-        total, state, belief = rollout(step, repeat_rows(s0, cands), repeat_rows(h0, cands),
-                                       planner.planning_horizon, act, discount=planner.discount)
-        returns = planner.terminal_value(total, state, belief).view(n, cands)
+        total, _, _ = rollout(step, repeat_rows(s0, cands), repeat_rows(h0, cands),
+                              planner.planning_horizon, act, discount=planner.discount,
+                              value_fn=planner.value_fn)
+        returns = total.view(n, cands)
         return Candidates(torch.stack(actions).view(planner.planning_horizon, n, cands, adim),
                           self.agent_labels(planner, n, s0.dtype), returns)
 

@@ -2,7 +2,12 @@
 
 from mspp_torchrl.world_model.env import RSSMWorldModelEnv
 from mspp_torchrl.world_model.loss import WorldModelLoss, gaussian_kl
-from mspp_torchrl.world_model.networks import RewardHead, StateDecoder, StateEncoder
+from mspp_torchrl.world_model.networks import (
+    ContinueHead,
+    RewardHead,
+    StateDecoder,
+    StateEncoder,
+)
 from mspp_torchrl.world_model.rssm import Posterior, RSSMWorldModel, preprocess_pixels
 
 __all__ = [
@@ -10,6 +15,7 @@ __all__ = [
     "RSSMWorldModelEnv",
     "WorldModelLoss",
     "Posterior",
+    "ContinueHead",
     "RewardHead",
     "StateDecoder",
     "StateEncoder",

@@ -21,7 +21,9 @@ class RSSMWorldModelEnv(ModelBasedEnvBase):
     a training batch, any batch shape: the env is batch-unlocked); ``reset()`` without a
     tensordict (or an empty one) starts from the zero latent. A ``td`` with a ``state`` or
     ``belief`` of another last dim, with only one of them, or with other entries but neither
-    is an error naming the key (and both shapes). Imagined episodes never terminate.
+    is an error naming the key (and both shapes). Imagined episodes never terminate, also for a
+    model with a continuation head: the env reports rewards only, and the planners and
+    ``PruningActorsLoss`` do the weighting by ``world_model.continuation``.
 
     As every TorchRL env, ``reset(td)`` and ``rollout(..., tensordict=td)`` write into ``td``
     (``done``/``terminated``, ``action``, ``next``): pass

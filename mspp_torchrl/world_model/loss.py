@@ -8,6 +8,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
+from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
 from mspp_torchrl.arguments import check_number, with_defaults
@@ -60,7 +61,11 @@ class WorldModelLoss(LossModule):
       observation's dims (unit-variance Gaussian NLL up to a constant),
     - ``loss_model_reward``: ``0.5 * (r_{t+1} - reward(s_{t+1}, h_{t+1}))^2``,
     - ``loss_model_kl``: ``max(KL(q(s_{t+1}) || p(s_{t+1})), free_nats)``, the KL summed over the
-      state dims and clipped per step before the mean (as the paper's reference code does).
+      state dims and clipped per step before the mean (as the paper's reference code does),
+    - ``loss_model_continue``, only for a model with a continuation head (``continue_head=True``,
+      not in the paper): the Bernoulli NLL of ``c_{t+1} = 1 - terminated_{t+1}`` under
+      ``continuation(s_{t+1}, h_{t+1})`` (``("next", "terminated")``; a time-limit end,
+      ``truncated``, is not an end of the task and keeps ``c = 1``).
 
     The output also holds the unclipped ``kl`` as a detached metric. The detached posterior
     latents are written into the input tensordict at ``("next", state)`` and
@@ -77,6 +82,7 @@ class WorldModelLoss(LossModule):
             learns to predict the posterior faster than the posterior is pulled to the prior.
         reward_scale: weight of the reward term.
         reco_scale: weight of the reconstruction term.
+        continue_scale: weight of the continuation term (read only with a continuation head).
         observation_key: observation entry; ``"pixels"`` for pixel models and
             ``"observation"`` otherwise when ``None``.
         precision: ``"fp32"`` or ``"bf16"``: with ``"bf16"`` the encoder, the filtering
@@ -135,6 +141,8 @@ class WorldModelLoss(LossModule):
             state: where the posterior state is written under ``"next"``.
             belief: where the posterior belief is written under ``"next"``.
             is_init: the episode-start flag (TorchRL's ``InitTracker``), read when present.
+            terminated: the termination flag under ``"next"``, read by a model with a
+                continuation head.
         """
 
         observation: NestedKey | None = None
@@ -143,6 +151,7 @@ class WorldModelLoss(LossModule):
         state: NestedKey = "state"
         belief: NestedKey = "belief"
         is_init: NestedKey = "is_init"
+        terminated: NestedKey = "terminated"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -156,13 +165,14 @@ class WorldModelLoss(LossModule):
         kl_balance: float | None = None,
         reward_scale: float = 1.0,
         reco_scale: float = 1.0,
+        continue_scale: float = 1.0,
         observation_key: NestedKey | None = None,
         precision: str = "fp32",
     ):
         super().__init__()
         self.check_arguments(free_nats=free_nats, kl_scale=kl_scale, kl_balance=kl_balance,
                              reward_scale=reward_scale, reco_scale=reco_scale,
-                             precision=precision)
+                             continue_scale=continue_scale, precision=precision)
         self.precision = precision
         self.world_model = world_model
         self.free_nats = float(free_nats)
@@ -170,6 +180,7 @@ class WorldModelLoss(LossModule):
         self.kl_balance = None if kl_balance is None else float(kl_balance)
         self.reward_scale = reward_scale
         self.reco_scale = reco_scale
+        self.continue_scale = continue_scale
         if observation_key is None:
             observation_key = "pixels" if world_model.from_pixels else "observation"
         self.set_keys(observation=observation_key)
@@ -180,8 +191,8 @@ class WorldModelLoss(LossModule):
 
         Args:
             **kwargs: any of ``free_nats`` (finite, >= 0), ``kl_scale`` (finite, >= 0),
-                ``kl_balance`` (``None`` or in (0, 1)), ``reward_scale`` and ``reco_scale``
-                (finite, > 0), ``precision`` (see
+                ``kl_balance`` (``None`` or in (0, 1)), ``reward_scale``, ``reco_scale`` and
+                ``continue_scale`` (finite, > 0), ``precision`` (see
                 [`check_precision`][mspp_torchrl.precision.check_precision]); the others take
                 the constructor's defaults.
 
@@ -202,6 +213,7 @@ class WorldModelLoss(LossModule):
         check_number("kl_balance", args["kl_balance"], above=0, below=1, optional=True)
         check_number("reward_scale", args["reward_scale"], above=0)
         check_number("reco_scale", args["reco_scale"], above=0)
+        check_number("continue_scale", args["continue_scale"], above=0)
         check_precision(args["precision"])
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -263,6 +275,8 @@ class WorldModelLoss(LossModule):
             post = wm.observe(wm.embed(frames), action, **restarts)
             decoded = wm.decode(post.state, post.belief).float()
             predicted_reward = wm.reward(post.state, post.belief).float()
+            head = getattr(wm, "continue_head", None)
+            continue_logit = None if head is None else head(post.state, post.belief).float()
 
         # Reconstruction: NLL of o_{t+1} under N(decoder(s, h), I), summed over obs dims only.
         target = frames.narrow(time_dim, 1, frames.shape[time_dim] - 1)
@@ -288,14 +302,19 @@ class WorldModelLoss(LossModule):
             kl_clipped = 2 * (a * to_prior.clamp_min(self.free_nats)
                               + (1 - a) * to_post.clamp_min(self.free_nats))
 
+        out = {
+            "loss_model_reco": self.reco_scale * reco.mean(),
+            "loss_model_reward": self.reward_scale * reward_nll.mean(),
+            "loss_model_kl": self.kl_scale * kl_clipped.mean(),
+            "kl": kl.mean().detach(),
+        }
+        if continue_logit is not None:
+            # Continuation: NLL of c_{t+1} = 1 - terminated_{t+1} under Bernoulli(sigmoid(logit)).
+            terminated = tensordict["next", keys.terminated]
+            target = 1.0 - terminated.reshape(continue_logit.shape).float()
+            out["loss_model_continue"] = self.continue_scale * F.binary_cross_entropy_with_logits(
+                continue_logit, target)
+
         tensordict.set(("next", keys.state), post.state.detach())
         tensordict.set(("next", keys.belief), post.belief.detach())
-        return TensorDict(
-            {
-                "loss_model_reco": self.reco_scale * reco.mean(),
-                "loss_model_reward": self.reward_scale * reward_nll.mean(),
-                "loss_model_kl": self.kl_scale * kl_clipped.mean(),
-                "kl": kl.mean().detach(),
-            },
-            batch_size=[],
-        )
+        return TensorDict(out, batch_size=[])

@@ -1,4 +1,5 @@
-"""Small networks of the world model: MLP encoder/decoder for state observations, reward head.
+"""Small networks of the world model: MLP encoder/decoder for state observations, reward and
+continuation heads.
 
 Pixel observations use TorchRL's own `ObsEncoder` /
 `ObsDecoder` (the PlaNet/Dreamer-v1 convolutional pair); state
@@ -101,6 +102,34 @@ class RewardHead(nn.Module):
     Examples:
         >>> head = RewardHead(3, 4, hidden_dim=8)
         >>> head(torch.zeros(6, 3), torch.zeros(6, 4)).shape
+        torch.Size([6, 1])
+    """
+
+    def __init__(self, state_dim: int, belief_dim: int, *, hidden_dim: int, layers: int = 2):
+        super().__init__()
+        self.net = mlp(state_dim + belief_dim, 1, hidden=hidden_dim, layers=layers)
+
+    def forward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([state, belief], dim=-1))
+
+
+class ContinueHead(nn.Module):
+    """Logit of the Bernoulli continuation model p(c_t = 1 | s_t, h_t) (DreamerV2's discount
+    predictor; not in the paper, which has no model of episode ends).
+
+    ``c_t = 0`` marks a terminal latent: the episode ended on the transition into it (its
+    reward is still earned, nothing after it is). The planners and the imagined returns weigh
+    every later reward by the probability that the imagined episode is still running.
+
+    Args:
+        state_dim: size of the stochastic state.
+        belief_dim: size of the deterministic belief.
+        hidden_dim: width of the hidden layers.
+        layers: number of hidden layers.
+
+    Examples:
+        >>> head = ContinueHead(3, 4, hidden_dim=8)
+        >>> head(torch.zeros(6, 3), torch.zeros(6, 4)).shape  # logits
         torch.Size([6, 1])
     """
 

@@ -2,7 +2,9 @@
 
 [`rollout`][mspp_torchrl.world_model.rollout.rollout] rolls H steps of the prior
 ``s_{t+1} ~ p(s | h_{t+1})``, ``h_{t+1} = GRU(h_t, s_t, a_t)`` from start latents and sums the
-reward head's mean rewards with a per-step discount. Where the actions come from is the
+reward head's mean rewards with a per-step discount (each weighed by the probability that the
+imagined episode has not ended before it, for a model with a continuation head), plus an
+optional terminal value. Where the actions come from is the
 caller's: a fixed ``[H, rows, A]`` sequence (the planner's candidates) or a function of the
 step and the latent reached (a policy rolled out, e.g. the pruning agents of the planner's
 iteration 0). A step is one of two implementations with the same maths:
@@ -31,9 +33,10 @@ from mspp_torchrl.precision import autocast, check_precision, compute_dtype, may
 
 __all__ = ["FusedRSSM", "PriorStep", "StepFn", "make_step", "repeat_rows", "rollout"]
 
-#: One transition of a rollout: ``(state, belief, action) -> (state, belief, reward [rows])``.
-StepFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor],
-                  tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+#: One transition of a rollout: ``(state, belief, action) -> (state, belief, reward [rows])``,
+#: or ``(state, belief, reward, continuation [rows])`` for a model with a continuation head
+#: (the probability that the episode goes on after the new latent).
+StepFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.Tensor, ...]]
 
 
 def repeat_rows(x: torch.Tensor, count: int) -> torch.Tensor:
@@ -58,8 +61,15 @@ def rollout(
     act: torch.Tensor | Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor],
     *,
     discount: float = 1.0,
+    value_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``sum_{t<H} discount^t r(s_{t+1}, h_{t+1})`` of one rollout per row (no gradients).
+
+    With a step that returns continuations ``c_{t+1}`` (a model with a continuation head) the
+    reward after step t is weighed by ``alive_t = c_1 ... c_t`` (the probability that the
+    episode has not ended before it: the reward of the transition into a terminal latent is
+    still earned), and a terminal value ``discount^H alive_H value_fn(s_H, h_H)`` is added
+    when ``value_fn`` is given (``alive_H = 1`` without continuations).
 
     Args:
         step: the transition (from [`make_step`][mspp_torchrl.world_model.rollout.make_step]).
@@ -69,6 +79,8 @@ def rollout(
         act: the actions, ``[H, rows, A]``, or ``act(t, state, belief) -> [rows, A]`` called
             at every step with the latent reached.
         discount: weight ``discount^t`` of the reward after step t.
+        value_fn: optional terminal value ``value_fn(state, belief) -> [rows, 1]`` at the
+            last latent.
 
     Returns:
         ``(total [rows], last_state, last_belief)``.
@@ -88,11 +100,20 @@ def rollout(
     """
     total = state.new_zeros(state.shape[0])
     weight = 1.0
+    alive = None  # c_1 ... c_t: stays None for a model without continuations
     for t in range(horizon):
         action = act[t] if isinstance(act, torch.Tensor) else act(t, state, belief)
-        state, belief, reward = step(state, belief, action)
-        total.add_(reward, alpha=weight)
+        state, belief, reward, *cont = step(state, belief, action)
+        if alive is None:
+            total.add_(reward, alpha=weight)
+        else:
+            total.addcmul_(alive, reward, value=weight)
+        if cont:
+            alive = cont[0].clone() if alive is None else alive.mul_(cont[0])
         weight *= discount
+    if value_fn is not None:
+        value = value_fn(state, belief).reshape(-1).to(total.dtype)
+        total = total + discount**horizon * (value if alive is None else alive * value)
     return total, state, belief
 
 
@@ -138,11 +159,13 @@ class PriorStep:
     """One rollout step through the model's own ``prior_step`` and ``reward``.
 
     Under autocast for ``precision="bf16"``; the latents and rewards it returns are float32
-    (float64 stays float64: the true simulator of ``mspp_torchrl.diagnostics``).
+    (float64 stays float64: the true simulator of ``mspp_torchrl.diagnostics``). A model with a
+    continuation head (``continuation(state, belief)`` not ``None``) also returns the
+    continuation of each new latent.
 
     Args:
         world_model: a model with ``prior_step(state, belief, action, noise)`` and
-            ``reward(state, belief)``.
+            ``reward(state, belief)``, optionally ``continuation(state, belief)``.
         precision: ``"fp32"`` or ``"bf16"``.
 
     Examples:
@@ -162,6 +185,7 @@ class PriorStep:
     def step_fn(self, *, sample: bool) -> StepFn:
         """The step; ``sample=False`` follows the prior mean (zero state noise)."""
         wm, precision = self.world_model, self.precision
+        continues = getattr(wm, "continue_head", None) is not None
 
         def step(state, belief, action):
             # s_{t+1} ~ p(s | s_t, a_t) (prior_step draws the noise when it is None); then the
@@ -171,7 +195,9 @@ class PriorStep:
                 _, _, state, belief = wm.prior_step(state, belief, action, noise)
                 state, belief = _full(state), _full(belief)
                 reward = _full(wm.reward(state, belief)).reshape(-1)
-            return state, belief, reward
+                if not continues:
+                    return state, belief, reward
+                return state, belief, reward, _full(wm.continuation(state, belief)).reshape(-1)
 
         return step
 
@@ -305,6 +331,11 @@ class FusedRSSM:
         net = getattr(getattr(wm, "reward_head", None), "net", None)
         if not isinstance(net, nn.Sequential) or _linears(net) is None:
             return None
+        if wm.continue_head is not None and (
+            not isinstance(getattr(wm.continue_head, "net", None), nn.Sequential)
+            or _linears(wm.continue_head.net) is None
+        ):
+            return None
         return cls(wm, precision=precision, compile=compile)
 
     def weights(self, sdim: int) -> tuple[torch.Tensor, ...]:
@@ -328,6 +359,16 @@ class FusedRSSM:
         dtype = compute_dtype(self.precision)
         return tuple(w.to(dtype) for w in out)
 
+    def continue_weights(self) -> tuple[torch.Tensor, ...] | None:
+        """The continuation head's ``(bias, weight^T)`` pairs in the compute dtype, ``None``
+        for a model without one."""
+        head = self.world_model.continue_head
+        if head is None:
+            return None
+        dtype = compute_dtype(self.precision)
+        return tuple(w.to(dtype) for layer in _linears(head.net)
+                     for w in (layer.bias, layer.weight.t()))
+
     def step_fn(self, *, sample: bool) -> StepFn:
         """The fused step, with the model's weights read (or cast, for bf16) once, now.
 
@@ -338,11 +379,17 @@ class FusedRSSM:
         scale_lb = self.world_model.prior.rnn_to_prior_projector[3].scale_lb
         sdim = self.world_model.state_dim
         weights = self.weights(sdim)
+        cont = self.continue_weights()
 
         def step(state, belief, action):
             noise = torch.randn(state.shape[0], sdim, dtype=state.dtype,
                                 device=state.device) if sample else None
-            return self._step(state, belief, action, noise, weights, scale_lb)
+            out = self._step(state, belief, action, noise, weights, scale_lb)
+            if cont is None:
+                return out
+            state, belief, reward = out
+            logit = _mlp(torch.cat([state, belief], -1), cont)
+            return state, belief, reward, logit.sigmoid_().view(-1)
 
         return step
 
@@ -411,9 +458,15 @@ def _fused_step(state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor,
     else:
         state = mean
     # Reward head: mean of p(r | s, h).
-    z = torch.cat([state, belief], -1)
-    for i in range(0, len(reward) - 2, 2):
-        z = _fast_elu(mm(reward[i], z, reward[i + 1]))
-    return state, belief, mm(reward[-2], z, reward[-1]).view(-1)
+    return state, belief, _mlp(torch.cat([state, belief], -1), reward).view(-1)
+
+
+def _mlp(z: torch.Tensor, layers: tuple[torch.Tensor, ...] | list[torch.Tensor]) -> torch.Tensor:
+    """A Linear-ELU-...-Linear head on ``z`` from its ``(bias, weight^T)`` pairs (products in
+    the weights' dtype, the output float32)."""
+    dtype = layers[1].dtype
+    for i in range(0, len(layers) - 2, 2):
+        z = _fast_elu(torch.addmm(layers[i], z.to(dtype), layers[i + 1]).float())
+    return torch.addmm(layers[-2], z.to(dtype), layers[-1]).float()
 
 

@@ -18,7 +18,12 @@ from torch.nn import functional as F
 from torchrl.data import Bounded
 from torchrl.modules import ObsDecoder, ObsEncoder, RSSMPosterior, RSSMPrior
 
-from mspp_torchrl.world_model.networks import RewardHead, StateDecoder, StateEncoder
+from mspp_torchrl.world_model.networks import (
+    ContinueHead,
+    RewardHead,
+    StateDecoder,
+    StateEncoder,
+)
 
 __all__ = ["RSSMWorldModel", "Posterior", "preprocess_pixels"]
 
@@ -87,7 +92,8 @@ def _flat(x: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
 
 
 class RSSMWorldModel(nn.Module):
-    """Recurrent state-space model with encoder, decoder and reward head.
+    """Recurrent state-space model with encoder, decoder, reward head and, optionally, a
+    continuation head.
 
     Pixel observations (``obs_shape == (3, 64, 64)``, uint8) use TorchRL's convolutional
     ``ObsEncoder``/``ObsDecoder`` and are preprocessed to ``bit_depth`` bits inside the model,
@@ -103,6 +109,12 @@ class RSSMWorldModel(nn.Module):
         min_std: lower bound of the prior/posterior standard deviations (0.1).
         bit_depth: pixel bit depth (5).
         mlp_layers: hidden layers of the state encoder/decoder and of the reward head.
+        continue_head: also learn p(c | s, h), whether the episode goes on after a latent
+            ([`ContinueHead`][mspp_torchrl.world_model.ContinueHead]; DreamerV2's discount
+            predictor, not in the paper). For tasks that end early (Gymnasium's Ant and Hopper
+            fall): without it, imagination and planning cannot tell that a fall ends the
+            rewards. ``False`` builds the paper's model, with the same parameters and random
+            draws as before the option existed.
 
     Raises:
         ValueError: for an observation shape that is neither a vector nor 3x64x64, or a
@@ -132,6 +144,7 @@ class RSSMWorldModel(nn.Module):
         min_std: float = 0.1,
         bit_depth: int = 5,
         mlp_layers: int = 2,
+        continue_head: bool = False,
     ):
         super().__init__()
         obs_shape = tuple(int(s) for s in obs_shape)
@@ -202,6 +215,13 @@ class RSSMWorldModel(nn.Module):
         self.reward_head = RewardHead(
             state_dim, belief_dim, hidden_dim=hidden_dim, layers=mlp_layers
         )
+        if not isinstance(continue_head, bool):
+            raise ValueError(f"continue_head must be a bool, got {continue_head!r}")
+        # Built last: without it, every other parameter draws what it drew before.
+        self.continue_head = (
+            ContinueHead(state_dim, belief_dim, hidden_dim=hidden_dim, layers=mlp_layers)
+            if continue_head else None
+        )
 
     # ----------------------------------------------------------------------------------------
     # Observations
@@ -240,6 +260,21 @@ class RSSMWorldModel(nn.Module):
     def reward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
         """Mean predicted reward ``[*batch, 1]``."""
         return self.reward_head(state, belief)
+
+    def continuation(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor | None:
+        """Probability ``[*batch, 1]`` that the episode goes on after the latent; ``None``
+        without a continuation head (the paper's model: episodes never end in imagination).
+
+        Examples:
+            >>> wm = RSSMWorldModel(obs_shape=(3,), action_dim=1, state_dim=2, belief_dim=4,
+            ...                     hidden_dim=8, embedding_dim=8, continue_head=True)
+            >>> c = wm.continuation(torch.zeros(5, 2), torch.zeros(5, 4))
+            >>> c.shape, bool(((c > 0) & (c < 1)).all())
+            (torch.Size([5, 1]), True)
+        """
+        if self.continue_head is None:
+            return None
+        return torch.sigmoid(self.continue_head(state, belief))
 
     # ----------------------------------------------------------------------------------------
     # Transitions
