@@ -125,6 +125,22 @@ def test_rollout_weighs_each_reward_by_the_chance_the_episode_still_runs():
     assert torch.allclose(total, torch.tensor([2.75, 2.75]))
 
 
+def test_in_bf16_the_fused_and_plain_rollouts_agree_with_a_continuation_head():
+    # The continuation stays float32 under autocast (bf16 resolves 0.9975 only to 0.9961).
+    wm = _model()
+    with torch.no_grad():
+        wm.continue_head.net[-1].bias.fill_(6.0)  # c near 0.9975: bf16's coarsest region
+    s0, h0, actions = torch.randn(4, 3), torch.randn(4, 6), torch.rand(15, 4, 2) * 2 - 1
+    value_fn = lambda s, h: torch.full((s.shape[0], 1), 100.0)  # noqa: E731
+    fast = rollout(FusedRSSM(wm, precision="bf16").step_fn(sample=False), s0, h0, 15,
+                   actions, value_fn=value_fn)[0]
+    plain = rollout(PriorStep(wm, precision="bf16").step_fn(sample=False), s0, h0, 15,
+                    actions, value_fn=value_fn)[0]
+    full = rollout(PriorStep(wm).step_fn(sample=False), s0, h0, 15, actions,
+                   value_fn=value_fn)[0]
+    assert (fast - plain).abs().max() < 0.3 and (fast - full).abs().max() < 0.3
+
+
 @pytest.mark.parametrize("sample", [False, True])
 def test_the_fused_rollout_equals_the_models_own_steps_with_a_continuation_head(sample):
     wm = _model()
@@ -153,6 +169,28 @@ def test_the_fused_rollout_equals_the_models_own_steps_with_a_continuation_head(
     assert torch.allclose(ref, total, atol=1e-5)
 
 
+@pytest.mark.parametrize("fused", [True, False])
+def test_planner_scores_weigh_rewards_and_terminal_value_by_the_continuations(fused):
+    wm = _model()
+    _force_continuation(wm, 0.0)  # c = 1/2 after every latent
+    value_fn = lambda s, h: 10.0 + s[..., :1]  # noqa: E731
+    planner = MSPPPlanner(world_model=wm, proposal="gaussian", planning_horizon=3,
+                          optim_steps=1, num_candidates=4, top_k=2, sample_prior=False,
+                          discount=0.9, value_fn=value_fn, fused=fused)
+    s0, h0 = torch.randn(2, 3), torch.randn(2, 6)
+    actions = torch.rand(3, 2, 4, 2) * 2 - 1
+    state, belief = repeat_rows(s0, 4), repeat_rows(h0, 4)
+    want = torch.zeros(8)
+    with torch.no_grad():
+        for t in range(3):
+            _, _, state, belief = wm.prior_step(state, belief, actions[t].reshape(8, 2),
+                                                torch.zeros(8, 3))
+            want += 0.9**t * 0.5**t * wm.reward(state, belief)[:, 0]
+        want += 0.9**3 * 0.5**3 * value_fn(state, belief)[:, 0]
+    got = planner.score(s0, h0, actions, sample=False).reshape(-1)
+    assert torch.allclose(got, want, atol=1e-5)
+
+
 def test_planner_scores_stop_at_a_predicted_end():
     wm = _model()
     planner = MSPPPlanner(world_model=wm, proposal="gaussian", planning_horizon=4,
@@ -174,38 +212,73 @@ def test_imagined_losses_weigh_steps_by_the_chance_the_episode_still_runs():
     torch.manual_seed(1)
     loss_fn = PruningActorsLoss(wm, repeats=(1, 2), horizon=4, actor_hidden=16,
                                 value_hidden=16, init_std=1.0)
+    assert "imagined_alive_2" in loss_fn.out_keys
     start = TensorDict({"state": torch.randn(5, 3), "belief": torch.randn(5, 6)}, [5])
     noise = dict(action_noise=torch.randn(2, 5, 4, 2), prior_noise=torch.randn(2, 5, 4, 3))
 
-    def losses():
-        return loss_fn.losses(loss_fn.imagine(start["state"], start["belief"], **noise))
+    def imagine():
+        return loss_fn.imagine(start["state"], start["belief"], **noise)
 
     # c = 1 everywhere: the losses of the paper's model (no head) with the same draws.
     _force_continuation(wm, 1e4)
-    with_ones = losses()
+    with_ones = loss_fn.losses(imagine())
     head, wm.continue_head = wm.continue_head, None
-    plain = losses()
+    plain = loss_fn.losses(imagine())
     wm.continue_head = head
     assert set(with_ones.keys()) - set(plain.keys()) == {"imagined_alive_1", "imagined_alive_2"}
     assert float(with_ones["imagined_alive_1"]) == 1.0
     for key in plain.keys():
         assert torch.allclose(with_ones[key], plain[key], rtol=1e-5, atol=1e-6), key
-    # c = 0 everywhere: V_lambda(s_0) = r_0, and only step 0 counts in either loss.
-    _force_continuation(wm, -1e4)
-    imagination = loss_fn.imagine(start["state"], start["belief"], **noise)
+    # c = 1/2 everywhere (logit 0): step tau weighs c(s_0) ... c(s_tau) = 2^-(tau + 1), a
+    # cumulative product (not the step's own c), and the targets discount by gamma / 2.
+    _force_continuation(wm, 0.0)
+    imagination = imagine()
+    assert imagination.continuation.shape == (2, 5, 5, 1)  # c(s_0) .. c(s_4)
     out = loss_fn.losses(imagination)
-    r0, v0 = imagination.reward[:, :, 0], imagination.value[:, :, 0]
-    assert float(out["imagined_alive_2"]) == 0.0
+    target = lambda_return(imagination.reward, imagination.next_value,
+                           gamma=loss_fn.gamma / 2, lmbda=loss_fn.lmbda)
+    alive = torch.tensor([0.5, 0.25, 0.125, 0.0625]).view(1, 1, 4, 1)
     for k, i in enumerate((1, 2)):
-        assert torch.allclose(out[f"imagined_return_{i}"], r0[k].mean(), atol=1e-6)
-        assert torch.allclose(out[f"loss_actor_{i}"], -r0[k].sum() / (5 * 4), atol=1e-6)
-        assert torch.allclose(out[f"loss_value_{i}"],
-                              0.5 * (v0[k] - r0[k]).pow(2).sum() / (5 * 4), atol=1e-6)
-    # The targets themselves are lambda_return with the head's continuations.
-    target = lambda_return(imagination.reward, imagination.next_value, gamma=loss_fn.gamma,
-                           lmbda=loss_fn.lmbda, continuation=imagination.continuation)
-    assert torch.allclose(target[:, :, 0].mean((1, 2)),
-                          torch.stack([out["imagined_return_1"], out["imagined_return_2"]]))
+        assert torch.allclose(out[f"imagined_return_{i}"], target[k, :, 0].mean(), atol=1e-5)
+        assert torch.allclose(out[f"loss_actor_{i}"], -(alive[0] * target[k]).mean(),
+                              atol=1e-5)
+        value_loss = 0.5 * (imagination.value[k] - target[k]).pow(2)
+        assert torch.allclose(out[f"loss_value_{i}"], (alive[0] * value_loss).mean(), atol=1e-5)
+        assert torch.allclose(out[f"imagined_alive_{i}"], torch.tensor(0.5**5))
+    # c = 0 everywhere: a start latent that is terminal teaches nothing; V_lambda(s_0) = r_0.
+    _force_continuation(wm, -1e4)
+    imagination = imagine()
+    out = loss_fn.losses(imagination)
+    for k, i in enumerate((1, 2)):
+        assert torch.allclose(out[f"imagined_return_{i}"], imagination.reward[k, :, 0].mean(),
+                              atol=1e-6)
+        assert float(out[f"loss_actor_{i}"]) == 0.0 and float(out[f"loss_value_{i}"]) == 0.0
+        assert float(out[f"imagined_alive_{i}"]) == 0.0
+
+
+def test_lambda_return_with_continuations_is_eq_17_with_a_per_step_discount():
+    # Eq. 17 written out: V_t = (1 - l) sum_{n<T-t} l^(n-1) G^n_t + l^(T-t-1) G^(T-t)_t, with
+    # the n-step return G^n_t = sum_{k<n} D_{t,k} r_{t+k} + D_{t,n} v(s_{t+n}) and the
+    # discount D_{t,k} = prod_{j<k} gamma c(s_{t+j+1}) (c(s_{t+j+1}) = continuation[t + j]).
+    torch.manual_seed(0)
+    horizon, gamma, lmbda = 5, 0.9, 0.7
+    r, v = torch.randn(horizon, 1, dtype=torch.float64), torch.randn(horizon, 1,
+                                                                   dtype=torch.float64)
+    c = torch.rand(horizon, 1, dtype=torch.float64)
+    got = lambda_return(r, v, gamma=gamma, lmbda=lmbda, continuation=c)
+
+    def discount(t, k):
+        return torch.prod(gamma * c[t:t + k]) if k else torch.tensor(1.0, dtype=torch.float64)
+
+    def g(t, n):
+        rewards = sum(discount(t, k) * r[t + k, 0] for k in range(n))
+        return rewards + discount(t, n) * v[t + n - 1, 0]  # v[i] is v(s_{i+1})
+
+    for t in range(horizon):
+        steps = horizon - t
+        want = (1 - lmbda) * sum(lmbda ** (n - 1) * g(t, n) for n in range(1, steps))
+        want = want + lmbda ** (steps - 1) * g(t, steps)
+        assert torch.allclose(got[t, 0], want), t
 
 
 def test_lambda_return_with_continuations_of_one_is_the_plain_one_and_checks_shapes():

@@ -53,8 +53,9 @@ class Imagination(NamedTuple):
     when the loss has an entropy bonus) and ``health`` the ``[4, n_agents]`` actor-health
     means over decision steps: pre-tanh mean, pre-tanh std, ``|a|`` and the share of
     saturated actions (``|a| > 0.99``). ``continuation`` (a world model with a continuation
-    head, else ``None``) holds ``c(s_1) .. c(s_H)``, the probability that the imagined episode
-    goes on after each new latent.
+    head, else ``None``) holds ``c(s_0) .. c(s_H)`` (H + 1 steps, as ``state``), the
+    probability that the episode goes on after each latent: a start latent can be a terminal
+    one (a replay batch's last row of an episode that ended).
     """
 
     state: torch.Tensor
@@ -90,10 +91,12 @@ class PruningActorsLoss(LossModule):
       ``tau = 0 .. H-1`` on detached states.
     - For a world model with a continuation head (``RSSMWorldModel(continue_head=True)``, not
       in the paper; DreamerV2's discount weighting): the targets discount step tau by
-      ``gamma * c(s_{tau+1})`` and both losses weigh step tau by ``c(s_1) ... c(s_tau)``
-      (detached), the probability that the imagined episode still runs there.
+      ``gamma * c(s_{tau+1})`` and both losses weigh step tau by ``c(s_0) c(s_1) ... c(s_tau)``
+      (detached), the probability that the imagined episode still runs there (``c(s_0)``:
+      nothing is learnt from a terminal start latent). The entropy bonus and the ``return_norm``
+      scale are not weighted.
     - Detached metrics: ``imagined_return_<i>`` (mean ``V_lambda(s_0)``), with a continuation
-      head ``imagined_alive_<i>`` (mean ``c(s_1) ... c(s_H)``), ``entropy_<i>``
+      head ``imagined_alive_<i>`` (mean ``c(s_0) ... c(s_H)``), ``entropy_<i>``
       (mean entropy of the squashed action distribution at decision steps, one-sample
       estimate, [`squashed_entropy`][mspp_torchrl.objectives.squashed_entropy]) and the
       actor health at decision steps: ``actor_loc_<i>`` / ``actor_std_<i>`` (mean pre-tanh
@@ -304,6 +307,8 @@ class PruningActorsLoss(LossModule):
     def out_keys(self) -> list[str]:
         """The entries of the output tensordict (losses first, then the metrics)."""
         names = ["loss_actor", "loss_value", "imagined_return", "entropy", *HEALTH_METRICS]
+        if getattr(self.world_model, "continue_head", None) is not None:
+            names.insert(3, "imagined_alive")
         return [f"{name}_{r}" for name in names for r in self.repeats]
 
     def make_value_estimator(self, value_type=None, **hyperparams):
@@ -380,12 +385,15 @@ class PruningActorsLoss(LossModule):
         decide_fn, heads_fn = self._step_functions()
 
         states, beliefs, actions, rewards, next_values, values = [s], [h], [], [], [], []
-        continuations = []
+        continuations: list[torch.Tensor | None] = []
         entropy = torch.zeros(n, device=s.device)
         # Actor health at decision steps (detached sums; divided by the decision count below).
         health = torch.zeros(4, n, device=s.device)
         action = s.new_zeros(n, num, wm.action_dim)
         with hold_out_net(wm), autocast(self.precision, s.device):
+            if hasattr(wm, "continuation"):  # c(s_0): a start latent may be a terminal one
+                with torch.no_grad():
+                    continuations.append(wm.continuation(s, h))
             for tau in range(horizon):
                 # Decide (Eq. 19): only the agents whose schedule says so run their actor and
                 # take its new action; the others keep theirs (their actors would get no
@@ -433,7 +441,9 @@ class PruningActorsLoss(LossModule):
             self.decision,
             entropy,
             health / count,
-            None if continuations[0] is None else torch.stack(continuations, dim=-2),
+            # c(s_0) .. c(s_H) [n, N, H + 1, 1]; None without a continuation head
+            None if not continuations or continuations[0] is None
+            else torch.stack(continuations, dim=-2),
         )
 
     def _schedule(self, device: torch.device) -> list[tuple[slice | torch.Tensor | None,
@@ -504,18 +514,17 @@ class PruningActorsLoss(LossModule):
         """``forward``'s output for an [`Imagination`][mspp_torchrl.objectives.Imagination]."""
         # Targets from the mean rewards and v(s_1..s_H): gradients reach the states (Dreamer's
         # actor gradient through the dynamics) but not the value parameters.
-        cont = imagination.continuation
+        cont = imagination.continuation  # c(s_0) .. c(s_H), or None
         target = lambda_return(
             imagination.reward, imagination.next_value, gamma=self.gamma, lmbda=self.lmbda,
-            continuation=cont,
+            continuation=None if cont is None else cont[:, :, 1:],
         )
         if cont is None:
             actor_loss = -target.mean(dim=(1, 2, 3))  # Eq. 20, one entry per agent
         else:
             # With a continuation head (DreamerV2): step tau counts with the probability that
-            # the imagined episode is still running at s_tau, c(s_1) ... c(s_tau) (detached).
-            alive = torch.cat([torch.ones_like(cont[:, :, :1]),
-                               cont[:, :, :-1].detach().cumprod(dim=2)], dim=2)
+            # the imagined episode is still running at s_tau, c(s_0) ... c(s_tau) (detached).
+            alive = cont[:, :, :-1].detach().cumprod(dim=2)
             actor_loss = -(alive * target).mean(dim=(1, 2, 3))
         if self.return_norm:
             # Deviation (DreamerV3): divide the objective by max(1, S), S an EMA of the 5-95

@@ -274,7 +274,8 @@ class RSSMWorldModel(nn.Module):
         """
         if self.continue_head is None:
             return None
-        return torch.sigmoid(self.continue_head(state, belief))
+        # In float32 also under autocast: bf16 resolves probabilities near 1 only to 1/256.
+        return torch.sigmoid(self.continue_head(state, belief).float())
 
     # ----------------------------------------------------------------------------------------
     # Transitions
