@@ -235,6 +235,7 @@ def test_imagined_losses_weigh_steps_by_the_chance_the_episode_still_runs():
     imagination = imagine()
     assert imagination.continuation.shape == (2, 5, 5, 1)  # c(s_0) .. c(s_4)
     out = loss_fn.losses(imagination)
+    assert set(out.keys()) == set(loss_fn.out_keys)
     target = lambda_return(imagination.reward, imagination.next_value,
                            gamma=loss_fn.gamma / 2, lmbda=loss_fn.lmbda)
     alive = torch.tensor([0.5, 0.25, 0.125, 0.0625]).view(1, 1, 4, 1)
