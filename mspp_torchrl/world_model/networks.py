@@ -87,7 +87,19 @@ class StateDecoder(nn.Module):
         return self.net(torch.cat([state, belief], dim=-1))
 
 
-class RewardHead(nn.Module):
+class _ScalarHead(nn.Module):
+    """An MLP of the latent ``[s, h]`` to one number per latent (the reward and continuation
+    heads share it)."""
+
+    def __init__(self, state_dim: int, belief_dim: int, *, hidden_dim: int, layers: int = 2):
+        super().__init__()
+        self.net = mlp(state_dim + belief_dim, 1, hidden=hidden_dim, layers=layers)
+
+    def forward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([state, belief], dim=-1))
+
+
+class RewardHead(_ScalarHead):
     """Mean of the unit-variance Gaussian reward model p(r_t | s_t, h_t) (paper Sec. 3.2).
 
     Only the mean is ever read (targets, planner scores): sampling a unit-variance head would
@@ -105,37 +117,18 @@ class RewardHead(nn.Module):
         torch.Size([6, 1])
     """
 
-    def __init__(self, state_dim: int, belief_dim: int, *, hidden_dim: int, layers: int = 2):
-        super().__init__()
-        self.net = mlp(state_dim + belief_dim, 1, hidden=hidden_dim, layers=layers)
 
-    def forward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([state, belief], dim=-1))
-
-
-class ContinueHead(nn.Module):
+class ContinueHead(_ScalarHead):
     """Logit of the Bernoulli continuation model p(c_t = 1 | s_t, h_t) (DreamerV2's discount
     predictor; not in the paper, which has no model of episode ends).
 
     ``c_t = 0`` marks a terminal latent: the episode ended on the transition into it (its
     reward is still earned, nothing after it is). The planners and the imagined returns weigh
-    every later reward by the probability that the imagined episode is still running.
-
-    Args:
-        state_dim: size of the stochastic state.
-        belief_dim: size of the deterministic belief.
-        hidden_dim: width of the hidden layers.
-        layers: number of hidden layers.
+    every later reward by the probability that the imagined episode is still running. The
+    arguments are [`RewardHead`][mspp_torchrl.world_model.RewardHead]'s (the same MLP).
 
     Examples:
         >>> head = ContinueHead(3, 4, hidden_dim=8)
         >>> head(torch.zeros(6, 3), torch.zeros(6, 4)).shape  # logits
         torch.Size([6, 1])
     """
-
-    def __init__(self, state_dim: int, belief_dim: int, *, hidden_dim: int, layers: int = 2):
-        super().__init__()
-        self.net = mlp(state_dim + belief_dim, 1, hidden=hidden_dim, layers=layers)
-
-    def forward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([state, belief], dim=-1))
