@@ -70,38 +70,22 @@ def lambda_return(
     if not 0.0 <= lmbda <= 1.0:
         raise ValueError(f"lmbda must lie in [0, 1], got {lmbda!r}")
     horizon = reward.shape[-2]
-    if continuation is not None:
-        if continuation.shape != reward.shape:
-            raise ValueError(
-                f"continuation must have the shape of reward {tuple(reward.shape)}, got "
-                f"{tuple(continuation.shape)}"
-            )
-        return _lambda_return_continued(reward, next_value, gamma * continuation, lmbda)
+    if continuation is not None and continuation.shape != reward.shape:
+        raise ValueError(
+            f"continuation must have the shape of reward {tuple(reward.shape)}, got "
+            f"{tuple(continuation.shape)}"
+        )
+    # The discount of every step: gamma, or gamma * c(s_{t+1}) per step with continuations.
+    discount = gamma if continuation is None else gamma * continuation
     # Fold the (1 - lambda) bootstrap of every step in first: one fused op over the horizon.
-    blended = reward + gamma * (1.0 - lmbda) * next_value
-    targets = []
-    last = next_value[..., -1, :]
-    for t in reversed(range(horizon)):
-        if t == horizon - 1:
-            last = reward[..., t, :] + gamma * last
-        else:
-            last = blended[..., t, :] + gamma * lmbda * last
-        targets.append(last)
-    return torch.stack(targets[::-1], dim=-2)
-
-
-
-def _lambda_return_continued(reward: torch.Tensor, next_value: torch.Tensor,
-                             discount: torch.Tensor, lmbda: float) -> torch.Tensor:
-    """``lambda_return`` with a per-step discount ``[..., T, 1]``:
-    ``V_t = r_t + d_t ((1 - lmbda) v(s_{t+1}) + lmbda V_{t+1})``, ``V_T = v(s_T)``."""
     blended = reward + discount * (1.0 - lmbda) * next_value
     targets = []
     last = next_value[..., -1, :]
-    for t in reversed(range(reward.shape[-2])):
-        if t == reward.shape[-2] - 1:
-            last = reward[..., t, :] + discount[..., t, :] * last
+    for t in reversed(range(horizon)):
+        d = discount if continuation is None else discount[..., t, :]
+        if t == horizon - 1:
+            last = reward[..., t, :] + d * last
         else:
-            last = blended[..., t, :] + discount[..., t, :] * lmbda * last
+            last = blended[..., t, :] + d * lmbda * last
         targets.append(last)
     return torch.stack(targets[::-1], dim=-2)
