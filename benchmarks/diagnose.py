@@ -27,8 +27,10 @@ action from the plan's last state)::
 run's evaluation episodes (its planner as trained, the planner with and without the agents'
 terminal value, agent i = 1's actor alone (a single-agent run's agent i, every i steps and
 every step), optionally a longer horizon, a wider search or
-other planner arguments), the reference policies on the same episodes, and the action-contrast
-check of the world model::
+other planner arguments), the reference policies on the same episodes, the action-contrast
+check of the world model and, for a model with a continuation head (``continue_head=true``),
+its termination foresight (``mspp_torchrl.diagnostics.termination_foresight``: the predicted
+survival of the last k steps before each real end of an episode)::
 
     python benchmarks/diagnose.py run runs/<run> --episodes 5 \\
         --planner proposal=gaussian --planner proposal=broadcast --planner min_std=0.5
@@ -151,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="held-out episodes of the action-contrast check (0: skip)")
     run.add_argument("--contrast-horizon", type=int, default=None,
                      help="steps per sequence of the check (default: the planning horizon)")
+    run.add_argument("--foresight-episodes", type=int, default=2,
+                     help="held-out episodes of the termination-foresight check of a model "
+                          "with a continuation head (0: skip)")
     return parser
 
 
@@ -228,7 +233,11 @@ def oracle_settings(args) -> dict[str, Any]:
 
 def run_ablation(args) -> dict[str, Any]:
     """Acting ablation, references and action contrast of a trained run."""
-    from mspp_torchrl.diagnostics import NoSimulatorError, action_contrast
+    from mspp_torchrl.diagnostics import (
+        NoSimulatorError,
+        action_contrast,
+        termination_foresight,
+    )
     from mspp_torchrl.evaluate import evaluate_policy
     from mspp_torchrl.planners import agents_value_fn
     from mspp_torchrl.runs import load_run
@@ -286,6 +295,16 @@ def run_ablation(args) -> dict[str, Any]:
               f"({time.time() - t0:.0f} s)")
         for name, pred, true in zip(check["sequence_names"], check["predicted"], check["true"]):
             print(f"    {name:<14} predicted {pred:7.3f}  true {true:7.3f}")
+    if args.foresight_episodes > 0 and run.cfg.continue_head:
+        t0 = time.time()
+        sight = termination_foresight(run, episodes=args.foresight_episodes)
+        out["foresight"] = sight
+        print(f"  termination foresight, {sight['episodes']} episodes ({sight['ended']} ended; "
+              f"lengths {sight['lengths']}; {time.time() - t0:.0f} s): predicted survival of "
+              "the k steps")
+        print("    k            " + " ".join(f"{k:>6d}" for k in range(1, sight["horizon"] + 1)))
+        for name in ("before_end", "no_end"):
+            print(f"    {name:<12} " + " ".join(f"{v:6.3f}" for v in sight[name]))
     run.close()
     return out
 
@@ -296,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json is not None and args.json.exists():
         parser.error(f"--json {args.json}: already exists (not overwritten)")
     if args.command == "run":
-        for flag in ("long_horizon", "contrast_episodes"):
+        for flag in ("long_horizon", "contrast_episodes", "foresight_episodes"):
             if getattr(args, flag) < 0:
                 parser.error(f"--{flag.replace('_', '-')} {getattr(args, flag)}: must be >= 0")
         if args.wide_search and not 2 <= args.wide_search[1] <= args.wide_search[0]:

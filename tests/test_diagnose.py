@@ -183,3 +183,33 @@ def test_bad_arguments_exit_2_naming_the_flag(diagnose, capsys, args, message):
         diagnose.main(args)
     assert info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_run_ablation_reads_the_termination_foresight_of_a_continuation_head(diagnose, tmp_path,
+                                                                             capsys):
+    from mspp_torchrl.pipeline import train
+
+    cfg = make_config("debug", algo="dreamer", env="gym:Hopper-v5", frame_skip=2,
+                      continue_head=True, total_env_steps=400, eval_every=1000,
+                      eval_episodes=1, video=False, progress=False, runs_root=str(tmp_path),
+                      name="hop")
+    assert train(cfg)["status"] == "finished"
+    out = tmp_path / "diag.json"
+    assert diagnose.main(["run", str(tmp_path / "hop"), "--episodes", "1",
+                          "--contrast-episodes", "0", "--foresight-episodes", "2",
+                          "--json", str(out)]) == 0
+    sight = json.loads(out.read_text())["foresight"]
+    assert sight["episodes"] == 2 and sight["horizon"] == cfg.planning_horizon
+    assert 0 <= sight["ended"] <= 2 and len(sight["before_end"]) == cfg.planning_horizon
+    # A survival is a product of probabilities, so it falls with k wherever it is defined.
+    no_end = [v for v in sight["no_end"] if v == v]
+    assert no_end and all(0 <= b <= a <= 1 for a, b in zip(no_end, no_end[1:]))
+    assert "termination foresight, 2 episodes" in capsys.readouterr().out
+
+
+def test_run_ablation_refuses_a_negative_foresight_count(diagnose, tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        diagnose.main(["run", str(tmp_path), "--foresight-episodes", "-1"])
+    assert info.value.code == 2
+    assert "--foresight-episodes -1: must be >= 0" in capsys.readouterr().err

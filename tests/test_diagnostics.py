@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -346,3 +348,68 @@ def test_action_contrast_without_a_simulator_closes_the_env():
     with pytest.raises(NoSimulatorError, match="'Pendulum-v1', which has no MuJoCo model"):
         action_contrast(run, episodes=1, horizon=3)
     assert len(made) == 1 and made[0].is_closed
+
+
+def test_survival_table_matches_a_step_by_step_rollout_of_the_model():
+    """The batched table (every start at once) against one open-loop rollout per start."""
+    from mspp_torchrl.diagnostics import survival_table
+    from mspp_torchrl.world_model import RSSMWorldModel
+
+    torch.manual_seed(0)
+    wm = RSSMWorldModel(obs_shape=(4,), action_dim=2, state_dim=3, belief_dim=6,
+                        hidden_dim=16, embedding_dim=8, continue_head=True)
+    with torch.no_grad():
+        wm.continue_head.net[-1].weight.mul_(20.0)  # survival far from a constant
+    steps, horizon = 6, 3
+    state, belief = torch.randn(steps, 3), torch.randn(steps, 6)
+    actions = torch.rand(steps, 2) * 2 - 1
+    table = survival_table(wm, state, belief, actions, horizon)
+    assert table.shape == (steps, horizon) and table.dtype == torch.float64
+    with torch.no_grad():
+        for t in range(steps):
+            s, b, alive = state[t:t + 1], belief[t:t + 1], 1.0
+            for k in range(1, horizon + 1):
+                if t + k > steps:
+                    assert math.isnan(table[t, k - 1])
+                    continue
+                _, _, s, b = wm.prior_step(s, b, actions[t + k - 1:t + k], torch.zeros_like(s))
+                alive *= float(wm.continuation(s, b))
+                assert table[t, k - 1].item() == pytest.approx(alive, rel=1e-5)
+    assert float(table[~table.isnan()].std()) > 0.01
+
+
+def test_termination_foresight_needs_a_continuation_head():
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.diagnostics import termination_foresight
+    from mspp_torchrl.runs import build_run
+
+    run = build_run(make_config("debug", algo="dreamer"), envs=False)
+    with pytest.raises(ValueError, match="continue_head=False"):
+        termination_foresight(run, episodes=1)
+
+
+def test_termination_foresight_on_hopper_reads_the_real_ends():
+    """A constant continuation 0.5 makes every survival 0.5^k; the episodes played are the
+    evaluation's own (same returns), and a falling Hopper ends them."""
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.diagnostics import termination_foresight
+    from mspp_torchrl.episodes import evaluate_policy
+    from mspp_torchrl.runs import build_run
+
+    torch.manual_seed(0)
+    run = build_run(make_config("debug", algo="dreamer", env="gym:Hopper-v5", frame_skip=2,
+                                continue_head=True), envs=False)
+    run.world_model.continuation = lambda s, b: torch.full((*s.shape[:-1], 1), 0.5)
+    sight = termination_foresight(run, episodes=2, horizon=3, seed=7)
+    assert sight["horizon"] == 3 and sight["episodes"] == 2 and len(sight["lengths"]) == 2
+    assert sight["ended"] == 2 and max(sight["lengths"]) < run.episode_limit
+    assert sight["before_end"] == pytest.approx([0.5, 0.25, 0.125])
+    assert sight["no_end"] == pytest.approx([0.5, 0.25, 0.125])
+    # Windows that do not end with an episode: (T - k + 1) - 1 per episode and k.
+    assert sight["no_end_windows"] == [sum(n - k for n in sight["lengths"]) for k in (1, 2, 3)]
+    env = run.make_env(7)
+    try:
+        same = evaluate_policy(env, run.policy, 2, seed=7)
+    finally:
+        env.close()
+    assert sight["returns"] == pytest.approx(same["returns"], abs=1e-4)

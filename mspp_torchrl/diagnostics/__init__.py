@@ -1,4 +1,4 @@
-"""Diagnostics that take learning apart: reference policies, the oracle model, action contrast.
+"""Diagnostics that take learning apart: references, the oracle model, action contrast, foresight.
 
 * [`reference_policies`][mspp_torchrl.diagnostics.reference_policies] (zero action, uniform
   random, a scripted controller where one is easy): the floor a learned agent must beat, on
@@ -9,6 +9,8 @@
   as its model, so a planner setting is judged with learning taken out;
 * [`action_contrast`][mspp_torchrl.diagnostics.action_contrast]: whether a trained world model
   ranks alternative action sequences as the simulator does;
+* [`termination_foresight`][mspp_torchrl.diagnostics.termination_foresight]: whether a world
+  model with a continuation head predicts, open loop, the real ends of held-out episodes;
 * actor health (pre-tanh mean and std, ``|a|``, saturated share per agent) is logged by
   [`PruningActorsLoss`][mspp_torchrl.objectives.PruningActorsLoss] during training.
 
@@ -20,6 +22,11 @@ from mspp_torchrl.diagnostics.contrast import (
     action_sequences,
     contrast_scores,
     model_returns,
+)
+from mspp_torchrl.diagnostics.foresight import (
+    foresight_curves,
+    survival_table,
+    termination_foresight,
 )
 from mspp_torchrl.diagnostics.oracle import (
     GymOracleModel,
@@ -48,9 +55,12 @@ __all__ = [
     "action_contrast",
     "action_sequences",
     "contrast_scores",
+    "foresight_curves",
     "model_returns",
     "oracle_model",
     "reference_policies",
     "reference_returns",
     "rollout_value_fn",
+    "survival_table",
+    "termination_foresight",
 ]
