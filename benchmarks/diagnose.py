@@ -30,7 +30,9 @@ every step), optionally a longer horizon, a wider search or
 other planner arguments), the reference policies on the same episodes, the action-contrast
 check of the world model and, for a model with a continuation head (``continue_head=true``),
 its termination foresight (``mspp_torchrl.diagnostics.termination_foresight``: the predicted
-survival of the last k steps before each real end of an episode)::
+survival of the last k steps before each real end of an episode); ``--terminal-obs INDEX``
+reads one observation entry at the replay's terminated steps beside all stored steps
+(``mspp_torchrl.diagnostics.terminal_observations``)::
 
     python benchmarks/diagnose.py run runs/<run> --episodes 5 \\
         --planner proposal=gaussian --planner proposal=broadcast --planner min_std=0.5
@@ -156,6 +158,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--foresight-episodes", type=int, default=2,
                      help="held-out episodes of the termination-foresight check of a model "
                           "with a continuation head (0: skip)")
+    run.add_argument("--terminal-obs", type=int, default=None, metavar="INDEX",
+                     help="observation entry to read at the replay's terminated steps "
+                          "(e.g. 0: Ant-v5's torso height), beside all stored steps")
+    run.add_argument("--above", type=float, default=None,
+                     help="with --terminal-obs: also count the steps whose entry exceeds this")
     return parser
 
 
@@ -236,6 +243,7 @@ def run_ablation(args) -> dict[str, Any]:
     from mspp_torchrl.diagnostics import (
         NoSimulatorError,
         action_contrast,
+        terminal_observations,
         termination_foresight,
     )
     from mspp_torchrl.evaluate import evaluate_policy
@@ -305,6 +313,16 @@ def run_ablation(args) -> dict[str, Any]:
         print("    k            " + " ".join(f"{k:>6d}" for k in range(1, sight["horizon"] + 1)))
         for name in ("before_end", "no_end"):
             print(f"    {name:<12} " + " ".join(f"{v:6.3f}" for v in sight[name]))
+    if args.terminal_obs is not None:
+        ends = terminal_observations(run, args.terminal_obs, above=args.above)
+        out["terminal_observations"] = ends
+        print(f"  observation[{args.terminal_obs}] in the replay: {ends['ended']} of "
+              f"{ends['rows']} steps terminated; quantiles {ends['quantiles']} at those ends "
+              + " ".join(f"{v:.3f}" for v in ends["terminal"]) + ", over all steps "
+              + " ".join(f"{v:.3f}" for v in ends["all"]))
+        if args.above is not None:
+            print(f"    above {args.above}: {ends['terminal_above']} of the ends, "
+                  f"{ends['all_above']} of all steps")
     run.close()
     return out
 

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -205,7 +207,20 @@ def test_run_ablation_reads_the_termination_foresight_of_a_continuation_head(dia
     # A survival is a product of probabilities, so it falls with k wherever it is defined.
     no_end = [v for v in sight["no_end"] if v == v]
     assert no_end and all(0 <= b <= a <= 1 for a, b in zip(no_end, no_end[1:]))
-    assert "termination foresight, 2 episodes" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "termination foresight, 2 episodes" in printed
+    # Every training episode shorter than the episode limit ended in a terminated step of the
+    # replay (observation[0]: the torso height, Hopper-v5's "healthy" z above 0.7).
+    assert diagnose.main(["run", str(tmp_path / "hop"), "--episodes", "1",
+                          "--contrast-episodes", "0", "--foresight-episodes", "0",
+                          "--terminal-obs", "0", "--above", "0.7"]) == 0
+    lengths = np.loadtxt(tmp_path / "hop" / "metrics" / "scalars" / "train" /
+                         "episode_length.csv", delimiter=",", ndmin=2)[:, 1]
+    found = re.search(r"observation\[0\] in the replay: (\d+) of (\d+) steps terminated",
+                      capsys.readouterr().out)
+    ended, rows = int(found[1]), int(found[2])
+    assert ended == int((lengths < 500).sum()) > 0  # 500 agent steps: Hopper-v5 at frame skip 2
+    assert rows >= lengths.sum() and rows >= 400  # the last episode may still be running
 
 
 def test_run_ablation_refuses_a_negative_foresight_count(diagnose, tmp_path, capsys):

@@ -10,7 +10,9 @@
 * [`action_contrast`][mspp_torchrl.diagnostics.action_contrast]: whether a trained world model
   ranks alternative action sequences as the simulator does;
 * [`termination_foresight`][mspp_torchrl.diagnostics.termination_foresight]: whether a world
-  model with a continuation head predicts, open loop, the real ends of held-out episodes;
+  model with a continuation head predicts, open loop, the real ends of held-out episodes
+  ([`terminal_observations`][mspp_torchrl.diagnostics.terminal_observations]: what those ends
+  look like in the replay);
 * actor health (pre-tanh mean and std, ``|a|``, saturated share per agent) is logged by
   [`PruningActorsLoss`][mspp_torchrl.objectives.PruningActorsLoss] during training.
 
@@ -26,6 +28,7 @@ from mspp_torchrl.diagnostics.contrast import (
 from mspp_torchrl.diagnostics.foresight import (
     foresight_curves,
     survival_table,
+    terminal_observations,
     termination_foresight,
 )
 from mspp_torchrl.diagnostics.oracle import (
@@ -62,5 +65,6 @@ __all__ = [
     "reference_returns",
     "rollout_value_fn",
     "survival_table",
+    "terminal_observations",
     "termination_foresight",
 ]

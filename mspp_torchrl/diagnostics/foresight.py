@@ -23,17 +23,24 @@ ahead) beside what happened:
 [`Run`][mspp_torchrl.runs.Run]; [`survival_table`][mspp_torchrl.diagnostics.survival_table]
 computes ``S`` for one episode's latents and actions and
 [`foresight_curves`][mspp_torchrl.diagnostics.foresight_curves] the two curves of several.
+
+What the head had to learn from:
+[`terminal_observations`][mspp_torchrl.diagnostics.terminal_observations] reads a run's replay
+and compares one observation entry (e.g. Ant's torso height) at the transitions that ended an
+episode with its values over all stored steps: which way the body left the healthy range, and
+how rare that is.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+from pathlib import Path
 from typing import Any
 
 import torch
 
-__all__ = ["foresight_curves", "survival_table", "termination_foresight"]
+__all__ = ["foresight_curves", "survival_table", "terminal_observations", "termination_foresight"]
 
 
 @torch.no_grad()
@@ -179,3 +186,76 @@ def foresight_curves(tables: list[torch.Tensor], terminated: list[bool]) -> dict
         "no_end": torch.where(no_end_n > 0, no_end / no_end_n.clamp_min(1), nan).tolist(),
         "no_end_windows": no_end_n.long().tolist(),
     }
+
+
+def terminal_observations(rows: Any, index: int, *, above: float | None = None,
+                          quantiles: tuple[float, ...] = (0.01, 0.5, 0.99)) -> dict[str, Any]:
+    """Observation entry ``index`` at the steps that terminated an episode, beside all steps.
+
+    Args:
+        rows: replay rows (a TensorDict with ``"observation"`` and ``("next", "observation")``
+            ``[N, obs_dim]`` and ``("next", "terminated")``), or a
+            [`Run`][mspp_torchrl.runs.Run] from
+            [`load_run`][mspp_torchrl.runs.load_run], whose checkpoint's replay is read.
+        index: the observation entry (e.g. 0: the torso height of Gymnasium's ``Ant-v5``).
+        above: also count the rows whose entry exceeds this value.
+        quantiles: the quantiles reported.
+
+    Returns:
+        ``{"rows", "ended", "quantiles", "terminal", "all"}`` and, with ``above``,
+        ``{"above", "terminal_above", "all_above"}``: ``terminal`` holds the quantiles of the
+        entry in the observation each terminating step reached, ``all`` those over every
+        stored observation; ``*_above`` are counts.
+
+    Raises:
+        ValueError: ``index`` outside the observation, or a pixel replay (no state entries).
+
+    Examples:
+        Five steps; the two that ended reached a height above 1:
+
+        >>> from tensordict import TensorDict
+        >>> h = torch.tensor([0.3, 0.5, 0.9, 0.4, 0.6], dtype=torch.float64)
+        >>> nxt = torch.tensor([0.5, 1.1, 0.4, 0.6, 1.2], dtype=torch.float64)
+        >>> rows = TensorDict({"observation": h[:, None], "next": {
+        ...     "observation": nxt[:, None],
+        ...     "terminated": torch.tensor([[False], [True], [False], [False], [True]])}}, [5])
+        >>> out = terminal_observations(rows, 0, above=1.0, quantiles=(0.0, 1.0))
+        >>> out["rows"], out["ended"], out["terminal"], out["terminal_above"], out["all_above"]
+        (5, 2, [1.1, 1.2], 2, 0)
+    """
+    if hasattr(rows, "checkpoint") and hasattr(rows, "cfg"):
+        rows = _replay_rows(rows)
+    obs, reached = rows.get("observation"), rows.get(("next", "observation"))
+    if obs.ndim != 2:
+        raise ValueError(f"terminal_observations reads state observations [N, obs_dim]; got "
+                         f"shape {tuple(obs.shape)} (a pixel replay has no state entries)")
+    if isinstance(index, bool) or not isinstance(index, int) or not (
+            -obs.shape[-1] <= index < obs.shape[-1]):
+        raise ValueError(f"index={index!r}: the observation has {obs.shape[-1]} entries")
+    ended = rows.get(("next", "terminated")).reshape(-1).bool()
+    value, at_end = obs[:, index].double(), reached[ended, index].double()
+    q = torch.tensor(quantiles, dtype=torch.float64)
+    out: dict[str, Any] = {
+        "rows": int(obs.shape[0]), "ended": int(ended.sum()), "quantiles": list(quantiles),
+        "terminal": (torch.quantile(at_end, q).tolist() if at_end.numel()
+                     else [math.nan] * len(quantiles)),
+        "all": torch.quantile(value, q).tolist(),
+    }
+    if above is not None:
+        out.update(above=above, terminal_above=int((at_end > above).sum()),
+                   all_above=int((value > above).sum()))
+    return out
+
+
+def _replay_rows(run: Any) -> Any:
+    """The stored rows of a loaded run's replay (its checkpoint's, as training left them)."""
+    from mspp_torchrl.checkpoint import load_replay_state
+    from mspp_torchrl.replay import make_sequence_replay
+
+    cfg = run.cfg
+    replay = make_sequence_replay(cfg.replay_capacity, slice_len=cfg.seq_len,
+                                  batch_size=cfg.batch_size, pixel_obs=cfg.from_pixels,
+                                  scratch_dir=None if not cfg.from_pixels
+                                  else Path(run.run_dir) / "replay")
+    load_replay_state(replay, run.checkpoint["replay"], root=run.run_dir)
+    return replay[:]
