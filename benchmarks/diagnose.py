@@ -253,6 +253,14 @@ def run_ablation(args) -> dict[str, Any]:
     run = load_run(args.run_dir)
     cfg = run.cfg
     seed = run.eval_seed
+    ends = None
+    if args.terminal_obs is not None:  # first: a wrong index fails before the long parts
+        try:
+            ends = terminal_observations(run, args.terminal_obs, above=args.above)
+        except ValueError as err:
+            run.close()
+            raise SystemExit(
+                f"diagnose.py run: --terminal-obs {args.terminal_obs}: {err}") from None
     print(f"{args.run_dir} (algo={cfg.algo}, {run.checkpoint['state']['env_steps']} env steps),"
           f" {args.episodes} deterministic episodes each, evaluation seed {seed}")
     variants: dict[str, Any] = {"as trained": run.policy}
@@ -303,7 +311,10 @@ def run_ablation(args) -> dict[str, Any]:
               f"({time.time() - t0:.0f} s)")
         for name, pred, true in zip(check["sequence_names"], check["predicted"], check["true"]):
             print(f"    {name:<14} predicted {pred:7.3f}  true {true:7.3f}")
-    if args.foresight_episodes > 0 and run.cfg.continue_head:
+    if args.foresight_episodes > 0 and not cfg.continue_head:
+        print("  termination foresight: not measured (continue_head=false: no continuation "
+              "head)")
+    if args.foresight_episodes > 0 and cfg.continue_head:
         t0 = time.time()
         sight = termination_foresight(run, episodes=args.foresight_episodes)
         out["foresight"] = sight
@@ -313,16 +324,15 @@ def run_ablation(args) -> dict[str, Any]:
         print("    k            " + " ".join(f"{k:>6d}" for k in range(1, sight["horizon"] + 1)))
         for name in ("before_end", "no_end"):
             print(f"    {name:<12} " + " ".join(f"{v:6.3f}" for v in sight[name]))
-    if args.terminal_obs is not None:
-        ends = terminal_observations(run, args.terminal_obs, above=args.above)
+    if ends is not None:
         out["terminal_observations"] = ends
         print(f"  observation[{args.terminal_obs}] in the replay: {ends['ended']} of "
               f"{ends['rows']} steps terminated; quantiles {ends['quantiles']} at those ends "
-              + " ".join(f"{v:.3f}" for v in ends["terminal"]) + ", over all steps "
+              + " ".join(f"{v:.3f}" for v in ends["terminal"]) + ", at the stored steps' starts "
               + " ".join(f"{v:.3f}" for v in ends["all"]))
         if args.above is not None:
             print(f"    above {args.above}: {ends['terminal_above']} of the ends, "
-                  f"{ends['all_above']} of all steps")
+                  f"{ends['all_above']} of the steps' starts")
     run.close()
     return out
 
@@ -339,6 +349,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.wide_search and not 2 <= args.wide_search[1] <= args.wide_search[0]:
             parser.error(f"--wide-search {args.wide_search[0]} {args.wide_search[1]}: "
                          "need 2 <= K <= J")
+        if args.above is not None and args.terminal_obs is None:
+            parser.error(f"--above {args.above}: needs --terminal-obs INDEX")
         if not (args.run_dir / "checkpoint.pt").is_file():
             parser.error(f"run_dir {args.run_dir}: no checkpoint.pt there")
     else:

@@ -203,10 +203,15 @@ def test_run_ablation_reads_the_termination_foresight_of_a_continuation_head(dia
                           "--json", str(out)]) == 0
     sight = json.loads(out.read_text())["foresight"]
     assert sight["episodes"] == 2 and sight["horizon"] == cfg.planning_horizon
-    assert 0 <= sight["ended"] <= 2 and len(sight["before_end"]) == cfg.planning_horizon
-    # A survival is a product of probabilities, so it falls with k wherever it is defined.
-    no_end = [v for v in sight["no_end"] if v == v]
-    assert no_end and all(0 <= b <= a <= 1 for a, b in zip(no_end, no_end[1:]))
+    assert len(sight["before_end"]) == len(sight["no_end"]) == cfg.planning_horizon
+    # The windows behind no_end, counted by hand: every start t with t + k <= T, less the one
+    # that ends with a terminated episode (here: shorter than Hopper-v5's 500 agent steps).
+    lengths = sight["lengths"]
+    assert sight["ended"] == sum(n < 500 for n in lengths)
+    assert sight["no_end_windows"] == [
+        sum(max(n - k + 1, 0) - (n < 500 and n >= k) for n in lengths)
+        for k in range(1, cfg.planning_horizon + 1)]
+    assert all(0 <= v <= 1 for v in sight["no_end"] + sight["before_end"] if v == v)
     printed = capsys.readouterr().out
     assert "termination foresight, 2 episodes" in printed
     # Every training episode shorter than the episode limit ended in a terminated step of the
@@ -214,17 +219,25 @@ def test_run_ablation_reads_the_termination_foresight_of_a_continuation_head(dia
     assert diagnose.main(["run", str(tmp_path / "hop"), "--episodes", "1",
                           "--contrast-episodes", "0", "--foresight-episodes", "0",
                           "--terminal-obs", "0", "--above", "0.7"]) == 0
-    lengths = np.loadtxt(tmp_path / "hop" / "metrics" / "scalars" / "train" /
+    train_lengths = np.loadtxt(tmp_path / "hop" / "metrics" / "scalars" / "train" /
                          "episode_length.csv", delimiter=",", ndmin=2)[:, 1]
     found = re.search(r"observation\[0\] in the replay: (\d+) of (\d+) steps terminated",
                       capsys.readouterr().out)
     ended, rows = int(found[1]), int(found[2])
-    assert ended == int((lengths < 500).sum()) > 0  # 500 agent steps: Hopper-v5 at frame skip 2
-    assert rows >= lengths.sum() and rows >= 400  # the last episode may still be running
+    assert ended == int((train_lengths < 500).sum()) > 0  # 500: Hopper-v5 at frame skip 2
+    assert rows >= train_lengths.sum() and rows >= 400  # the last episode may still be running
+    # A wrong index is refused before the long parts run, naming the flag and the entries.
+    with pytest.raises(SystemExit, match=r"--terminal-obs 11: index=11: the observation has "
+                                         r"11 entries"):
+        diagnose.main(["run", str(tmp_path / "hop"), "--terminal-obs", "11"])
 
 
-def test_run_ablation_refuses_a_negative_foresight_count(diagnose, tmp_path, capsys):
+@pytest.mark.parametrize(("flags", "message"), [
+    (["--foresight-episodes", "-1"], "--foresight-episodes -1: must be >= 0"),
+    (["--above", "1.0"], "--above 1.0: needs --terminal-obs INDEX"),
+])
+def test_run_ablation_refuses_bad_foresight_flags(diagnose, tmp_path, capsys, flags, message):
     with pytest.raises(SystemExit) as info:
-        diagnose.main(["run", str(tmp_path), "--foresight-episodes", "-1"])
+        diagnose.main(["run", str(tmp_path), *flags])
     assert info.value.code == 2
-    assert "--foresight-episodes -1: must be >= 0" in capsys.readouterr().err
+    assert message in capsys.readouterr().err

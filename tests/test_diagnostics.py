@@ -376,6 +376,40 @@ def test_survival_table_matches_a_step_by_step_rollout_of_the_model():
                 alive *= float(wm.continuation(s, b))
                 assert table[t, k - 1].item() == pytest.approx(alive, rel=1e-5)
     assert float(table[~table.isnan()].std()) > 0.01
+    # A survival is a product of probabilities: along each start it never rises with k.
+    assert bool((table[:, 1:] <= table[:, :-1]).logical_or(table[:, 1:].isnan()).all())
+    with pytest.raises(ValueError, match="horizon must be an integer >= 1, got 0"):
+        survival_table(wm, state, belief, actions, 0)
+
+
+def test_foresight_curves_need_one_flag_per_table():
+    from mspp_torchrl.diagnostics import foresight_curves
+
+    table = torch.ones(3, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="got 2 tables, 1 flags"):
+        foresight_curves([table, table], [True])
+    # A NaN of the model inside the episode is not taken for "undefined": it shows.
+    table[0, 0] = math.nan
+    assert math.isnan(foresight_curves([table], [False])["no_end"][0])
+
+
+def test_terminal_observations_refuse_pixels_and_a_wrong_index():
+    from tensordict import TensorDict
+
+    from mspp_torchrl.diagnostics import terminal_observations
+
+    pixels = TensorDict({"pixels": torch.zeros(4, 3, 8, 8), "next": {
+        "terminated": torch.zeros(4, 1, dtype=torch.bool)}}, [4])
+    with pytest.raises(ValueError, match="a pixel replay has none"):
+        terminal_observations(pixels, 0)
+    rows = TensorDict({"observation": torch.zeros(4, 3), "next": {
+        "observation": torch.zeros(4, 3), "terminated": torch.zeros(4, 1, dtype=torch.bool)}},
+        [4])
+    with pytest.raises(ValueError, match="index=3: the observation has 3 entries"):
+        terminal_observations(rows, 3)
+    none_ended = terminal_observations(rows, -1, above=0.5)
+    assert none_ended["ended"] == 0 and all(math.isnan(v) for v in none_ended["terminal"])
+    assert none_ended["all"] == [0.0, 0.0, 0.0] and none_ended["all_above"] == 0
 
 
 def test_termination_foresight_needs_a_continuation_head():
@@ -386,6 +420,8 @@ def test_termination_foresight_needs_a_continuation_head():
     run = build_run(make_config("debug", algo="dreamer"), envs=False)
     with pytest.raises(ValueError, match="continue_head=False"):
         termination_foresight(run, episodes=1)
+    with pytest.raises(ValueError, match="episodes must be an integer >= 1, got 0"):
+        termination_foresight(run, episodes=0)
 
 
 def test_termination_foresight_on_hopper_reads_the_real_ends():

@@ -180,7 +180,8 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
         closing.callback(oracle.close)
         fixed = action_sequences(horizon, oracle.action_dim, noise=noise, seed=seed)
         latents, physics, sequences, real = [], [], [], []
-        with torch.random.fork_rng(devices=[]), set_exploration_type(
+        devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+        with torch.random.fork_rng(devices=devices), set_exploration_type(
             ExplorationType.DETERMINISTIC
         ), torch.no_grad():
             torch.manual_seed(seed)

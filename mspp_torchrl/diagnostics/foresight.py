@@ -10,8 +10,8 @@ probability of surviving the next ``k`` steps,
 
     S(t, k) = c(s_{t+1}) * ... * c(s_{t+k}),    k = 1 ... H,
 
-(the weight the planner's score and the actor-critic's returns give to the reward ``k`` steps
-ahead) beside what happened:
+(the weight the planner's score and the actor-critic's returns give to what follows step
+``k``: the reward of step ``k + 1``, or a terminal value at horizon ``k``) beside what happened:
 
 * ``before_end[k - 1]``: the mean of ``S(T - k, k)`` over the episodes that terminated after
   ``T`` steps: the predicted survival of the last ``k`` steps before a real end (0: the model
@@ -26,9 +26,9 @@ computes ``S`` for one episode's latents and actions and
 
 What the head had to learn from:
 [`terminal_observations`][mspp_torchrl.diagnostics.terminal_observations] reads a run's replay
-and compares one observation entry (e.g. Ant's torso height) at the transitions that ended an
-episode with its values over all stored steps: which way the body left the healthy range, and
-how rare that is.
+and compares one observation entry (e.g. Ant's torso height) in the observations that ended an
+episode with its values in the observations the stored steps started from: which way the body
+left the healthy range, and how rare that is.
 """
 
 from __future__ import annotations
@@ -73,6 +73,7 @@ def survival_table(model: Any, state: torch.Tensor, belief: torch.Tensor,
                 [0.5000, 0.2500],
                 [0.5000,    nan]], dtype=torch.float64)
     """
+    _check_count("horizon", horizon)
     steps = state.shape[0]
     st, be = state.reshape(steps, -1), belief.reshape(steps, -1)
     # Every start rolls at once; past the episode's end the action is 0 and the entry NaN.
@@ -109,14 +110,19 @@ def termination_foresight(run: Any, *, episodes: int = 5, horizon: int | None = 
         "no_end_windows"}``: ``ended`` counts the episodes that terminated (not truncated),
         ``before_end`` and ``no_end`` are the two curves of the module docstring (``k`` = 1 ...
         ``horizon``; ``before_end`` is NaN at ``k`` when no episode ended after ``k`` steps or
-        more, ``no_end`` at ``k`` when no episode is ``k`` steps long) and ``no_end_windows``
+        more, ``no_end`` at ``k`` when no window of ``k`` steps went on: no unended episode
+        of ``k`` steps or more and no ended one of more than ``k``) and ``no_end_windows``
         the number of windows behind each ``no_end`` entry.
 
     Raises:
-        ValueError: the run's world model has no continuation head.
+        ValueError: the run's world model has no continuation head, or ``episodes`` or
+            ``horizon`` is not an integer >= 1 (the message names it).
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+    _check_count("episodes", episodes)
+    if horizon is not None:
+        _check_count("horizon", horizon)
     model = run.world_model
     if model.continuation(*model.initial((1,))) is None:
         raise ValueError(
@@ -131,7 +137,8 @@ def termination_foresight(run: Any, *, episodes: int = 5, horizon: int | None = 
         closing.callback(model.train, was_training)
         env = run.make_env(seed)
         closing.callback(env.close)
-        with torch.random.fork_rng(devices=[]), set_exploration_type(
+        devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+        with torch.random.fork_rng(devices=devices), set_exploration_type(
             ExplorationType.DETERMINISTIC
         ), torch.no_grad():
             torch.manual_seed(seed)
@@ -167,12 +174,16 @@ def foresight_curves(tables: list[torch.Tensor], terminated: list[bool]) -> dict
         >>> [round(v, 4) for v in curves["no_end"]], curves["no_end_windows"]
         ([0.85, 0.7], [4, 2])
     """
+    if len(tables) < 1 or len(tables) != len(terminated):
+        raise ValueError(f"foresight_curves needs one terminated flag per table and at least "
+                         f"one table; got {len(tables)} tables, {len(terminated)} flags")
     horizon = tables[0].shape[1]
     before, before_n = torch.zeros(horizon, dtype=torch.float64), torch.zeros(horizon)
     no_end, no_end_n = torch.zeros(horizon, dtype=torch.float64), torch.zeros(horizon)
     for table, ended in zip(tables, terminated):
         steps = table.shape[0]
-        valid = ~table.isnan()
+        # Defined where t + k <= T (not where the entry is a number: a NaN of the model counts).
+        valid = (torch.arange(steps)[:, None] + torch.arange(1, horizon + 1)) <= steps
         if ended:
             k = torch.arange(1, min(horizon, steps) + 1)
             before[k - 1] += table[steps - k, k - 1]
@@ -204,11 +215,13 @@ def terminal_observations(rows: Any, index: int, *, above: float | None = None,
     Returns:
         ``{"rows", "ended", "quantiles", "terminal", "all"}`` and, with ``above``,
         ``{"above", "terminal_above", "all_above"}``: ``terminal`` holds the quantiles of the
-        entry in the observation each terminating step reached, ``all`` those over every
-        stored observation; ``*_above`` are counts.
+        entry in the observation each terminating step reached, ``all`` those in the
+        observations every stored step started from (which never hold a terminal one);
+        ``*_above`` are counts.
 
     Raises:
-        ValueError: ``index`` outside the observation, or a pixel replay (no state entries).
+        ValueError: ``index`` outside the observation, a pixel run or replay (no state
+            entries), or a run without a checkpoint (built, not loaded).
 
     Examples:
         Five steps; the two that ended reached a height above 1:
@@ -223,8 +236,17 @@ def terminal_observations(rows: Any, index: int, *, above: float | None = None,
         >>> out["rows"], out["ended"], out["terminal"], out["terminal_above"], out["all_above"]
         (5, 2, [1.1, 1.2], 2, 0)
     """
-    if hasattr(rows, "checkpoint") and hasattr(rows, "cfg"):
+    if hasattr(rows, "checkpoint") and hasattr(rows, "cfg"):  # a Run
+        if rows.cfg.from_pixels:
+            raise ValueError("terminal_observations reads state observations: this run has "
+                             "from_pixels=True (its replay holds pixels)")
+        if rows.checkpoint is None:
+            raise ValueError("terminal_observations reads a run's replay from its checkpoint: "
+                             "this run has none (load it with mspp_torchrl.runs.load_run)")
         rows = _replay_rows(rows)
+    if "observation" not in rows.keys():
+        raise ValueError(f"terminal_observations reads state observations; the rows hold "
+                         f"{sorted(map(str, rows.keys()))} (a pixel replay has none)")
     obs, reached = rows.get("observation"), rows.get(("next", "observation"))
     if obs.ndim != 2:
         raise ValueError(f"terminal_observations reads state observations [N, obs_dim]; got "
@@ -253,9 +275,16 @@ def _replay_rows(run: Any) -> Any:
     from mspp_torchrl.replay import make_sequence_replay
 
     cfg = run.cfg
+    # A pixel replay is re-pointed at the run's own memmap folder; its scratch_dir must be that
+    # folder, not None (an auto-cleaned temporary storage would delete it when collected).
     replay = make_sequence_replay(cfg.replay_capacity, slice_len=cfg.seq_len,
                                   batch_size=cfg.batch_size, pixel_obs=cfg.from_pixels,
                                   scratch_dir=None if not cfg.from_pixels
                                   else Path(run.run_dir) / "replay")
     load_replay_state(replay, run.checkpoint["replay"], root=run.run_dir)
     return replay[:]
+
+
+def _check_count(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
