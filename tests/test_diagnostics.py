@@ -378,7 +378,7 @@ def test_survival_table_matches_a_step_by_step_rollout_of_the_model():
     assert float(table[~table.isnan()].std()) > 0.01
     # A survival is a product of probabilities: along each start it never rises with k.
     assert bool((table[:, 1:] <= table[:, :-1]).logical_or(table[:, 1:].isnan()).all())
-    with pytest.raises(ValueError, match="horizon must be an integer >= 1, got 0"):
+    with pytest.raises(ValueError, match="horizon=0: must be an integer >= 1"):
         survival_table(wm, state, belief, actions, 0)
 
 
@@ -420,7 +420,7 @@ def test_termination_foresight_needs_a_continuation_head():
     run = build_run(make_config("debug", algo="dreamer"), envs=False)
     with pytest.raises(ValueError, match="continue_head=False"):
         termination_foresight(run, episodes=1)
-    with pytest.raises(ValueError, match="episodes must be an integer >= 1, got 0"):
+    with pytest.raises(ValueError, match="episodes=0: must be an integer >= 1"):
         termination_foresight(run, episodes=0)
 
 

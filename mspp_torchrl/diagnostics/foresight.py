@@ -40,6 +40,8 @@ from typing import Any
 
 import torch
 
+from mspp_torchrl.arguments import check_int
+
 __all__ = ["foresight_curves", "survival_table", "terminal_observations", "termination_foresight"]
 
 
@@ -73,7 +75,7 @@ def survival_table(model: Any, state: torch.Tensor, belief: torch.Tensor,
                 [0.5000, 0.2500],
                 [0.5000,    nan]], dtype=torch.float64)
     """
-    _check_count("horizon", horizon)
+    check_int("horizon", horizon, 1)
     steps = state.shape[0]
     st, be = state.reshape(steps, -1), belief.reshape(steps, -1)
     # Every start rolls at once; past the episode's end the action is 0 and the entry NaN.
@@ -120,9 +122,9 @@ def termination_foresight(run: Any, *, episodes: int = 5, horizon: int | None = 
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    _check_count("episodes", episodes)
+    check_int("episodes", episodes, 1)
     if horizon is not None:
-        _check_count("horizon", horizon)
+        check_int("horizon", horizon, 1)
     model = run.world_model
     if model.continuation(*model.initial((1,))) is None:
         raise ValueError(
@@ -283,8 +285,3 @@ def _replay_rows(run: Any) -> Any:
                                   else Path(run.run_dir) / "replay")
     load_replay_state(replay, run.checkpoint["replay"], root=run.run_dir)
     return replay[:]
-
-
-def _check_count(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
