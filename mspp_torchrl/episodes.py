@@ -17,11 +17,38 @@ command above them both build on it.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import Any
 
 import torch
 
-__all__ = ["evaluate_policy", "summarize_returns"]
+__all__ = ["deterministic_episodes", "evaluate_policy", "summarize_returns"]
+
+
+@contextlib.contextmanager
+def deterministic_episodes(seed: int) -> Iterator[None]:
+    """Acting as the evaluations do: ``ExplorationType.DETERMINISTIC``, no gradients, and
+    torch's RNG seeded with ``seed`` inside a fork (the caller's CPU and CUDA streams are as
+    they were afterwards).
+
+    Examples:
+        >>> state = torch.get_rng_state()
+        >>> with deterministic_episodes(5):
+        ...     first = torch.rand(1)
+        >>> with deterministic_episodes(5):
+        ...     again = torch.rand(1)
+        >>> torch.equal(first, again), torch.equal(torch.get_rng_state(), state)
+        (True, True)
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+    with torch.random.fork_rng(devices=devices), set_exploration_type(
+        ExplorationType.DETERMINISTIC
+    ), torch.no_grad():
+        torch.manual_seed(seed)
+        yield
 
 
 def summarize_returns(returns: list[float]) -> dict[str, Any]:
@@ -86,8 +113,6 @@ def evaluate_policy(
         ((126, 3, 96, 96), True)
         >>> env.close()
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
     from mspp_torchrl.envs import base_env
     from mspp_torchrl.reporting import render_frame
 
@@ -105,11 +130,7 @@ def evaluate_policy(
     size = {} if frame_size is None else {"size": frame_size}
     obs_key = getattr(env.base_env, "obs_key", "observation")
     returns, frames = [], []
-    devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
-    with torch.random.fork_rng(devices=devices), set_exploration_type(
-        ExplorationType.DETERMINISTIC
-    ), torch.no_grad():
-        torch.manual_seed(seed)
+    with deterministic_episodes(seed):
         env.set_seed(seed)
         for k in range(episodes):
             keep = record and k == 0

@@ -29,6 +29,8 @@ from typing import Any
 
 import torch
 
+from mspp_torchrl.episodes import deterministic_episodes
+
 __all__ = [
     "action_contrast",
     "action_sequences",
@@ -167,8 +169,6 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
         (the largest gap between the simulator's return of the policy's own window and the
         rewards really collected in it: about 0 unless the env is not deterministic).
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
     from mspp_torchrl.diagnostics.oracle import oracle_model
 
     horizon = run.cfg.planning_horizon if horizon is None else horizon
@@ -180,11 +180,7 @@ def action_contrast(run: Any, *, episodes: int = 2, horizon: int | None = None,
         closing.callback(oracle.close)
         fixed = action_sequences(horizon, oracle.action_dim, noise=noise, seed=seed)
         latents, physics, sequences, real = [], [], [], []
-        devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
-        with torch.random.fork_rng(devices=devices), set_exploration_type(
-            ExplorationType.DETERMINISTIC
-        ), torch.no_grad():
-            torch.manual_seed(seed)
+        with deterministic_episodes(seed):
             for _ in range(episodes):
                 td = env.reset()
                 states = [oracle.physics_state(env)]  # before action t, t = 0..T

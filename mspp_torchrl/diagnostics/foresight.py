@@ -41,6 +41,7 @@ from typing import Any
 import torch
 
 from mspp_torchrl.arguments import check_int
+from mspp_torchrl.episodes import deterministic_episodes
 
 __all__ = ["foresight_curves", "survival_table", "terminal_observations", "termination_foresight"]
 
@@ -120,8 +121,6 @@ def termination_foresight(run: Any, *, episodes: int = 5, horizon: int | None = 
         ValueError: the run's world model has no continuation head, or ``episodes`` or
             ``horizon`` is not an integer >= 1 (the message names it).
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
     check_int("episodes", episodes, 1)
     if horizon is not None:
         check_int("horizon", horizon, 1)
@@ -139,11 +138,7 @@ def termination_foresight(run: Any, *, episodes: int = 5, horizon: int | None = 
         closing.callback(model.train, was_training)
         env = run.make_env(seed)
         closing.callback(env.close)
-        devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
-        with torch.random.fork_rng(devices=devices), set_exploration_type(
-            ExplorationType.DETERMINISTIC
-        ), torch.no_grad():
-            torch.manual_seed(seed)
+        with deterministic_episodes(seed):
             for _ in range(episodes):
                 traj = env.rollout(run.episode_limit, run.policy, tensordict=env.reset(),
                                    auto_reset=False, break_when_any_done=True)
