@@ -1,7 +1,8 @@
 """Take learning apart: reference policies, the planner with the true simulator, a trained run.
 
 Three subcommands, each printing a table and optionally writing JSON (``--json PATH``; an
-existing file is kept):
+existing file is kept; a value that is not a finite number, e.g. a foresight window no episode
+reached, is written as ``null``, so any JSON reader takes the file):
 
 ``references``: the reference policies (zero action, uniform random, the scripted controller
 where one exists) on a task's evaluation episodes::
@@ -45,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -337,6 +339,25 @@ def run_ablation(args) -> dict[str, Any]:
     return out
 
 
+def strict_json(value: Any) -> Any:
+    """``value`` with every float that is not finite (NaN, +-inf) replaced by ``None``.
+
+    ``json.dumps`` writes those as the bare words ``NaN``/``Infinity``, which only Python's
+    reader accepts.
+
+    Examples:
+        >>> strict_json({"a": [1.0, float("nan")], "b": (float("inf"), 2)})
+        {'a': [1.0, None], 'b': [None, 2]}
+    """
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [strict_json(v) for v in value]
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -384,8 +405,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         result = run_ablation(args)
     if args.json is not None:
-        args.json.write_text(json.dumps({"command": args.command, **result}, indent=2,
-                                        default=str) + "\n")
+        payload = strict_json({"command": args.command, **result})
+        args.json.write_text(json.dumps(payload, indent=2, default=str, allow_nan=False) + "\n")
     return 0
 
 

@@ -241,3 +241,17 @@ def test_run_ablation_refuses_bad_foresight_flags(diagnose, tmp_path, capsys, fl
         diagnose.main(["run", str(tmp_path), *flags])
     assert info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_json_is_strict_a_value_that_is_not_a_number_is_null(diagnose):
+    # A foresight window that no episode reached is NaN; Python's json writes it as the bare
+    # word NaN, which a strict reader (a browser, jq) rejects. strict_json writes null instead.
+    curves = {"foresight": {"survival": [1.0, float("nan")], "bounds": (float("-inf"), 0.5)},
+              "count": 3, "name": "x"}
+    cleaned = diagnose.strict_json(curves)
+    assert cleaned == {"foresight": {"survival": [1.0, None], "bounds": [None, 0.5]},
+                       "count": 3, "name": "x"}
+    text = json.dumps(cleaned, allow_nan=False)
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"bare {c}")) == cleaned
+    with pytest.raises(ValueError):
+        json.dumps(curves, allow_nan=False)
