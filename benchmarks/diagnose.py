@@ -261,8 +261,9 @@ def run_ablation(args) -> dict[str, Any]:
             ends = terminal_observations(run, args.terminal_obs, above=args.above)
         except ValueError as err:
             run.close()
-            raise SystemExit(
-                f"diagnose.py run: --terminal-obs {args.terminal_obs}: {err}") from None
+            print(f"diagnose.py: error: --terminal-obs {args.terminal_obs}: {err}",
+                  file=sys.stderr)
+            raise SystemExit(2) from None
     print(f"{args.run_dir} (algo={cfg.algo}, {run.checkpoint['state']['env_steps']} env steps),"
           f" {args.episodes} deterministic episodes each, evaluation seed {seed}")
     variants: dict[str, Any] = {"as trained": run.policy}

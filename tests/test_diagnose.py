@@ -17,6 +17,10 @@ from mspp_torchrl.evaluate import main as eval_main
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "diagnose.py"
 
 
+def _no_bare_constant(word: str):
+    pytest.fail(f"the JSON holds the bare word {word} (not strict JSON)")
+
+
 @pytest.fixture(scope="module")
 def diagnose():
     spec = importlib.util.spec_from_file_location("diagnose", SCRIPT)
@@ -201,7 +205,7 @@ def test_run_ablation_reads_the_termination_foresight_of_a_continuation_head(dia
     assert diagnose.main(["run", str(tmp_path / "hop"), "--episodes", "1",
                           "--contrast-episodes", "0", "--foresight-episodes", "2",
                           "--json", str(out)]) == 0
-    sight = json.loads(out.read_text())["foresight"]
+    sight = json.loads(out.read_text(), parse_constant=_no_bare_constant)["foresight"]
     assert sight["episodes"] == 2 and sight["horizon"] == cfg.planning_horizon
     assert len(sight["before_end"]) == len(sight["no_end"]) == cfg.planning_horizon
     # The windows behind no_end, counted by hand: every start t with t + k <= T, less the one
@@ -211,7 +215,14 @@ def test_run_ablation_reads_the_termination_foresight_of_a_continuation_head(dia
     assert sight["no_end_windows"] == [
         sum(max(n - k + 1, 0) - (n < 500 and n >= k) for n in lengths)
         for k in range(1, cfg.planning_horizon + 1)]
-    assert all(0 <= v <= 1 for v in sight["no_end"] + sight["before_end"] if v == v)
+    # A window no episode reached is null in the JSON (strict: no bare NaN), every other one a
+    # probability.
+    before_end_windows = [sum(k <= n < 500 for n in lengths)
+                          for k in range(1, cfg.planning_horizon + 1)]
+    for curve, windows in ((sight["no_end"], sight["no_end_windows"]),
+                           (sight["before_end"], before_end_windows)):
+        assert [v is None for v in curve] == [w == 0 for w in windows]
+        assert all(0 <= v <= 1 for v in curve if v is not None)
     printed = capsys.readouterr().out
     assert "termination foresight, 2 episodes" in printed
     # Every training episode shorter than the episode limit ended in a terminated step of the
@@ -227,9 +238,11 @@ def test_run_ablation_reads_the_termination_foresight_of_a_continuation_head(dia
     assert ended == int((train_lengths < 500).sum()) > 0  # 500: Hopper-v5 at frame skip 2
     assert rows >= train_lengths.sum() and rows >= 400  # the last episode may still be running
     # A wrong index is refused before the long parts run, naming the flag and the entries.
-    with pytest.raises(SystemExit, match=r"--terminal-obs 11: index=11: the observation has "
-                                         r"11 entries"):
+    with pytest.raises(SystemExit) as info:
         diagnose.main(["run", str(tmp_path / "hop"), "--terminal-obs", "11"])
+    assert info.value.code == 2
+    assert ("diagnose.py: error: --terminal-obs 11: index=11: the observation has 11 entries"
+            in capsys.readouterr().err)
 
 
 @pytest.mark.parametrize(("flags", "message"), [
@@ -252,6 +265,4 @@ def test_json_is_strict_a_value_that_is_not_a_number_is_null(diagnose):
     assert cleaned == {"foresight": {"survival": [1.0, None], "bounds": [None, 0.5]},
                        "count": 3, "name": "x"}
     text = json.dumps(cleaned, allow_nan=False)
-    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"bare {c}")) == cleaned
-    with pytest.raises(ValueError):
-        json.dumps(curves, allow_nan=False)
+    assert json.loads(text, parse_constant=_no_bare_constant) == cleaned

@@ -410,6 +410,15 @@ def test_terminal_observations_refuse_pixels_and_a_wrong_index():
     none_ended = terminal_observations(rows, -1, above=0.5)
     assert none_ended["ended"] == 0 and all(math.isnan(v) for v in none_ended["terminal"])
     assert none_ended["all"] == [0.0, 0.0, 0.0] and none_ended["all_above"] == 0
+    # The other arguments are named too, before torch's own message could stand for them.
+    with pytest.raises(ValueError, match=r"quantiles\[1\]=1.5: must lie in \[0, 1\]"):
+        terminal_observations(rows, 0, quantiles=(0.5, 1.5))
+    with pytest.raises(ValueError, match="quantiles=0.5: must be a non-empty sequence"):
+        terminal_observations(rows, 0, quantiles=0.5)
+    with pytest.raises(ValueError, match="above=nan: must be None or be a finite number"):
+        terminal_observations(rows, 0, above=float("nan"))
+    with pytest.raises(ValueError, match="the rows are empty"):
+        terminal_observations(rows[:0], 0)
 
 
 def test_termination_foresight_needs_a_continuation_head():

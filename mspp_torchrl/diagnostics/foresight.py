@@ -1,9 +1,10 @@
-"""Termination foresight: does a world model with a continuation head see a real fall coming?
+"""Termination foresight: does a world model with a continuation head see a real episode end coming?
 
-On a task that ends early (Ant, Hopper: the episode ends when the body falls), a model with a
+On a task that ends early (Ant, Hopper: the episode ends when the body leaves its healthy range:
+a fall, or on Ant-v5 also a torso higher than 1.0), a model with a
 continuation head (``continue_head=true``) can learn *which latents end an episode* from replay
 and still not predict, a few steps ahead, that an action sequence leads there. The planner and
-the actors only see falls through those open-loop predictions. The check: along held-out
+the actors only see episode ends through those open-loop predictions. The check: along held-out
 episodes of the run's own policy, roll the world model open loop (prior mean) from the policy's
 posterior latent at every step ``t`` with the actions really taken next, and read the predicted
 probability of surviving the next ``k`` steps,
@@ -35,12 +36,11 @@ from __future__ import annotations
 
 import contextlib
 import math
-from pathlib import Path
 from typing import Any
 
 import torch
 
-from mspp_torchrl.arguments import check_int
+from mspp_torchrl.arguments import check_int, check_number
 from mspp_torchrl.episodes import deterministic_episodes
 
 __all__ = ["foresight_curves", "survival_table", "terminal_observations", "termination_foresight"]
@@ -105,7 +105,9 @@ def termination_foresight(run: Any, *, episodes: int = 5, horizon: int | None = 
     Args:
         run: a [`Run`][mspp_torchrl.runs.Run] whose world model has a continuation head.
         episodes: held-out episodes.
-        horizon: the largest ``k`` (default: the run's planning horizon).
+        horizon: the largest ``k`` (default: the run's ``planning_horizon``, also for a
+            Dreamer run, whose actor-critic returns reach ``imagination_horizon`` steps: pass
+            that to read the horizon its actor trains on).
         seed: env seed of the episodes.
 
     Returns:
@@ -217,8 +219,9 @@ def terminal_observations(rows: Any, index: int, *, above: float | None = None,
         ``*_above`` are counts.
 
     Raises:
-        ValueError: ``index`` outside the observation, a pixel run or replay (no state
-            entries), or a run without a checkpoint (built, not loaded).
+        ValueError: ``index`` outside the observation, ``above`` not a finite number, a
+            quantile outside [0, 1], empty rows, a pixel run or replay (no state entries), or
+            a run without a checkpoint (built, not loaded); the message names the argument.
 
     Examples:
         Five steps; the two that ended reached a height above 1:
@@ -233,6 +236,12 @@ def terminal_observations(rows: Any, index: int, *, above: float | None = None,
         >>> out["rows"], out["ended"], out["terminal"], out["terminal_above"], out["all_above"]
         (5, 2, [1.1, 1.2], 2, 0)
     """
+    check_number("above", above, optional=True)
+    if isinstance(quantiles, str) or not isinstance(quantiles, tuple | list) or not quantiles:
+        raise ValueError(f"quantiles={quantiles!r}: must be a non-empty sequence of numbers "
+                         f"in [0, 1]")
+    for i, level in enumerate(quantiles):
+        check_number(f"quantiles[{i}]", level, at_least=0, at_most=1)
     if hasattr(rows, "checkpoint") and hasattr(rows, "cfg"):  # a Run
         if rows.cfg.from_pixels:
             raise ValueError("terminal_observations reads state observations: this run has "
@@ -251,6 +260,9 @@ def terminal_observations(rows: Any, index: int, *, above: float | None = None,
     if isinstance(index, bool) or not isinstance(index, int) or not (
             -obs.shape[-1] <= index < obs.shape[-1]):
         raise ValueError(f"index={index!r}: the observation has {obs.shape[-1]} entries")
+    if obs.shape[0] == 0:
+        raise ValueError("terminal_observations: the rows are empty (a replay with no steps "
+                         "stored)")
     ended = rows.get(("next", "terminated")).reshape(-1).bool()
     value, at_end = obs[:, index].double(), reached[ended, index].double()
     q = torch.tensor(quantiles, dtype=torch.float64)
@@ -272,11 +284,8 @@ def _replay_rows(run: Any) -> Any:
     from mspp_torchrl.replay import make_sequence_replay
 
     cfg = run.cfg
-    # A pixel replay is re-pointed at the run's own memmap folder; its scratch_dir must be that
-    # folder, not None (an auto-cleaned temporary storage would delete it when collected).
+    # State replays only (terminal_observations refuses a pixel run before it gets here).
     replay = make_sequence_replay(cfg.replay_capacity, slice_len=cfg.seq_len,
-                                  batch_size=cfg.batch_size, pixel_obs=cfg.from_pixels,
-                                  scratch_dir=None if not cfg.from_pixels
-                                  else Path(run.run_dir) / "replay")
+                                  batch_size=cfg.batch_size, pixel_obs=False)
     load_replay_state(replay, run.checkpoint["replay"], root=run.run_dir)
     return replay[:]
