@@ -237,6 +237,12 @@ def test_run_ablation_reads_the_termination_foresight_of_a_continuation_head(dia
     ended, rows = int(found[1]), int(found[2])
     assert ended == int((train_lengths < 500).sum()) > 0  # 500: Hopper-v5 at frame skip 2
     assert rows >= train_lengths.sum() and rows >= 400  # the last episode may still be running
+    # replay_rows reads the same stored transitions.
+    from mspp_torchrl.diagnostics import replay_rows
+    from mspp_torchrl.runs import load_run
+
+    stored = replay_rows(load_run(tmp_path / "hop", envs=False))
+    assert stored.shape == (rows,) and int(stored["next", "terminated"].sum()) == ended
     # A wrong index is refused before the long parts run, naming the flag and the entries.
     with pytest.raises(SystemExit) as info:
         diagnose.main(["run", str(tmp_path / "hop"), "--terminal-obs", "11"])

@@ -458,3 +458,18 @@ def test_termination_foresight_on_hopper_reads_the_real_ends():
     finally:
         env.close()
     assert sight["returns"] == pytest.approx(same["returns"], abs=1e-4)
+
+
+def test_replay_rows_need_a_loaded_state_run():
+    from mspp_torchrl.config import make_config
+    from mspp_torchrl.diagnostics import replay_rows, terminal_observations
+    from mspp_torchrl.runs import build_run
+
+    built = build_run(make_config("debug"), envs=False)
+    with pytest.raises(ValueError, match="this run has none"):
+        replay_rows(built)
+    with pytest.raises(ValueError, match="this run has none"):  # terminal_observations reads it
+        terminal_observations(built, 0)
+    pixels = build_run(make_config("debug", from_pixels=True), envs=False)
+    with pytest.raises(ValueError, match="this run has from_pixels=True"):
+        replay_rows(pixels)

@@ -12,7 +12,8 @@
 * [`termination_foresight`][mspp_torchrl.diagnostics.termination_foresight]: whether a world
   model with a continuation head predicts, open loop, the real ends of held-out episodes
   ([`terminal_observations`][mspp_torchrl.diagnostics.terminal_observations]: what those ends
-  look like in the replay);
+  look like in the replay; [`replay_rows`][mspp_torchrl.diagnostics.replay_rows]: the
+  replay's stored transitions);
 * actor health (pre-tanh mean and std, ``|a|``, saturated share per agent) is logged by
   [`PruningActorsLoss`][mspp_torchrl.objectives.PruningActorsLoss] during training.
 
@@ -27,6 +28,7 @@ from mspp_torchrl.diagnostics.contrast import (
 )
 from mspp_torchrl.diagnostics.foresight import (
     foresight_curves,
+    replay_rows,
     survival_table,
     terminal_observations,
     termination_foresight,
@@ -63,6 +65,7 @@ __all__ = [
     "oracle_model",
     "reference_policies",
     "reference_returns",
+    "replay_rows",
     "rollout_value_fn",
     "survival_table",
     "terminal_observations",

@@ -43,7 +43,8 @@ import torch
 from mspp_torchrl.arguments import check_int, check_number
 from mspp_torchrl.episodes import deterministic_episodes
 
-__all__ = ["foresight_curves", "survival_table", "terminal_observations", "termination_foresight"]
+__all__ = ["foresight_curves", "replay_rows", "survival_table", "terminal_observations",
+           "termination_foresight"]
 
 
 @torch.no_grad()
@@ -243,13 +244,7 @@ def terminal_observations(rows: Any, index: int, *, above: float | None = None,
     for i, level in enumerate(quantiles):
         check_number(f"quantiles[{i}]", level, at_least=0, at_most=1)
     if hasattr(rows, "checkpoint") and hasattr(rows, "cfg"):  # a Run
-        if rows.cfg.from_pixels:
-            raise ValueError("terminal_observations reads state observations: this run has "
-                             "from_pixels=True (its replay holds pixels)")
-        if rows.checkpoint is None:
-            raise ValueError("terminal_observations reads a run's replay from its checkpoint: "
-                             "this run has none (load it with mspp_torchrl.runs.load_run)")
-        rows = _replay_rows(rows)
+        rows = replay_rows(rows)
     if "observation" not in rows.keys():
         raise ValueError(f"terminal_observations reads state observations; the rows hold "
                          f"{sorted(map(str, rows.keys()))} (a pixel replay has none)")
@@ -278,13 +273,27 @@ def terminal_observations(rows: Any, index: int, *, above: float | None = None,
     return out
 
 
-def _replay_rows(run: Any) -> Any:
-    """The stored rows of a loaded run's replay (its checkpoint's, as training left them)."""
+def replay_rows(run: Any) -> Any:
+    """The stored rows of a loaded run's replay (its checkpoint's, as training left them), a
+    ``TensorDict`` ``[N]`` of transitions (``observation``, ``action``, ``("next", "reward")``,
+    ``("next", "terminated")``, ...), e.g. to count how often a sparse task paid a reward.
+
+    Args:
+        run: a [`Run`][mspp_torchrl.runs.Run] from [`load_run`][mspp_torchrl.runs.load_run]
+            (``envs=False`` is enough) of a state-observation run.
+
+    Raises:
+        ValueError: a pixel run, or a run without a checkpoint (built, not loaded).
+    """
+    if run.cfg.from_pixels:
+        raise ValueError("replay_rows reads state replays: this run has from_pixels=True")
+    if run.checkpoint is None:
+        raise ValueError("replay_rows reads a run's replay from its checkpoint: this run has "
+                         "none (load it with mspp_torchrl.runs.load_run)")
     from mspp_torchrl.checkpoint import load_replay_state
     from mspp_torchrl.replay import make_sequence_replay
 
     cfg = run.cfg
-    # State replays only (terminal_observations refuses a pixel run before it gets here).
     replay = make_sequence_replay(cfg.replay_capacity, slice_len=cfg.seq_len,
                                   batch_size=cfg.batch_size, pixel_obs=False)
     load_replay_state(replay, run.checkpoint["replay"], root=run.run_dir)
