@@ -1,15 +1,18 @@
-"""``make demo``: a short MSPP run on state cartpole-balance, judged against reference policies.
+"""``make demo``: a short MSPP run on state cartpole-swingup, judged against reference policies.
 
-Runs the ``cpu`` preset of ``algo=mspp`` with KL balancing (``kl_balance=0.8``, DreamerV2's
-alpha) on ``dmc:cartpole-balance`` (frame skip 8, 125 agent steps an episode) for
-`DEMO_ENV_STEPS` agent steps (5 random seed episodes + 10 trained episodes), evaluates at the
-end, and prints its return beside the reference policies' (zero action, uniform random,
-a scripted controller) on the *same* evaluation episodes (those the run saved in its
-``references.json``), with the paths of the learning-curve PNG, the evaluation video and the
-checkpoint. The run is
-far shorter than the study's 12,500 steps; its measured running time and return are in
+Runs the ``cpu`` preset of ``algo=mspp`` on ``dmc:cartpole-swingup`` (frame skip 8, 125 agent
+steps an episode) for `DEMO_ENV_STEPS` agent steps (5 random seed episodes + 10 trained
+episodes), evaluates at the end, and prints its return beside the reference policies' (zero
+action, uniform random, a scripted controller) on the *same* evaluation episodes (those the
+run saved in its ``references.json``), whether it beat the best reference that knows nothing
+of the task (zero or random; the scripted controller is written for cartpole), and the paths
+of the learning-curve PNG, the evaluation video and the checkpoint. Swing-up, not balance:
+on balance the zero action already scores about 750 of 1000 (an upright pole stays up for a
+while), which no run of 10 minutes on 2 cores beat on every seed; on swing-up it scores about
+0 and random actions about 140, so a short run shows what was learned. The run is far shorter
+than the study's 12,500 steps; its measured running time and returns for seeds 0-4 are in
 ``docs/guides/presets.md``. Extra Hydra overrides on the command line are passed on, e.g.
-``python -m mspp_torchrl.demo seed=1``.
+``python -m mspp_torchrl.demo seed=1`` or ``env=dmc:cartpole-balance``.
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ from typing import Any
 from mspp_torchrl.config import ConfigError, TrainConfig, parse_overrides
 from mspp_torchrl.pipeline import EXIT_CONFIG, train
 
-__all__ = ["DEMO_ENV_STEPS", "DEMO_OVERRIDES", "main", "run_references"]
+__all__ = ["DEMO_ENV_STEPS", "DEMO_OVERRIDES", "UNINFORMED_REFERENCES", "best_reference", "main",
+           "run_references"]
 
 #: Agent steps of the demo (5 seed + 10 trained episodes of 125 steps at frame skip 8).
 DEMO_ENV_STEPS = 1875
@@ -30,14 +34,38 @@ DEMO_ENV_STEPS = 1875
 DEMO_OVERRIDES = (
     "preset=cpu",
     "algo=mspp",
-    "env=dmc:cartpole-balance",
+    "env=dmc:cartpole-swingup",
     f"total_env_steps={DEMO_ENV_STEPS}",
-    # KL balancing trains the prior, which the planner rolls out, faster than plain Eq. 1's
-    # KL (measured per seed and CPU in docs/guides/presets.md, `make demo`).
-    "kl_balance=0.8",
     "eval_every=1000",  # evaluate (and checkpoint) once, at the end
     "checkpoint_every=1000",
 )
+
+
+#: The reference policies that know nothing of the task; the demo is judged against the best.
+UNINFORMED_REFERENCES = ("zero", "random")
+
+
+def best_reference(refs: dict[str, dict[str, Any]]) -> str:
+    """The name of the best-scoring reference among `UNINFORMED_REFERENCES`.
+
+    A hand-written controller (``scripted``) is printed beside them but is not the bar: it
+    encodes the solution.
+
+    Args:
+        refs: ``{policy: {"mean", ...}}``, as `run_references` returns.
+
+    Returns:
+        ``"zero"`` or ``"random"``, whichever has the higher mean return.
+
+    Examples:
+        >>> best_reference({"zero": {"mean": 0.0}, "random": {"mean": 141.9},
+        ...                 "scripted": {"mean": 626.0}})
+        'random'
+    """
+    missing = [name for name in UNINFORMED_REFERENCES if name not in refs]
+    if missing:
+        raise ValueError(f"refs: no {missing[0]!r} entry (has {sorted(refs)})")
+    return max(UNINFORMED_REFERENCES, key=lambda name: refs[name]["mean"])
 
 
 def run_references(cfg: TrainConfig, run_dir: str | Path) -> dict[str, dict[str, Any]]:
@@ -98,10 +126,10 @@ def main(argv: list[str] | None = None) -> int:
     refs = run_references(cfg, summary["run_dir"])
     for name, ref in refs.items():
         print(f"demo:   {name:<9} {ref['mean']:7.1f} +- {ref['std']:.1f}  (reference)")
-    zero = refs["zero"]["mean"]
-    verdict = "above" if final["return_mean"] > zero else "not above"
-    print(f"demo: {cfg.algo} is {verdict} the zero-action policy "
-          f"({final['return_mean']:.1f} vs {zero:.1f})")
+    bar = best_reference(refs)
+    verdict = "above" if final["return_mean"] > refs[bar]["mean"] else "not above"
+    print(f"demo: {cfg.algo} is {verdict} the best reference that knows nothing of the task, "
+          f"{bar} ({final['return_mean']:.1f} vs {refs[bar]['mean']:.1f})")
     print(f"demo: learning curve  {paths['plot']}")
     print(f"demo: eval video      {paths['video']}")
     print(f"demo: checkpoint      {paths['checkpoint']}")

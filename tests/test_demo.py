@@ -23,14 +23,13 @@ TINY = ("total_env_steps=375", "seed_episodes=2", "collect_interval=2", "batch_s
         "eval_episodes=2", "video=false", "num_threads=1", "progress=false")
 
 
-def test_demo_overrides_are_the_cpu_preset_on_cartpole_balance_with_kl_balancing():
+def test_demo_overrides_are_the_cpu_preset_on_cartpole_swingup():
     cfg = parse_overrides(list(demo.DEMO_OVERRIDES))
-    assert (cfg.preset, cfg.algo, cfg.env) == ("cpu", "mspp", "dmc:cartpole-balance")
-    assert cfg.kl_balance == 0.8
-    # Everything else is the cpu preset.
-    preset = parse_overrides(["preset=cpu", "algo=mspp", "env=dmc:cartpole-balance"])
+    assert (cfg.preset, cfg.algo, cfg.env) == ("cpu", "mspp", "dmc:cartpole-swingup")
+    # Everything else is the cpu preset (the recipe of the swing-up study), but the budget.
+    preset = parse_overrides(["preset=cpu", "algo=mspp", "env=dmc:cartpole-swingup"])
     changed = {k for k, v in vars(cfg).items() if vars(preset)[k] != v}
-    assert changed == {"total_env_steps", "eval_every", "checkpoint_every", "kl_balance"}
+    assert changed == {"total_env_steps", "eval_every", "checkpoint_every"}
     assert cfg.total_env_steps == demo.DEMO_ENV_STEPS
     # 5 seed episodes + 10 trained episodes of 1000 / frame_skip agent steps.
     assert demo.DEMO_ENV_STEPS == (cfg.seed_episodes + 10) * (1000 // cfg.frame_skip)
@@ -47,10 +46,13 @@ def test_demo_prints_its_return_beside_the_references_on_the_same_episodes(tmp_p
                              seed=eval_seed(cfg.seed))
     for name in ("zero", "random", "scripted"):
         assert float(rows[name]) == pytest.approx(refs[name]["mean"], abs=0.05)
-    # The zero-action policy keeps an upright pole up for most of the reward.
-    assert float(rows["zero"]) > 600
-    verdict = "above" if float(rows["mspp"]) > float(rows["zero"]) else "not above"
-    assert f"mspp is {verdict} the zero-action policy" in out
+    # On swing-up the pole starts hanging: doing nothing earns almost nothing, random actions
+    # swing it a little, so random is the bar (the scripted controller is not: it is
+    # written for cartpole).
+    assert float(rows["zero"]) < 10 < float(rows["random"]) < float(rows["scripted"])
+    verdict = "above" if float(rows["mspp"]) > float(rows["random"]) else "not above"
+    assert (f"mspp is {verdict} the best reference that knows nothing of the task, random "
+            f"({rows['mspp']} vs {rows['random']})") in out
     assert (run_dir / "summary.json").is_file()
     # The numbers printed are those the run saved in references.json.
     saved = json.loads((run_dir / "references.json").read_text())["policies"]
@@ -63,6 +65,15 @@ def test_demo_prints_its_return_beside_the_references_on_the_same_episodes(tmp_p
                                "Initialized LazyTensorStorage with torch.Size([4]) shape",
                                None, None)
     assert not logging.getLogger("torchrl").filter(record)
+
+
+def test_best_reference_is_the_better_of_zero_and_random_never_the_scripted_controller():
+    refs = {"zero": {"mean": 742.6}, "random": {"mean": 259.1}, "scripted": {"mean": 999.8}}
+    assert demo.best_reference(refs) == "zero"
+    refs["random"]["mean"] = 800.0
+    assert demo.best_reference(refs) == "random"
+    with pytest.raises(ValueError, match="refs: no 'random' entry"):
+        demo.best_reference({"zero": {"mean": 1.0}, "scripted": {"mean": 2.0}})
 
 
 def test_demo_reads_the_saved_references_instead_of_recomputing(tmp_path):
