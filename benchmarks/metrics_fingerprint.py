@@ -1,7 +1,7 @@
 """Fingerprints of the metric CSVs of fixed runs: the check that a refactor changes no number.
 
 Trains each run of ``--runs`` (default: the ``debug`` preset with ``algo=mspp``, ``dreamer`` and
-``planet``, and the ``make demo`` run: the ``cpu`` preset with KL balancing, its 15 episodes),
+``planet``, and the ``make demo`` run: the ``cpu`` preset on cartpole-swingup, its 15 episodes),
 each in a fresh process with one torch thread, and records the SHA-256 of every metric CSV of
 each run folder except the wall-clock ``time/*`` files. ``--json OUT`` writes them;
 ``--compare BASE`` compares them with an earlier ``--json`` file, prints every file that

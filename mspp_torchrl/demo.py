@@ -7,9 +7,9 @@ action, uniform random, a scripted controller) on the *same* evaluation episodes
 run saved in its ``references.json``), whether it beat the best reference that knows nothing
 of the task (zero or random; the scripted controller is written for cartpole), and the paths
 of the learning-curve PNG, the evaluation video and the checkpoint. Swing-up, not balance:
-on balance the zero action already scores about 750 of 1000 (an upright pole stays up for a
-while), which no run of 10 minutes on 2 cores beat on every seed; on swing-up it scores about
-0 and random actions about 140, so a short run shows what was learned. The run is far shorter
+on balance the zero action already scores about 740-750 of 1000 (an upright pole stays up for
+a while), which a 10-minute run did not beat on every seed; on swing-up it scores about 0 and
+random actions about 110-150, so a short run shows what was learned. The run is far shorter
 than the study's 12,500 steps; its measured running time and returns for seeds 0-4 are in
 ``docs/guides/presets.md``. Extra Hydra overrides on the command line are passed on, e.g.
 ``python -m mspp_torchrl.demo seed=1`` or ``env=dmc:cartpole-balance``.
