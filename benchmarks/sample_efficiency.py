@@ -18,7 +18,12 @@ The report (written after the runs, or alone with ``--report-only``):
 * ``results/<study>/sample_efficiency.png``: mean +- std over seeds vs environment steps
   (the paper's Fig. 4 style), ``results/<study>/topk_shares.png``: each MSPP agent's share of
   the planner's top-K candidates over training;
-* ``results/<study>/curves.csv``: every run's evaluation curve (the data behind the plot).
+* ``results/<study>/curves.csv``: every run's evaluation curve (the data behind the plot);
+* ``results/<study>/runs.json``: what the table reads of each run beside its curve (status,
+  final return, wall time, commit, machine, versions, the diagnostics row). Run directories are
+  not committed; a run whose directory is gone is reported from these two files (its status
+  says ``archived``), so a study can gain seeds on another machine. A report keeps the
+  archived entries and curve rows of runs it does not show.
 
 Usage::
 
@@ -42,12 +47,15 @@ import shlex
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
+from torchrl.record.loggers import CSVLogger
 
 from mspp_torchrl import reporting
 from mspp_torchrl.config import (
@@ -425,16 +433,118 @@ def study_references(out_dir: Path, config: dict, seeds: list[int]) -> dict[str,
     return out
 
 
+# -- archive: what the report reads of a run whose directory is gone ---------------------------
+ARCHIVE = "runs.json"
+CURVES = "curves.csv"
+#: Config fields an archive entry keeps: what the table's header, the references and the plot
+#: read.
+_ARCHIVED_CONFIG = ("algo", "env", "preset", "frame_skip", "eval_episodes", "total_env_steps",
+                    "from_pixels")
+
+
+def diagnostics_cells(scalars: dict) -> list[str]:
+    """One run's diagnostics cells as the table prints them: reco, reward and KL losses, the
+    first agent's imagined return, the planned return, the training return, the first agent's
+    actor std and saturation (mean of the last 5 logged values), top-K shares (last 10)."""
+    agent_i = first_agent(scalars)
+    shares = " / ".join(_fmt(_tail_mean(scalars, f"plan/topk_share_{i}", 10), None, 2)
+                        for i in (1, 2, 3, 4) if f"plan/topk_share_{i}" in scalars)
+    return [_fmt(_tail_mean(scalars, "train/loss_model_reco"), None, 3),
+            _fmt(_tail_mean(scalars, "train/loss_model_reward"), None, 4),
+            _fmt(_tail_mean(scalars, "train/kl"), None, 2),
+            _fmt(_tail_mean(scalars, f"train/imagined_return_{agent_i}"), None, 1),
+            _fmt(_tail_mean(scalars, "plan/predicted_return"), None, 1),
+            _fmt(_tail_mean(scalars, "train/episode_return"), None, 1),
+            _fmt(_tail_mean(scalars, f"train/actor_std_{agent_i}"), None, 3),
+            _fmt(_tail_mean(scalars, f"train/action_saturated_{agent_i}"), None, 3),
+            shares or "–"]
+
+
+def read_archive(out_dir: Path) -> dict[str, dict]:
+    """``{label: entry}`` from ``<out_dir>/runs.json`` (empty when there is none)."""
+    path = out_dir / ARCHIVE
+    if not path.is_file():
+        return {}
+    try:
+        return dict(json.loads(path.read_text())["runs"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise SystemExit(f"{display_path(path)}: not a study archive ({err!r}); restore it "
+                         "(e.g. from git) or move it aside") from None
+
+
+def read_curves(out_dir: Path) -> dict[str, pd.DataFrame]:
+    """``{label: DataFrame(step, eval_return_mean, eval_return_std)}`` from
+    ``<out_dir>/curves.csv``, rows in file order (empty when there is none)."""
+    path = out_dir / CURVES
+    if not path.is_file():
+        return {}
+    frame = pd.read_csv(path)
+    columns = ["step", "eval_return_mean", "eval_return_std"]
+    return {f"{variant}_seed{seed}": rows[columns].reset_index(drop=True)
+            for (variant, seed), rows in frame.groupby(["variant", "seed"], sort=False)}
+
+
+def run_entry(run: Run, summary: dict, scalars: dict) -> dict:
+    """The archive entry of a run read from its directory."""
+    config = summary.get("config") or {}
+    final = (summary.get("final_eval") or {}).get("return_mean")
+    return {"variant": run.variant, "seed": run.seed,
+            "status": summary.get("status", "running or interrupted"),
+            "final_return": final if summary.get("status") == "finished" else None,
+            "wall_time_s": summary.get("wall_time_s"), "git_commit": summary.get("git_commit"),
+            "machine": _machine(summary) if summary else None,
+            "device": summary.get("device"), "versions": summary.get("versions", {}),
+            "config": {k: config[k] for k in _ARCHIVED_CONFIG if k in config},
+            "diagnostics": diagnostics_cells(scalars)}
+
+
+def restore_run(entry: dict, curve: pd.DataFrame, run_dir: Path) -> Path:
+    """An archived run as a directory the ``reporting`` functions read: its evaluation curve
+    as CSVLogger scalars and its config, nothing else."""
+    run_dir.mkdir(parents=True)
+    logger = CSVLogger(exp_name="metrics", log_dir=str(run_dir))
+    for step, mean, std in curve.itertuples(index=False):
+        logger.log_scalar(reporting.EVAL_MEAN, float(mean), step=int(step))
+        logger.log_scalar(reporting.EVAL_STD, float(std), step=int(step))
+    (run_dir / "config.json").write_text(json.dumps(entry.get("config", {})))
+    return run_dir
+
+
 def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command: str) -> Path:
-    """Writes table.md, the plots and curves.csv from the runs' directories."""
-    present = [r for r in runs if (r.run_dir / "metrics").is_dir()]
-    # Every run's summary and scalars, read once.
-    summary_of = {r.label: _summary(r.run_dir) for r in present}
-    scalars_of = {r.label: reporting.read_scalars(r.run_dir) for r in present}
+    """Writes table.md, the plots, curves.csv and runs.json from the runs' directories and,
+    for a run whose directory is gone, from the archive (``runs.json`` and ``curves.csv``)."""
+    archive, archived_curves = read_archive(out_dir), read_curves(out_dir)
+    with tempfile.TemporaryDirectory(prefix="archived-runs-") as tmp:
+        # Where each run's scalars are read (its directory, or its archive entry restored),
+        # and its entry: what the table reads beside the scalars.
+        source: dict[str, Path] = {}
+        entry_of: dict[str, dict] = {}
+        scalars_of: dict[str, dict] = {}
+        restored: set[str] = set()
+        for r in runs:
+            if (r.run_dir / "metrics").is_dir():
+                source[r.label] = r.run_dir
+                scalars_of[r.label] = reporting.read_scalars(r.run_dir)
+                entry_of[r.label] = run_entry(r, _summary(r.run_dir), scalars_of[r.label])
+            elif r.label in archive and r.label in archived_curves:
+                source[r.label] = restore_run(archive[r.label], archived_curves[r.label],
+                                              Path(tmp) / r.label)
+                scalars_of[r.label] = reporting.read_scalars(source[r.label])
+                entry_of[r.label] = archive[r.label]
+                restored.add(r.label)
+        return _write_report(study, spec, runs, out_dir, command, source, entry_of, scalars_of,
+                             restored, archive, archived_curves)
+
+
+def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command: str,
+                  source: dict[str, Path], entry_of: dict[str, dict],
+                  scalars_of: dict[str, dict], restored: set[str], archive: dict[str, dict],
+                  archived_curves: dict[str, pd.DataFrame]) -> Path:
+    present = [r for r in runs if r.label in source]
     with_eval = [r for r in present if reporting.EVAL_MEAN in scalars_of[r.label]]
     steps = spec["report_steps"]
-    config = next((summary_of[r.label]["config"] for r in present
-                   if summary_of[r.label].get("config")), None) or {}
+    config = next((entry_of[r.label]["config"] for r in present
+                   if entry_of[r.label].get("config")), None) or {}
     budget = config.get("total_env_steps", spec["total_env_steps"])
     lines = [f"# Sample-efficiency study `{study}`", "",
              f"Task `{spec['env']}`, preset `{spec['preset']}`, budget "
@@ -444,25 +554,29 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
              "values between two evaluations are linearly interpolated; ± is the population "
              "std over seeds.", "",
              f"Command: `{command}`", ""]
+    if restored:
+        lines += [f"Read from `{ARCHIVE}` and `{CURVES}` (their run directories are not on "
+                  f"the machine that wrote this report): {', '.join(sorted(restored))}.", ""]
     header = ["algo", "seeds finished", "final eval return", "mean over evaluations",
               *[f"return at {s:,} steps" for s in steps], "wall time per run (min)"]
     lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     per_seed_lines = []
     diagnostics = []
-    curves = reporting.aggregate_runs([r.run_dir for r in with_eval], grid=steps,
+    curves = reporting.aggregate_runs([source[r.label] for r in with_eval], grid=steps,
                                       labels=[r.variant for r in with_eval]) \
         if with_eval else {}
     for algo in dict.fromkeys(r.variant for r in runs):
         mine = [r for r in with_eval if r.variant == algo]
-        summaries = {r.seed: summary_of[r.label] for r in mine}
-        finished = [r for r in mine if summaries[r.seed].get("status") == "finished"]
-        finals = [summaries[r.seed]["final_eval"]["return_mean"] for r in finished]
+        entries = {r.seed: entry_of[r.label] for r in mine}
+        finished = [r for r in mine if entries[r.seed].get("status") == "finished"]
+        finals = [entries[r.seed]["final_return"] for r in finished]
         # Sample efficiency beside the last point: each finished seed's plain mean return over
         # its evaluations (one value per evaluation step: a resumed run's re-logged one once).
         means = [float(scalars_of[r.label][reporting.EVAL_MEAN]
                        .drop_duplicates("step", keep="last")["value"].mean())
                  for r in finished]
-        walls = [summaries[r.seed]["wall_time_s"] / 60 for r in finished]
+        walls = [entries[r.seed]["wall_time_s"] / 60 for r in finished
+                 if entries[r.seed].get("wall_time_s") is not None]
         curve = curves.get(algo)
         at = []
         for s in steps:
@@ -475,32 +589,21 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                           + ("" if n == len(mine) else f" (n={n})"))
         final = _fmt(float(np.mean(finals)), float(np.std(finals))) if finals else "–"
         mean_evals = _fmt(float(np.mean(means)), float(np.std(means))) if means else "–"
-        wall = _fmt(float(np.mean(walls))) if walls else "–"
+        wall = (_fmt(float(np.mean(walls)))
+                + ("" if len(walls) == len(finished) else f" (n={len(walls)})")) if walls else "–"
         total = len([r for r in runs if r.variant == algo])
         lines.append(f"| {algo} | {len(finished)}/{total} | {final} | {mean_evals} | "
                      + " | ".join(at) + f" | {wall} |")
         for r in mine:
-            scalars = scalars_of[r.label]
-            evals = scalars[reporting.EVAL_MEAN]
+            evals = scalars_of[r.label][reporting.EVAL_MEAN]
             last = evals.iloc[-1]
-            state = summaries[r.seed].get("status", "running or interrupted")
+            state = entries[r.seed].get("status", "running or interrupted")
+            state += " (archived)" if r.label in restored else ""
             per_seed_lines.append(
                 f"| {algo} | {r.seed} | {state} | {int(last['step']):,} | {last['value']:.1f} | "
                 f"{evals['value'].max():.1f} |")
-            agent_i = first_agent(scalars)
-            shares = " / ".join(_fmt(_tail_mean(scalars, f"plan/topk_share_{i}", 10), None, 2)
-                                for i in (1, 2, 3, 4) if f"plan/topk_share_{i}" in scalars)
-            diagnostics.append(
-                f"| {algo} | {r.seed}"
-                f" | {_fmt(_tail_mean(scalars, 'train/loss_model_reco'), None, 3)}"
-                f" | {_fmt(_tail_mean(scalars, 'train/loss_model_reward'), None, 4)}"
-                f" | {_fmt(_tail_mean(scalars, 'train/kl'), None, 2)}"
-                f" | {_fmt(_tail_mean(scalars, f'train/imagined_return_{agent_i}'), None, 1)}"
-                f" | {_fmt(_tail_mean(scalars, 'plan/predicted_return'), None, 1)}"
-                f" | {_fmt(_tail_mean(scalars, 'train/episode_return'), None, 1)}"
-                f" | {_fmt(_tail_mean(scalars, f'train/actor_std_{agent_i}'), None, 3)}"
-                f" | {_fmt(_tail_mean(scalars, f'train/action_saturated_{agent_i}'), None, 3)}"
-                f" | {shares or '–'} |")
+            diagnostics.append(f"| {algo} | {r.seed} | "
+                               + " | ".join(entries[r.seed]["diagnostics"]) + " |")
     # Reference policies on the same evaluation episodes as the runs (every seed's own).
     refs = study_references(out_dir, config, sorted({r.seed for r in runs})) if config else {}
     for ref, per_seed in refs.items():
@@ -530,20 +633,27 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
               "planned return | train return | actor std | saturated | top-K share i=1/2/3/4 |",
               "|" + " --- |" * 11, *diagnostics]
     # Machine, versions, commit: from the runs themselves (what produced the numbers).
-    first = next((summary_of[r.label] for r in present if summary_of[r.label]), {})
-    commits = sorted({str(summary_of[r.label].get("git_commit")) for r in present
-                      if summary_of[r.label]})
+    shown = [entry_of[r.label] for r in present]
+    machines = list(dict.fromkeys(e["machine"] for e in shown if e.get("machine")))
+    versions = list(dict.fromkeys(json.dumps(e.get("versions") or {}) for e in shown))
+    commits = sorted({str(e.get("git_commit")) for e in shown})
+    device = next((e["device"] for e in shown if e.get("device")), "cpu")
     lines += ["", "## Provenance", "",
-              f"- machine: {_machine(first)}; one torch thread per run, "
-              f"{first.get('device', 'cpu')}",
-              f"- versions: {json.dumps(first.get('versions', {}))}",
+              f"- machine: {' / '.join(machines) or _machine({})}; one torch thread per run, "
+              f"{device}",
+              f"- versions: {' / '.join(versions) or '{}'}",
               f"- commit(s) of the runs: {', '.join(commits) or 'unknown'}",
               f"- report written {datetime.now():%Y-%m-%d %H:%M:%S}"]
     out_dir.mkdir(parents=True, exist_ok=True)
     table = out_dir / "table.md"
     table.write_text("\n".join(lines) + "\n")
+    # The archive: every shown run's entry, then those of runs this report does not show
+    # (kept, never dropped).
+    kept = {k: v for k, v in archive.items() if k not in entry_of}
+    (out_dir / ARCHIVE).write_text(json.dumps({"runs": {**entry_of, **kept}}, indent=1) + "\n")
     if with_eval:
-        reporting.plot_runs([r.run_dir for r in with_eval], out_dir / "sample_efficiency.png",
+        run_dirs = [source[r.label] for r in with_eval]
+        reporting.plot_runs(run_dirs, out_dir / "sample_efficiency.png",
                             title=f"{spec['env']} ({spec['preset']} preset)",
                             labels=[r.variant for r in with_eval],
                             references={k: float(np.mean(list(v.values())))
@@ -555,11 +665,16 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
             stds = dict(zip(std["step"], std["value"])) if std is not None else {}
             rows += [f"{r.variant},{r.seed},{int(s)},{v:.3f},{stds.get(s, float('nan')):.3f}"
                      for s, v in zip(mean["step"], mean["value"])]
-        (out_dir / "curves.csv").write_text("\n".join(rows) + "\n")
-        mspp = [r.run_dir for r in with_eval if r.algo == "mspp"
+        for label, curve in archived_curves.items():  # runs this report does not show
+            if label in kept:
+                variant, seed = kept[label]["variant"], kept[label]["seed"]
+                rows += [f"{variant},{seed},{int(s)},{m:.3f},{d:.3f}"
+                         for s, m, d in curve.itertuples(index=False)]
+        (out_dir / CURVES).write_text("\n".join(rows) + "\n")
+        mspp = [source[r.label] for r in with_eval if r.algo == "mspp"
                 and r.variant == next(v.variant for v in with_eval if v.algo == "mspp")]
         if mspp:
-            try:
+            try:  # archived runs keep no top-K series: the plot shows the present runs
                 reporting.plot_topk_shares(mspp, out_dir / "topk_shares.png")
             except ValueError as err:  # no top-K series logged yet
                 print(f"no top-K plot: {err}", flush=True)

@@ -248,3 +248,92 @@ def test_a_bad_override_after_the_separator_exits_2_naming_it(study, tmp_path, c
     assert study.main(argv) == 2
     assert "total_env_steps='abc': expected an integer" in capsys.readouterr().err
     assert not (tmp_path / "halfcheetah").exists()
+
+
+# -- the archive: a study whose run directories are gone ------------------------------------
+def _archive_study(study, tmp_path, seeds=(0, 1)):
+    """Two finished mspp seeds and one dreamer seed, the references cached (no simulator)."""
+    evals = {0: {5000: 100.0, 10000: 300.0}, 1: {5000: 200.0, 10000: 600.0}}
+    for seed in seeds:
+        _fake_run(tmp_path, "mspp", seed, evals[seed], evals[seed][10000])
+    _fake_run(tmp_path, "dreamer", 0, {5000: 50.0, 10000: 150.0}, 150.0)
+    out = tmp_path / "out"
+    out.mkdir()
+    key = {"env": "dmc:cartpole-balance", "frame_skip": 2, "eval_episodes": 2, "seeds": [0, 1]}
+    (out / "references.json").write_text(json.dumps(
+        {"key": key, "returns": {"zero": {"0": 700.0, "1": 710.0}}}))
+    runs = [_run(study, tmp_path, "mspp", 0), _run(study, tmp_path, "mspp", 1),
+            _run(study, tmp_path, "dreamer", 0)]
+    spec = dict(study.STUDIES["cartpole-balance"], report_steps=[5000, 10000])
+    return runs, spec, out
+
+
+def _without_provenance(table: str) -> list[str]:
+    """The table without what says where and when it was read: the archived runs' paragraph,
+    their status's "(archived)", the report's time."""
+    lines = table.splitlines()
+    if any(line.startswith("Read from") for line in lines):
+        at = next(i for i, line in enumerate(lines) if line.startswith("Read from"))
+        lines = lines[:at] + lines[at + 2:]
+    return [line.replace(" (archived)", "") for line in lines
+            if not line.startswith("- report written")]
+
+
+def test_a_report_from_the_archive_equals_the_one_from_the_run_directories(study, tmp_path):
+    runs, spec, out = _archive_study(study, tmp_path)
+    first = study.write_report("unit", spec, runs, out, "python x.py").read_text()
+    archive, curves = (out / "runs.json").read_text(), (out / "curves.csv").read_text()
+    entry = json.loads(archive)["runs"]["mspp_seed1"]
+    assert entry["final_return"] == 600.0 and entry["wall_time_s"] == 600.0
+    assert entry["diagnostics"][6:8] == ["0.125", "0.500"]  # actor std and saturation
+    # The run directories go (another machine); the report reads the archive instead.
+    (tmp_path / "runs").rename(tmp_path / "gone")
+    second = study.write_report("unit", spec, runs, out, "python x.py").read_text()
+    assert _without_provenance(second) == _without_provenance(first)
+    assert "| mspp | 1 | finished (archived) | 10,000 | 600.0 | 600.0 |" in second
+    assert ("Read from `runs.json` and `curves.csv` (their run directories are not on the "
+            "machine that wrote this report): dreamer_seed0, mspp_seed0, mspp_seed1.") in second
+    # mspp: finals 300 and 600 (450 +- 150), means over evaluations 200 and 400 (300 +- 100).
+    assert "| mspp | 2/2 | 450.0 ± 150.0 | 300.0 ± 100.0 | 150.0 ± 50.0 | 450.0 ± 150.0 | " \
+           "10.0 |" in second
+    assert (out / "runs.json").read_text() == archive
+    assert (out / "curves.csv").read_text() == curves
+
+
+def test_a_new_seed_joins_the_archived_ones(study, tmp_path):
+    runs, spec, out = _archive_study(study, tmp_path, seeds=(0,))
+    study.write_report("unit", spec, [runs[0], runs[2]], out, "python x.py")
+    # Seed 0's directory is gone and its wall time unknown (an archive made from an older
+    # table); seed 1 runs now.
+    (tmp_path / "runs" / "mspp_seed0").rename(tmp_path / "gone")
+    archive = json.loads((out / "runs.json").read_text())
+    archive["runs"]["mspp_seed0"]["wall_time_s"] = None
+    (out / "runs.json").write_text(json.dumps(archive))
+    _fake_run(tmp_path, "mspp", 1, {5000: 200.0, 10000: 600.0}, 600.0)
+    table = study.write_report("unit", spec, runs, out, "python x.py").read_text()
+    assert "| mspp | 2/2 | 450.0 ± 150.0 | 300.0 ± 100.0 | 150.0 ± 50.0 | 450.0 ± 150.0 | " \
+           "10.0 (n=1) |" in table
+    assert "| mspp | 0 | finished (archived) |" in table and "| mspp | 1 | finished |" in table
+    rows = (out / "curves.csv").read_text().splitlines()
+    assert "mspp,0,10000,300.000,1.000" in rows and "mspp,1,10000,600.000,1.000" in rows
+
+
+def test_a_report_of_fewer_variants_keeps_the_other_runs_archived(study, tmp_path):
+    runs, spec, out = _archive_study(study, tmp_path)
+    study.write_report("unit", spec, runs, out, "python x.py")
+    (tmp_path / "runs" / "dreamer_seed0").rename(tmp_path / "gone")
+    table = study.write_report("unit", spec, runs[:2], out, "python x.py").read_text()
+    assert "| dreamer |" not in table
+    assert "dreamer_seed0" in json.loads((out / "runs.json").read_text())["runs"]
+    assert "dreamer,0,10000,150.000,1.000" in (out / "curves.csv").read_text().splitlines()
+    # Shown again when asked for, from the archive.
+    table = study.write_report("unit", spec, runs, out, "python x.py").read_text()
+    assert "| dreamer | 0 | finished (archived) | 10,000 | 150.0 | 150.0 |" in table
+
+
+def test_an_unreadable_archive_stops_the_report_naming_it(study, tmp_path):
+    runs, spec, out = _archive_study(study, tmp_path)
+    (out / "runs.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="runs.json: not a study archive"):
+        study.write_report("unit", spec, runs, out, "python x.py")
+    assert (out / "runs.json").read_text() == "{not json"  # left as it was
