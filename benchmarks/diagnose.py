@@ -1,7 +1,8 @@
 """Take learning apart: reference policies, the planner with the true simulator, a trained run.
 
 Three subcommands, each printing a table and optionally writing JSON (``--json PATH``; an
-existing file is kept; a value that is not a finite number, e.g. a foresight window no episode
+existing file is kept; its ``arguments`` are every flag the command ran with (task, frame skip,
+seed, search settings); a value that is not a finite number, e.g. a foresight window no episode
 reached, is written as ``null``, so any JSON reader takes the file):
 
 ``references``: the reference policies (zero action, uniform random, the scripted controller
@@ -406,7 +407,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         result = run_ablation(args)
     if args.json is not None:
-        payload = strict_json({"command": args.command, **result})
+        # Every flag beside the results (the task, frame skip and seed among them), so the file
+        # says what produced it; the output path itself is left out.
+        arguments = {k: v for k, v in vars(args).items() if k not in ("command", "json")}
+        payload = strict_json({"command": args.command, "arguments": arguments, **result})
         args.json.write_text(json.dumps(payload, indent=2, default=str, allow_nan=False) + "\n")
     return 0
 

@@ -168,8 +168,16 @@ def test_oracle_subcommand_on_a_gymnasium_mujoco_task(diagnose, tmp_path):
                           "--frame-skip", "8", "--candidates", "8", "--top-k", "2",
                           "--optim-steps", "1", "--horizon", "2", "--limit", "3", "--json",
                           str(out)]) == 0
-    (row,) = json.loads(out.read_text())["oracle"].values()
+    result = json.loads(out.read_text())
+    (row,) = result["oracle"].values()
     assert len(row["returns"]) == 1 and row["horizon"] == 2
+    # The file says what produced it: task, frame skip, seed and the search's settings.
+    arguments = result["arguments"]
+    assert (arguments["env"], arguments["frame_skip"], arguments["candidates"]) == (
+        "gym:HalfCheetah-v5", 8, 8)
+    from mspp_torchrl.runs import eval_seed
+
+    assert arguments["seed"] == eval_seed(0) and "json" not in arguments
 
 
 @pytest.mark.parametrize(
