@@ -22,8 +22,9 @@ The report (written after the runs, or alone with ``--report-only``):
 * ``results/<study>/runs.json``: what the table reads of each run beside its curve (status,
   final return, wall time, commit, machine, versions, the diagnostics row). Run directories are
   not committed; a run whose directory is gone is reported from these two files (its status
-  says ``archived``), so a study can gain seeds on another machine. A report keeps the
-  archived entries and curve rows of runs it does not show.
+  gains ``(archived)``; ``topk_shares.png`` shows only runs with a directory here), so a study can gain seeds on another machine (``--seeds 3
+  4``); such a finished run is not run again, and a directory whose run is not finished does
+  not replace it. A report keeps the entries and curve rows of the runs it does not show.
 
 Usage::
 
@@ -436,6 +437,7 @@ def study_references(out_dir: Path, config: dict, seeds: list[int]) -> dict[str,
 # -- archive: what the report reads of a run whose directory is gone ---------------------------
 ARCHIVE = "runs.json"
 CURVES = "curves.csv"
+CURVES_HEADER = "variant,seed,step,eval_return_mean,eval_return_std"
 #: Config fields an archive entry keeps: what the table's header, the references and the plot
 #: read.
 _ARCHIVED_CONFIG = ("algo", "env", "preset", "frame_skip", "eval_episodes", "total_env_steps",
@@ -473,27 +475,39 @@ def read_archive(out_dir: Path) -> dict[str, dict]:
 
 
 def read_curves(out_dir: Path) -> dict[str, pd.DataFrame]:
-    """``{label: DataFrame(step, eval_return_mean, eval_return_std)}`` from
-    ``<out_dir>/curves.csv``, rows in file order (empty when there is none)."""
+    """``{label: rows}`` of ``<out_dir>/curves.csv`` (its five columns, in file order; empty
+    when there is none)."""
     path = out_dir / CURVES
-    if not path.is_file():
+    if not path.is_file() or not path.read_text().strip():
         return {}
-    frame = pd.read_csv(path)
-    columns = ["step", "eval_return_mean", "eval_return_std"]
-    return {f"{variant}_seed{seed}": rows[columns].reset_index(drop=True)
+    frame = pd.read_csv(path, dtype={"variant": str}, keep_default_na=False,
+                        na_values={"eval_return_mean": ["nan"], "eval_return_std": ["nan"]})
+    return {f"{variant}_seed{seed}": rows.reset_index(drop=True)
             for (variant, seed), rows in frame.groupby(["variant", "seed"], sort=False)}
+
+
+def archived_finished(out_dir: Path, runs: list[Run]) -> set[str]:
+    """The runs that ``runs.json`` records as finished and whose directory is not here: a
+    study does not run them again (their numbers are kept, not replaced by a new run)."""
+    archive = read_archive(out_dir)
+    return {r.label for r in runs if not r.run_dir.exists()
+            and archive.get(r.label, {}).get("status") == "finished"}
 
 
 def run_entry(run: Run, summary: dict, scalars: dict) -> dict:
     """The archive entry of a run read from its directory."""
     config = summary.get("config") or {}
     final = (summary.get("final_eval") or {}).get("return_mean")
+    evals = scalars.get(reporting.EVAL_MEAN)
     return {"variant": run.variant, "seed": run.seed,
             "status": summary.get("status", "running or interrupted"),
             "final_return": final if summary.get("status") == "finished" else None,
+            # The per-seed row's last and best evaluation, unrounded (curves.csv rounds).
+            "last_return": None if evals is None else float(evals["value"].iloc[-1]),
+            "best_return": None if evals is None else float(evals["value"].max()),
             "wall_time_s": summary.get("wall_time_s"), "git_commit": summary.get("git_commit"),
             "machine": _machine(summary) if summary else None,
-            "device": summary.get("device"), "versions": summary.get("versions", {}),
+            "device": summary.get("device"), "versions": summary.get("versions") or {},
             "config": {k: config[k] for k in _ARCHIVED_CONFIG if k in config},
             "diagnostics": diagnostics_cells(scalars)}
 
@@ -503,16 +517,37 @@ def restore_run(entry: dict, curve: pd.DataFrame, run_dir: Path) -> Path:
     as CSVLogger scalars and its config, nothing else."""
     run_dir.mkdir(parents=True)
     logger = CSVLogger(exp_name="metrics", log_dir=str(run_dir))
-    for step, mean, std in curve.itertuples(index=False):
-        logger.log_scalar(reporting.EVAL_MEAN, float(mean), step=int(step))
-        logger.log_scalar(reporting.EVAL_STD, float(std), step=int(step))
-    (run_dir / "config.json").write_text(json.dumps(entry.get("config", {})))
+    for row in curve.itertuples(index=False):
+        logger.log_scalar(reporting.EVAL_MEAN, float(row.eval_return_mean), step=int(row.step))
+        logger.log_scalar(reporting.EVAL_STD, float(row.eval_return_std), step=int(row.step))
+    config = {**entry.get("config", {}), "seed": entry.get("seed")}
+    (run_dir / "config.json").write_text(json.dumps(config))
     return run_dir
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """``text`` to ``path`` through a temporary file and ``os.replace``: a reader (or a crash)
+    never leaves half a file."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def curve_rows(variant: str, seed: int, scalars: dict) -> list[str]:
+    """A run's ``curves.csv`` rows (every logged evaluation, a re-logged one included)."""
+    mean, std = scalars[reporting.EVAL_MEAN], scalars.get(reporting.EVAL_STD)
+    stds = dict(zip(std["step"], std["value"])) if std is not None else {}
+    return [f"{variant},{seed},{int(s)},{v:.3f},{stds.get(s, float('nan')):.3f}"
+            for s, v in zip(mean["step"], mean["value"])]
 
 
 def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command: str) -> Path:
     """Writes table.md, the plots, curves.csv and runs.json from the runs' directories and,
-    for a run whose directory is gone, from the archive (``runs.json`` and ``curves.csv``)."""
+    for a run whose directory is gone, from the archive (``runs.json`` and ``curves.csv``).
+
+    A directory whose run is not finished never replaces a finished archived run (the table
+    shows the archived one and a warning names the directory). Entries and curve rows of runs
+    this report does not show are kept."""
     archive, archived_curves = read_archive(out_dir), read_curves(out_dir)
     with tempfile.TemporaryDirectory(prefix="archived-runs-") as tmp:
         # Where each run's scalars are read (its directory, or its archive entry restored),
@@ -522,23 +557,32 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
         scalars_of: dict[str, dict] = {}
         restored: set[str] = set()
         for r in runs:
+            old = archive.get(r.label)
+            can_restore = old is not None and r.label in archived_curves
             if (r.run_dir / "metrics").is_dir():
-                source[r.label] = r.run_dir
-                scalars_of[r.label] = reporting.read_scalars(r.run_dir)
-                entry_of[r.label] = run_entry(r, _summary(r.run_dir), scalars_of[r.label])
-            elif r.label in archive and r.label in archived_curves:
-                source[r.label] = restore_run(archive[r.label], archived_curves[r.label],
+                scalars = reporting.read_scalars(r.run_dir)
+                entry = run_entry(r, _summary(r.run_dir), scalars)
+                if not (can_restore and old.get("status") == "finished"
+                        and entry["status"] != "finished"):
+                    source[r.label], scalars_of[r.label], entry_of[r.label] = (
+                        r.run_dir, scalars, entry)
+                    continue
+                print(f"{display_path(r.run_dir)}: not finished ({entry['status']}); the "
+                      f"report keeps the finished run of {ARCHIVE} for {r.label}",
+                      file=sys.stderr, flush=True)
+            if can_restore:
+                source[r.label] = restore_run(old, archived_curves[r.label],
                                               Path(tmp) / r.label)
                 scalars_of[r.label] = reporting.read_scalars(source[r.label])
-                entry_of[r.label] = archive[r.label]
+                entry_of[r.label] = old
                 restored.add(r.label)
         return _write_report(study, spec, runs, out_dir, command, source, entry_of, scalars_of,
-                             restored, archive, archived_curves)
+                             restored, archived_curves)
 
 
 def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command: str,
                   source: dict[str, Path], entry_of: dict[str, dict],
-                  scalars_of: dict[str, dict], restored: set[str], archive: dict[str, dict],
+                  scalars_of: dict[str, dict], restored: set[str],
                   archived_curves: dict[str, pd.DataFrame]) -> Path:
     present = [r for r in runs if r.label in source]
     with_eval = [r for r in present if reporting.EVAL_MEAN in scalars_of[r.label]]
@@ -555,8 +599,8 @@ def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, comman
              "std over seeds.", "",
              f"Command: `{command}`", ""]
     if restored:
-        lines += [f"Read from `{ARCHIVE}` and `{CURVES}` (their run directories are not on "
-                  f"the machine that wrote this report): {', '.join(sorted(restored))}.", ""]
+        lines += [f"Read from `{ARCHIVE}` and `{CURVES}` (no finished run directory of theirs "
+                  f"where this report was written): {', '.join(sorted(restored))}.", ""]
     header = ["algo", "seeds finished", "final eval return", "mean over evaluations",
               *[f"return at {s:,} steps" for s in steps], "wall time per run (min)"]
     lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
@@ -595,15 +639,16 @@ def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, comman
         lines.append(f"| {algo} | {len(finished)}/{total} | {final} | {mean_evals} | "
                      + " | ".join(at) + f" | {wall} |")
         for r in mine:
-            evals = scalars_of[r.label][reporting.EVAL_MEAN]
-            last = evals.iloc[-1]
-            state = entries[r.seed].get("status", "running or interrupted")
+            entry, evals = entries[r.seed], scalars_of[r.label][reporting.EVAL_MEAN]
+            last = entry.get("last_return", float(evals["value"].iloc[-1]))
+            best = entry.get("best_return", float(evals["value"].max()))
+            state = entry.get("status", "running or interrupted")
             state += " (archived)" if r.label in restored else ""
             per_seed_lines.append(
-                f"| {algo} | {r.seed} | {state} | {int(last['step']):,} | {last['value']:.1f} | "
-                f"{evals['value'].max():.1f} |")
-            diagnostics.append(f"| {algo} | {r.seed} | "
-                               + " | ".join(entries[r.seed]["diagnostics"]) + " |")
+                f"| {algo} | {r.seed} | {state} | {int(evals['step'].iloc[-1]):,} | "
+                f"{last:.1f} | {best:.1f} |")
+            diagnostics.append(f"| {algo} | {r.seed} | " + " | ".join(entry["diagnostics"])
+                               + " |")
     # Reference policies on the same evaluation episodes as the runs (every seed's own).
     refs = study_references(out_dir, config, sorted({r.seed for r in runs})) if config else {}
     for ref, per_seed in refs.items():
@@ -632,49 +677,48 @@ def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, comman
               "| algo | seed | reco | reward | kl | imagined return (first agent) | "
               "planned return | train return | actor std | saturated | top-K share i=1/2/3/4 |",
               "|" + " --- |" * 11, *diagnostics]
-    # Machine, versions, commit: from the runs themselves (what produced the numbers).
+    # Machine, versions, commit: from the runs themselves (what produced the numbers); a run
+    # without a summary yet says nothing here.
     shown = [entry_of[r.label] for r in present]
     machines = list(dict.fromkeys(e["machine"] for e in shown if e.get("machine")))
-    versions = list(dict.fromkeys(json.dumps(e.get("versions") or {}) for e in shown))
-    commits = sorted({str(e.get("git_commit")) for e in shown})
-    device = next((e["device"] for e in shown if e.get("device")), "cpu")
+    versions = list(dict.fromkeys(json.dumps(e["versions"]) for e in shown if e.get("versions")))
+    commits = sorted({e["git_commit"] for e in shown if e.get("git_commit")})
+    devices = list(dict.fromkeys(e["device"] for e in shown if e.get("device"))) or ["cpu"]
     lines += ["", "## Provenance", "",
               f"- machine: {' / '.join(machines) or _machine({})}; one torch thread per run, "
-              f"{device}",
+              f"{' / '.join(devices)}",
               f"- versions: {' / '.join(versions) or '{}'}",
               f"- commit(s) of the runs: {', '.join(commits) or 'unknown'}",
               f"- report written {datetime.now():%Y-%m-%d %H:%M:%S}"]
     out_dir.mkdir(parents=True, exist_ok=True)
     table = out_dir / "table.md"
     table.write_text("\n".join(lines) + "\n")
-    # The archive: every shown run's entry, then those of runs this report does not show
-    # (kept, never dropped).
-    kept = {k: v for k, v in archive.items() if k not in entry_of}
-    (out_dir / ARCHIVE).write_text(json.dumps({"runs": {**entry_of, **kept}}, indent=1) + "\n")
+    # curves.csv, then runs.json (each atomically): every shown run's rows and entry, then
+    # those of every other run they held (kept, never dropped). The archive is read again
+    # here: a report of the same study written meanwhile keeps its entries.
+    rows = [row for r in with_eval for row in curve_rows(r.variant, r.seed, scalars_of[r.label])]
+    for label, old in archived_curves.items():
+        if label not in entry_of:
+            rows += [f"{v},{s},{int(t)},{m:.3f},{d:.3f}" for v, s, t, m, d in
+                     old[["variant", "seed", "step", "eval_return_mean",
+                          "eval_return_std"]].itertuples(index=False)]
+    if rows or archived_curves:
+        _write_atomic(out_dir / CURVES, "\n".join([CURVES_HEADER, *rows]) + "\n")
+    kept = {k: v for k, v in read_archive(out_dir).items() if k not in entry_of}
+    _write_atomic(out_dir / ARCHIVE, json.dumps({"runs": {**entry_of, **kept}}, indent=1) + "\n")
     if with_eval:
-        run_dirs = [source[r.label] for r in with_eval]
-        reporting.plot_runs(run_dirs, out_dir / "sample_efficiency.png",
+        reporting.plot_runs([source[r.label] for r in with_eval],
+                            out_dir / "sample_efficiency.png",
                             title=f"{spec['env']} ({spec['preset']} preset)",
                             labels=[r.variant for r in with_eval],
                             references={k: float(np.mean(list(v.values())))
                                         for k, v in refs.items()})
-        rows = ["variant,seed,step,eval_return_mean,eval_return_std"]
-        for r in with_eval:
-            scalars = scalars_of[r.label]
-            mean, std = scalars[reporting.EVAL_MEAN], scalars.get(reporting.EVAL_STD)
-            stds = dict(zip(std["step"], std["value"])) if std is not None else {}
-            rows += [f"{r.variant},{r.seed},{int(s)},{v:.3f},{stds.get(s, float('nan')):.3f}"
-                     for s, v in zip(mean["step"], mean["value"])]
-        for label, curve in archived_curves.items():  # runs this report does not show
-            if label in kept:
-                variant, seed = kept[label]["variant"], kept[label]["seed"]
-                rows += [f"{variant},{seed},{int(s)},{m:.3f},{d:.3f}"
-                         for s, m, d in curve.itertuples(index=False)]
-        (out_dir / CURVES).write_text("\n".join(rows) + "\n")
-        mspp = [source[r.label] for r in with_eval if r.algo == "mspp"
-                and r.variant == next(v.variant for v in with_eval if v.algo == "mspp")]
+        # Archived runs keep no top-K series: the plot shows the first MSPP variant with a
+        # run directory here (an older plot stays when there is none).
+        here = [r for r in with_eval if r.algo == "mspp" and r.label not in restored]
+        mspp = [source[r.label] for r in here if r.variant == here[0].variant] if here else []
         if mspp:
-            try:  # archived runs keep no top-K series: the plot shows the present runs
+            try:
                 reporting.plot_topk_shares(mspp, out_dir / "topk_shares.png")
             except ValueError as err:  # no top-K series logged yet
                 print(f"no top-K plot: {err}", flush=True)
@@ -725,9 +769,14 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
     if mismatched and not args.report_only:
         return 2
+    # Finished runs recorded in runs.json whose directories are not here are not run again.
+    archived = archived_finished(out_dir, runs)
     if args.dry_run:
         for run in _order(runs):
-            print(f"{run.label} [{_status(run)}]: {shlex.join(_command(run, _status(run)))}")
+            if run.label in archived:
+                print(f"{run.label} [finished, archived in {ARCHIVE}]: not run")
+            else:
+                print(f"{run.label} [{_status(run)}]: {shlex.join(_command(run, _status(run)))}")
         return 0
     failed: list[Run] = []
     # The table names the command that ran the study; --report-only keeps the recorded one.
@@ -739,7 +788,10 @@ def main(argv: list[str] | None = None) -> int:
         recorded.write_text(command + "\n")
     if not args.report_only:
         t0 = time.time()
-        failed = run_pool(runs, args.workers)
+        for label in sorted(archived):
+            print(f"finished already (archived in {display_path(out_dir / ARCHIVE)}): {label}",
+                  flush=True)
+        failed = run_pool([r for r in runs if r.label not in archived], args.workers)
         print(f"pool done in {(time.time() - t0) / 60:.1f} min", flush=True)
     table = write_report(name, spec, runs, out_dir, command)
     print(table.read_text())

@@ -291,8 +291,8 @@ def test_a_report_from_the_archive_equals_the_one_from_the_run_directories(study
     second = study.write_report("unit", spec, runs, out, "python x.py").read_text()
     assert _without_provenance(second) == _without_provenance(first)
     assert "| mspp | 1 | finished (archived) | 10,000 | 600.0 | 600.0 |" in second
-    assert ("Read from `runs.json` and `curves.csv` (their run directories are not on the "
-            "machine that wrote this report): dreamer_seed0, mspp_seed0, mspp_seed1.") in second
+    assert ("Read from `runs.json` and `curves.csv` (no finished run directory of theirs where "
+            "this report was written): dreamer_seed0, mspp_seed0, mspp_seed1.") in second
     # mspp: finals 300 and 600 (450 +- 150), means over evaluations 200 and 400 (300 +- 100).
     assert "| mspp | 2/2 | 450.0 ± 150.0 | 300.0 ± 100.0 | 150.0 ± 50.0 | 450.0 ± 150.0 | " \
            "10.0 |" in second
@@ -337,3 +337,56 @@ def test_an_unreadable_archive_stops_the_report_naming_it(study, tmp_path):
     with pytest.raises(SystemExit, match="runs.json: not a study archive"):
         study.write_report("unit", spec, runs, out, "python x.py")
     assert (out / "runs.json").read_text() == "{not json"  # left as it was
+
+
+def test_an_archived_finished_run_is_not_run_again_nor_replaced(study, tmp_path, capsys):
+    runs, spec, out = _archive_study(study, tmp_path)
+    study.write_report("unit", spec, runs, out, "python x.py")
+    archive = (out / "runs.json").read_text()
+    (tmp_path / "runs").rename(tmp_path / "gone")
+    # The study's pool skips it (here a dry run of a study whose archive says finished).
+    results = tmp_path / "results"
+    (results / "cartpole-balance").mkdir(parents=True)
+    (results / "cartpole-balance" / "runs.json").write_text(json.dumps(
+        {"runs": {"mspp_seed0": {"variant": "mspp", "seed": 0, "status": "finished"}}}))
+    assert study.main(["--results-dir", str(results), "--variants", "mspp", "--seeds", "0", "1",
+                       "--dry-run"]) == 0
+    printed = capsys.readouterr().out
+    assert "mspp_seed0 [finished, archived in runs.json]: not run" in printed
+    assert "mspp_seed1 [fresh]:" in printed
+    # A directory of the same run, started again by hand and stopped after one evaluation,
+    # does not replace the finished archived run: the table and the archive keep it.
+    run_dir = _fake_run(tmp_path, "mspp", 1, {5000: 999.0}, None)
+    assert run_dir == runs[1].run_dir
+    table = study.write_report("unit", spec, runs, out, "python x.py").read_text()
+    assert "| mspp | 1 | finished (archived) | 10,000 | 600.0 | 600.0 |" in table
+    assert (out / "runs.json").read_text() == archive
+    assert "mspp,1,10000,600.000,1.000" in (out / "curves.csv").read_text().splitlines()
+    assert "keeps the finished run of runs.json for mspp_seed1" in capsys.readouterr().err
+
+
+def test_curve_rows_of_an_older_study_without_archive_are_kept(study, tmp_path):
+    runs, spec, out = _archive_study(study, tmp_path)
+    (out / "curves.csv").write_text("variant,seed,step,eval_return_mean,eval_return_std\n"
+                                    "None,7,5000,12.500,nan\n")  # not a run of this report
+    study.write_report("unit", spec, runs, out, "python x.py")
+    rows = (out / "curves.csv").read_text().splitlines()
+    assert rows[-1] == "None,7,5000,12.500,nan" and len(rows) == 1 + 2 + 2 + 2 + 1
+
+
+def test_the_archive_keeps_unrounded_returns_and_skips_runs_without_summary(study, tmp_path):
+    runs, spec, out = _archive_study(study, tmp_path)
+    # An evaluation at 850.75 prints 850.8 from the run and from the archive (curves.csv
+    # keeps 3 decimals; the entry keeps the value itself).
+    CSVLogger(exp_name="metrics", log_dir=str(runs[2].run_dir)).log_scalar(
+        "eval/return_mean", 850.7499, step=20000)
+    (runs[1].run_dir / "summary.json").unlink()  # still running: no summary yet
+    table = study.write_report("unit", spec, runs, out, "python x.py").read_text()
+    entry = json.loads((out / "runs.json").read_text())["runs"]["dreamer_seed0"]
+    assert entry["best_return"] == 850.7499 and entry["last_return"] == 850.7499
+    assert "| dreamer | 0 | finished | 20,000 | 850.7 | 850.7 |" in table
+    assert "- commit(s) of the runs: abc\n" in table  # not "None, abc"
+    assert '- versions: {"torch": "x"}\n' in table
+    (tmp_path / "runs").rename(tmp_path / "gone")
+    table = study.write_report("unit", spec, runs, out, "python x.py").read_text()
+    assert "| dreamer | 0 | finished (archived) | 20,000 | 850.7 | 850.7 |" in table
