@@ -20,11 +20,12 @@ The report (written after the runs, or alone with ``--report-only``):
   the planner's top-K candidates over training;
 * ``results/<study>/curves.csv``: every run's evaluation curve (the data behind the plot);
 * ``results/<study>/runs.json``: what the table reads of each run beside its curve (status,
-  final return, wall time, commit, machine, versions, the diagnostics row). Run directories are
-  not committed; a run whose directory is gone is reported from these two files (its status
-  gains ``(archived)``; ``topk_shares.png`` shows only runs with a directory here), so a study can gain seeds on another machine (``--seeds 3
-  4``); such a finished run is not run again, and a directory whose run is not finished does
-  not replace it. A report keeps the entries and curve rows of the runs it does not show.
+  final, last and best return, wall time, commit, machine, versions, the diagnostics row). Run
+  directories are not committed; a run whose directory is gone is reported from these two
+  files (its status gains ``(archived)``; ``topk_shares.png`` shows only runs with a directory
+  here), so a study can gain seeds on another machine (``--seeds 3 4``); such a finished run
+  is not run again, and a directory whose run is not finished does not replace it. A report
+  keeps the entries and curve rows of the runs it does not show.
 
 Usage::
 
