@@ -50,12 +50,15 @@ def test_demo_prints_its_return_beside_the_references_on_the_same_episodes(tmp_p
     # swing it a little, so random is the bar (the scripted controller is not: it is
     # written for cartpole).
     assert float(rows["zero"]) < 10 < float(rows["random"]) < float(rows["scripted"])
-    verdict = "above" if float(rows["mspp"]) > float(rows["random"]) else "not above"
+    # The verdict compares the unrounded means the run saved (its final evaluation and the
+    # references), and prints them rounded.
+    final = json.loads((run_dir / "summary.json").read_text())["final_eval"]["return_mean"]
+    saved = json.loads((run_dir / "references.json").read_text())["policies"]
+    verdict = "above" if final > saved["random"]["mean"] else "not above"
     assert (f"mspp is {verdict} the best reference that knows nothing of the task, random "
             f"({rows['mspp']} vs {rows['random']})") in out
-    assert (run_dir / "summary.json").is_file()
+    assert float(rows["mspp"]) == pytest.approx(final, abs=0.05)
     # The numbers printed are those the run saved in references.json.
-    saved = json.loads((run_dir / "references.json").read_text())["policies"]
     for name in ("zero", "random", "scripted"):
         assert float(rows[name]) == pytest.approx(saved[name]["mean"], abs=0.05)
     assert f"demo: references      {run_dir}/references.json" in out
