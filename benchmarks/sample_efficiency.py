@@ -578,13 +578,12 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                 entry_of[r.label] = old
                 restored.add(r.label)
         return _write_report(study, spec, runs, out_dir, command, source, entry_of, scalars_of,
-                             restored, archived_curves)
+                             restored)
 
 
 def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command: str,
                   source: dict[str, Path], entry_of: dict[str, dict],
-                  scalars_of: dict[str, dict], restored: set[str],
-                  archived_curves: dict[str, pd.DataFrame]) -> Path:
+                  scalars_of: dict[str, dict], restored: set[str]) -> Path:
     present = [r for r in runs if r.label in source]
     with_eval = [r for r in present if reporting.EVAL_MEAN in scalars_of[r.label]]
     steps = spec["report_steps"]
@@ -695,15 +694,16 @@ def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, comman
     table = out_dir / "table.md"
     table.write_text("\n".join(lines) + "\n")
     # curves.csv, then runs.json (each atomically): every shown run's rows and entry, then
-    # those of every other run they held (kept, never dropped). The archive is read again
-    # here: a report of the same study written meanwhile keeps its entries.
+    # those of every other run they held (kept, never dropped). Both are read again here: a
+    # report of the same study written meanwhile (another study command) keeps its runs.
     rows = [row for r in with_eval for row in curve_rows(r.variant, r.seed, scalars_of[r.label])]
-    for label, old in archived_curves.items():
+    latest_curves = read_curves(out_dir)
+    for label, old in latest_curves.items():
         if label not in entry_of:
             rows += [f"{v},{s},{int(t)},{m:.3f},{d:.3f}" for v, s, t, m, d in
                      old[["variant", "seed", "step", "eval_return_mean",
                           "eval_return_std"]].itertuples(index=False)]
-    if rows or archived_curves:
+    if rows or latest_curves:
         _write_atomic(out_dir / CURVES, "\n".join([CURVES_HEADER, *rows]) + "\n")
     kept = {k: v for k, v in read_archive(out_dir).items() if k not in entry_of}
     _write_atomic(out_dir / ARCHIVE, json.dumps({"runs": {**entry_of, **kept}}, indent=1) + "\n")

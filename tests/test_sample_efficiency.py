@@ -390,3 +390,26 @@ def test_the_archive_keeps_unrounded_returns_and_skips_runs_without_summary(stud
     (tmp_path / "runs").rename(tmp_path / "gone")
     table = study.write_report("unit", spec, runs, out, "python x.py").read_text()
     assert "| dreamer | 0 | finished (archived) | 20,000 | 850.7 | 850.7 |" in table
+
+
+def test_a_report_written_meanwhile_keeps_its_runs(study, tmp_path, monkeypatch):
+    runs, spec, out = _archive_study(study, tmp_path)
+    study.write_report("unit", spec, [runs[2]], out, "python x.py")  # dreamer only
+    (tmp_path / "runs" / "dreamer_seed0").rename(tmp_path / "gone")
+    # Another study command reports mspp while this one references the seeds: its
+    # entries and rows (here: a second dreamer report's) land between the two reads.
+    real = study.study_references
+
+    def meanwhile(*args, **kwargs):
+        archive = json.loads((out / "runs.json").read_text())
+        archive["runs"]["dreamer_seed9"] = {**archive["runs"]["dreamer_seed0"], "seed": 9}
+        (out / "runs.json").write_text(json.dumps(archive))
+        with (out / "curves.csv").open("a") as f:
+            f.write("dreamer,9,5000,1.000,0.000\n")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(study, "study_references", meanwhile)
+    study.write_report("unit", spec, runs[:2], out, "python x.py")
+    assert {"dreamer_seed0", "dreamer_seed9", "mspp_seed0", "mspp_seed1"} == set(
+        json.loads((out / "runs.json").read_text())["runs"])
+    assert "dreamer,9,5000,1.000,0.000" in (out / "curves.csv").read_text().splitlines()
