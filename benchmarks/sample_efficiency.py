@@ -67,6 +67,7 @@ from mspp_torchrl.config import (
     parse_overrides,
 )
 from mspp_torchrl.precision import cpu_features, cpu_line
+from mspp_torchrl.reporting.files import _atomic_path
 
 #: The repository root: paths under it are written relative to it (the report, the command and
 #: the console output are committed, and must not name one machine's folders).
@@ -527,11 +528,10 @@ def restore_run(entry: dict, curve: pd.DataFrame, run_dir: Path) -> Path:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    """``text`` to ``path`` through a temporary file and ``os.replace``: a reader (or a crash)
-    never leaves half a file."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """``text`` to ``path`` through the reporting package's atomic write (a temporary file,
+    then ``os.replace``): a reader, or a crash, never leaves half a file."""
+    with _atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 def curve_rows(variant: str, seed: int, scalars: dict) -> list[str]:
