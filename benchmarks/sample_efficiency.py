@@ -534,11 +534,16 @@ def _write_atomic(path: Path, text: str) -> None:
         tmp.write_text(text)
 
 
+def _curve_row(variant: str, seed: int, step: float, mean: float, std: float) -> str:
+    """One ``curves.csv`` row (returns to 3 decimals)."""
+    return f"{variant},{seed},{int(step)},{mean:.3f},{std:.3f}"
+
+
 def curve_rows(variant: str, seed: int, scalars: dict) -> list[str]:
     """A run's ``curves.csv`` rows (every logged evaluation, a re-logged one included)."""
     mean, std = scalars[reporting.EVAL_MEAN], scalars.get(reporting.EVAL_STD)
     stds = dict(zip(std["step"], std["value"])) if std is not None else {}
-    return [f"{variant},{seed},{int(s)},{v:.3f},{stds.get(s, float('nan')):.3f}"
+    return [_curve_row(variant, seed, s, v, stds.get(s, float("nan")))
             for s, v in zip(mean["step"], mean["value"])]
 
 
@@ -700,9 +705,9 @@ def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, comman
     latest_curves = read_curves(out_dir)
     for label, old in latest_curves.items():
         if label not in entry_of:
-            rows += [f"{v},{s},{int(t)},{m:.3f},{d:.3f}" for v, s, t, m, d in
-                     old[["variant", "seed", "step", "eval_return_mean",
-                          "eval_return_std"]].itertuples(index=False)]
+            rows += [_curve_row(*row) for row in old[
+                ["variant", "seed", "step", "eval_return_mean", "eval_return_std"]
+            ].itertuples(index=False)]
     if rows or latest_curves:
         _write_atomic(out_dir / CURVES, "\n".join([CURVES_HEADER, *rows]) + "\n")
     kept = {k: v for k, v in read_archive(out_dir).items() if k not in entry_of}
