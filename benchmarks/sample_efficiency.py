@@ -14,7 +14,9 @@ The report (written after the runs, or alone with ``--report-only``):
   last point; the evaluations' steps are those of the run's schedule), the return at 10k/25k/50k
   environment steps (or the study's own checkpoints), wall time,
   per-seed values, diagnostics (world-model losses, imagined returns, top-K shares),
-  machine, versions, commit and the exact command;
+  machine, versions, commit and the exact commands (``results/<study>/command.txt``: each run
+  of the study appends its command line, so a study run in stages keeps every stage's; the
+  file is never rewritten, and notes may be added to it by hand);
 * ``results/<study>/sample_efficiency.png``: mean +- std over seeds vs environment steps
   (the paper's Fig. 4 style), ``results/<study>/topk_shares.png``: each MSPP agent's share of
   the planner's top-K candidates over training;
@@ -56,8 +58,6 @@ from datetime import datetime
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
-from torchrl.record.loggers import CSVLogger
 
 from mspp_torchrl import reporting
 from mspp_torchrl.config import (
@@ -67,7 +67,7 @@ from mspp_torchrl.config import (
     parse_overrides,
 )
 from mspp_torchrl.precision import cpu_features, cpu_line
-from mspp_torchrl.reporting.files import _atomic_path
+from mspp_torchrl.reporting import archive
 
 #: The repository root: paths under it are written relative to it (the report, the command and
 #: the console output are committed, and must not name one machine's folders).
@@ -207,6 +207,52 @@ def display_command(argv: list[str]) -> str:
 
     return shlex.join(["python", "benchmarks/sample_efficiency.py",
                        *(relative(t) for t in argv)])
+
+
+def record_command(path: Path, command: str) -> None:
+    """Appends ``command`` to the study's ``command.txt`` (creating it), unless it is the file's
+    last line already (the same command run again to resume). Never rewrites the file: its
+    earlier lines say how the earlier seeds were run, with any notes written beside them.
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "command.txt"
+        >>> for cmd in ("python a.py --seeds 0", "python a.py --seeds 0", "python a.py --seeds 1"):
+        ...     record_command(path, cmd)
+        >>> print(path.read_text(), end="")
+        python a.py --seeds 0
+        python a.py --seeds 1
+    """
+    text = path.read_text() if path.is_file() else ""
+    if text.strip() and text.strip().splitlines()[-1] == command:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        f.write(("" if not text or text.endswith("\n") else "\n") + command + "\n")
+
+
+def command_lines(recorded: str) -> list[str]:
+    r"""The table's lines naming the study's commands: ``Command: `...` `` for one, a list in
+    order for several (``#`` lines of ``command.txt`` as plain notes).
+
+    Examples:
+        >>> command_lines("python a.py")
+        ['Command: `python a.py`', '']
+        >>> for line in command_lines("python a.py --seeds 0\n# then, elsewhere:\npython a.py"):
+        ...     print(line)
+        Commands, in order (`command.txt`):
+        <BLANKLINE>
+        - `python a.py --seeds 0`
+        - then, elsewhere:
+        - `python a.py`
+        <BLANKLINE>
+    """
+    lines = [line.strip() for line in recorded.strip().splitlines() if line.strip()]
+    if len(lines) == 1:
+        return [f"Command: `{lines[0]}`", ""]
+    items = [f"- {line.lstrip('#').strip()}" if line.startswith("#") else f"- `{line}`"
+             for line in lines]
+    return ["Commands, in order (`command.txt`):", "", *items, ""]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -436,10 +482,7 @@ def study_references(out_dir: Path, config: dict, seeds: list[int]) -> dict[str,
     return out
 
 
-# -- archive: what the report reads of a run whose directory is gone ---------------------------
-ARCHIVE = "runs.json"
-CURVES = "curves.csv"
-CURVES_HEADER = "variant,seed,step,eval_return_mean,eval_return_std"
+# -- archive (mspp_torchrl.reporting.archive): what the report reads of a run -----------------
 #: Config fields an archive entry keeps: what the table's header, the references and the plot
 #: read.
 _ARCHIVED_CONFIG = ("algo", "env", "preset", "frame_skip", "eval_episodes", "total_env_steps",
@@ -464,36 +507,22 @@ def diagnostics_cells(scalars: dict) -> list[str]:
             shares or "–"]
 
 
+
 def read_archive(out_dir: Path) -> dict[str, dict]:
-    """``{label: entry}`` from ``<out_dir>/runs.json`` (empty when there is none)."""
-    path = out_dir / ARCHIVE
-    if not path.is_file():
-        return {}
+    """``reporting.archive.read_archive``; a broken ``runs.json`` stops the study naming it."""
     try:
-        return dict(json.loads(path.read_text())["runs"])
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise SystemExit(f"{display_path(path)}: not a study archive ({err!r}); restore it "
-                         "(e.g. from git) or move it aside") from None
-
-
-def read_curves(out_dir: Path) -> dict[str, pd.DataFrame]:
-    """``{label: rows}`` of ``<out_dir>/curves.csv`` (its five columns, in file order; empty
-    when there is none)."""
-    path = out_dir / CURVES
-    if not path.is_file() or not path.read_text().strip():
-        return {}
-    frame = pd.read_csv(path, dtype={"variant": str}, keep_default_na=False,
-                        na_values={"eval_return_mean": ["nan"], "eval_return_std": ["nan"]})
-    return {f"{variant}_seed{seed}": rows.reset_index(drop=True)
-            for (variant, seed), rows in frame.groupby(["variant", "seed"], sort=False)}
+        return archive.read_archive(out_dir)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
 
 
 def archived_finished(out_dir: Path, runs: list[Run]) -> set[str]:
     """The runs that ``runs.json`` records as finished and whose directory is not here: a
     study does not run them again (their numbers are kept, not replaced by a new run)."""
-    archive = read_archive(out_dir)
+    archived = read_archive(out_dir)
     return {r.label for r in runs if not r.run_dir.exists()
-            and archive.get(r.label, {}).get("status") == "finished"}
+            and archived.get(r.label, {}).get("status") == "finished"}
+
 
 
 def run_entry(run: Run, summary: dict, scalars: dict) -> dict:
@@ -514,38 +543,6 @@ def run_entry(run: Run, summary: dict, scalars: dict) -> dict:
             "diagnostics": diagnostics_cells(scalars)}
 
 
-def restore_run(entry: dict, curve: pd.DataFrame, run_dir: Path) -> Path:
-    """An archived run as a directory the ``reporting`` functions read: its evaluation curve
-    as CSVLogger scalars and its config, nothing else."""
-    run_dir.mkdir(parents=True)
-    logger = CSVLogger(exp_name="metrics", log_dir=str(run_dir))
-    for row in curve.itertuples(index=False):
-        logger.log_scalar(reporting.EVAL_MEAN, float(row.eval_return_mean), step=int(row.step))
-        logger.log_scalar(reporting.EVAL_STD, float(row.eval_return_std), step=int(row.step))
-    config = {**entry.get("config", {}), "seed": entry.get("seed")}
-    (run_dir / "config.json").write_text(json.dumps(config))
-    return run_dir
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    """``text`` to ``path`` through the reporting package's atomic write (a temporary file,
-    then ``os.replace``): a reader, or a crash, never leaves half a file."""
-    with _atomic_path(path) as tmp:
-        tmp.write_text(text)
-
-
-def _curve_row(variant: str, seed: int, step: float, mean: float, std: float) -> str:
-    """One ``curves.csv`` row (returns to 3 decimals)."""
-    return f"{variant},{seed},{int(step)},{mean:.3f},{std:.3f}"
-
-
-def curve_rows(variant: str, seed: int, scalars: dict) -> list[str]:
-    """A run's ``curves.csv`` rows (every logged evaluation, a re-logged one included)."""
-    mean, std = scalars[reporting.EVAL_MEAN], scalars.get(reporting.EVAL_STD)
-    stds = dict(zip(std["step"], std["value"])) if std is not None else {}
-    return [_curve_row(variant, seed, s, v, stds.get(s, float("nan")))
-            for s, v in zip(mean["step"], mean["value"])]
-
 
 def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command: str) -> Path:
     """Writes table.md, the plots, curves.csv and runs.json from the runs' directories and,
@@ -554,7 +551,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     A directory whose run is not finished never replaces a finished archived run (the table
     shows the archived one and a warning names the directory). Entries and curve rows of runs
     this report does not show are kept."""
-    archive, archived_curves = read_archive(out_dir), read_curves(out_dir)
+    archived, archived_curves = read_archive(out_dir), archive.read_curves(out_dir)
     with tempfile.TemporaryDirectory(prefix="archived-runs-") as tmp:
         # Where each run's scalars are read (its directory, or its archive entry restored),
         # and its entry: what the table reads beside the scalars.
@@ -563,7 +560,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
         scalars_of: dict[str, dict] = {}
         restored: set[str] = set()
         for r in runs:
-            old = archive.get(r.label)
+            old = archived.get(r.label)
             can_restore = old is not None and r.label in archived_curves
             if (r.run_dir / "metrics").is_dir():
                 scalars = reporting.read_scalars(r.run_dir)
@@ -574,10 +571,10 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                         r.run_dir, scalars, entry)
                     continue
                 print(f"{display_path(r.run_dir)}: not finished ({entry['status']}); the "
-                      f"report keeps the finished run of {ARCHIVE} for {r.label}",
+                      f"report keeps the finished run of {archive.ARCHIVE} for {r.label}",
                       file=sys.stderr, flush=True)
             if can_restore:
-                source[r.label] = restore_run(old, archived_curves[r.label],
+                source[r.label] = archive.restore_run(old, archived_curves[r.label],
                                               Path(tmp) / r.label)
                 scalars_of[r.label] = reporting.read_scalars(source[r.label])
                 entry_of[r.label] = old
@@ -602,9 +599,10 @@ def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, comman
              f"{config.get('eval_episodes', 'the preset')} episode(s) per evaluation; "
              "values between two evaluations are linearly interpolated; ± is the population "
              "std over seeds.", "",
-             f"Command: `{command}`", ""]
+             *command_lines(command)]
     if restored:
-        lines += [f"Read from `{ARCHIVE}` and `{CURVES}` (no finished run directory of theirs "
+        lines += [f"Read from `{archive.ARCHIVE}` and `{archive.CURVES}` (no finished run "
+                  "directory of theirs "
                   f"where this report was written): {', '.join(sorted(restored))}.", ""]
     header = ["algo", "seeds finished", "final eval return", "mean over evaluations",
               *[f"return at {s:,} steps" for s in steps], "wall time per run (min)"]
@@ -698,20 +696,12 @@ def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, comman
     out_dir.mkdir(parents=True, exist_ok=True)
     table = out_dir / "table.md"
     table.write_text("\n".join(lines) + "\n")
-    # curves.csv, then runs.json (each atomically): every shown run's rows and entry, then
-    # those of every other run they held (kept, never dropped). Both are read again here: a
-    # report of the same study written meanwhile (another study command) keeps its runs.
-    rows = [row for r in with_eval for row in curve_rows(r.variant, r.seed, scalars_of[r.label])]
-    latest_curves = read_curves(out_dir)
-    for label, old in latest_curves.items():
-        if label not in entry_of:
-            rows += [_curve_row(*row) for row in old[
-                ["variant", "seed", "step", "eval_return_mean", "eval_return_std"]
-            ].itertuples(index=False)]
-    if rows or latest_curves:
-        _write_atomic(out_dir / CURVES, "\n".join([CURVES_HEADER, *rows]) + "\n")
-    kept = {k: v for k, v in read_archive(out_dir).items() if k not in entry_of}
-    _write_atomic(out_dir / ARCHIVE, json.dumps({"runs": {**entry_of, **kept}}, indent=1) + "\n")
+    # curves.csv, then runs.json: every shown run's rows and entry, and those of every other
+    # run they hold (kept, never dropped; read again under a lock, so a report of the same study
+    # written meanwhile by another study command keeps its runs).
+    archive.write_archive(out_dir, entry_of, [
+        row for r in with_eval
+        for row in archive.curve_rows(r.variant, r.seed, scalars_of[r.label])])
     if with_eval:
         reporting.plot_runs([source[r.label] for r in with_eval],
                             out_dir / "sample_efficiency.png",
@@ -780,23 +770,23 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         for run in _order(runs):
             if run.label in archived:
-                print(f"{run.label} [finished, archived in {ARCHIVE}]: not run")
+                print(f"{run.label} [finished, archived in {archive.ARCHIVE}]: not run")
             else:
                 print(f"{run.label} [{_status(run)}]: {shlex.join(_command(run, _status(run)))}")
         return 0
     failed: list[Run] = []
-    # The table names the command that ran the study; --report-only keeps the recorded one.
+    # The table names the commands that ran the study (command.txt, appended to by each run of
+    # the study); --report-only adds none.
     recorded = out_dir / "command.txt"
-    if args.report_only and recorded.is_file():
+    if not args.report_only:
+        record_command(recorded, command)
+    if recorded.is_file():
         command = recorded.read_text().strip()
-    elif not args.report_only:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        recorded.write_text(command + "\n")
     if not args.report_only:
         t0 = time.time()
         for label in sorted(archived):
-            print(f"finished already (archived in {display_path(out_dir / ARCHIVE)}): {label}",
-                  flush=True)
+            print(f"finished already (archived in "
+                  f"{display_path(out_dir / archive.ARCHIVE)}): {label}", flush=True)
         failed = run_pool([r for r in runs if r.label not in archived], args.workers)
         print(f"pool done in {(time.time() - t0) / 60:.1f} min", flush=True)
     table = write_report(name, spec, runs, out_dir, command)

@@ -413,3 +413,28 @@ def test_a_report_written_meanwhile_keeps_its_runs(study, tmp_path, monkeypatch)
     assert {"dreamer_seed0", "dreamer_seed9", "mspp_seed0", "mspp_seed1"} == set(
         json.loads((out / "runs.json").read_text())["runs"])
     assert "dreamer,9,5000,1.000,0.000" in (out / "curves.csv").read_text().splitlines()
+
+
+def test_each_study_command_is_appended_to_command_txt_and_listed(study, tmp_path,
+                                                                   monkeypatch):
+    # A study run in stages (seed 0, then seed 1) keeps both command lines and a note written
+    # by hand; the same command run again (a resume) is not repeated; the table lists them.
+    monkeypatch.setattr(study, "_command", lambda run, status: [sys.executable, "-c", "pass"])
+    results = tmp_path / "results"
+    base = ["--results-dir", "results", "--algos", "dreamer", "--workers", "1"]
+    monkeypatch.chdir(tmp_path)
+    study.main([*base, "--seeds", "0"])  # exits 1: the stand-in run does not finish
+    recorded = results / "cartpole-balance" / "command.txt"
+    with recorded.open("a") as f:
+        f.write("# seed 0 stopped at a checkpoint\n")
+    study.main([*base, "--seeds", "1"])
+    study.main([*base, "--seeds", "1"])
+    study.main([*base, "--seeds", "0", "1", "--report-only"])
+    first = "python benchmarks/sample_efficiency.py --results-dir results --algos dreamer " \
+            "--workers 1 --seeds 0"
+    second = first[:-1] + "1"
+    assert recorded.read_text().splitlines() == [first, "# seed 0 stopped at a checkpoint",
+                                                 second]
+    table = (results / "cartpole-balance" / "table.md").read_text()
+    assert (f"Commands, in order (`command.txt`):\n\n- `{first}`\n"
+            f"- seed 0 stopped at a checkpoint\n- `{second}`\n\n| algo |") in table

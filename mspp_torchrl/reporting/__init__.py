@@ -23,17 +23,36 @@ MSPP, ``plan/topk_share_<i>`` (the share of the planner's top-K candidates propo
   shares of MSPP runs;
 * [`render_frame`][mspp_torchrl.reporting.render_frame] and
   [`write_video`][mspp_torchrl.reporting.write_video] make evaluation videos, also of state
-  envs.
+  envs;
+* [`write_archive`][mspp_torchrl.reporting.write_archive],
+  [`read_archive`][mspp_torchrl.reporting.read_archive],
+  [`read_curves`][mspp_torchrl.reporting.read_curves] and
+  [`restore_run`][mspp_torchrl.reporting.restore_run] keep a study's runs in two small files
+  (``runs.json``, ``curves.csv``) and bring a run whose directory is gone back as one the
+  functions above read.
 
 Every file is written atomically (a temporary file in the same folder, then ``os.replace``), so
 a reader polling the path never sees half a PNG or mp4. Figures are drawn with matplotlib's Agg
 canvas directly; ``pyplot`` and the global backend are not touched.
 
 The package is split by idea: ``reporting.scalars`` (reading runs, means over seeds),
-``reporting.figures`` (plots), ``reporting.video`` (frames and mp4) and ``reporting.files``
-(atomic writes); every name above is importable from ``mspp_torchrl.reporting``.
+``reporting.figures`` (plots), ``reporting.video`` (frames and mp4), ``reporting.archive`` (a
+study's ``runs.json`` and ``curves.csv``) and ``reporting.files`` (atomic writes); every name
+above is importable from ``mspp_torchrl.reporting``.
 """
 
+from mspp_torchrl.reporting.archive import ARCHIVE as ARCHIVE  # file names callers read
+from mspp_torchrl.reporting.archive import CURVES as CURVES
+from mspp_torchrl.reporting.archive import CURVES_HEADER as CURVES_HEADER
+from mspp_torchrl.reporting.archive import (
+    archive_lock,
+    curve_row,
+    curve_rows,
+    read_archive,
+    read_curves,
+    restore_run,
+    write_archive,
+)
 from mspp_torchrl.reporting.figures import plot_learning_curve, plot_runs, plot_topk_shares
 from mspp_torchrl.reporting.scalars import EVAL_MEAN as EVAL_MEAN  # scalar names callers read
 from mspp_torchrl.reporting.scalars import EVAL_STD as EVAL_STD
@@ -45,12 +64,19 @@ from mspp_torchrl.reporting.video import render_frame, write_video
 
 __all__ = [
     "aggregate_runs",
+    "archive_lock",
+    "curve_row",
+    "curve_rows",
     "find_scalars_dir",
     "plot_learning_curve",
     "plot_runs",
     "plot_topk_shares",
+    "read_archive",
+    "read_curves",
     "read_scalars",
     "render_frame",
+    "restore_run",
     "run_info",
+    "write_archive",
     "write_video",
 ]
