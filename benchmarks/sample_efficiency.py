@@ -22,12 +22,13 @@ The report (written after the runs, or alone with ``--report-only``):
   the planner's top-K candidates over training;
 * ``results/<study>/curves.csv``: every run's evaluation curve (the data behind the plot);
 * ``results/<study>/runs.json``: what the table reads of each run beside its curve (status,
-  final, last and best return, wall time, commit, machine, versions, the diagnostics row). Run
-  directories are not committed; a run whose directory is gone is reported from these two
-  files (its status gains ``(archived)``; ``topk_shares.png`` shows only runs with a directory
-  here), so a study can gain seeds on another machine (``--seeds 3 4``); such a finished run
-  is not run again, and a directory whose run is not finished does not replace it. A report
-  keeps the entries and curve rows of the runs it does not show.
+  final, last and best return, wall time, commit, machine, versions, the diagnostics row), and
+  ``results/<study>/topk_shares.csv``: the MSPP runs' top-K series
+  (``mspp_torchrl.reporting.archive``). Run directories are not committed; a run whose
+  directory is gone is reported from these files (its status gains ``(archived)``), so a study
+  can gain seeds on another machine (``--seeds 3 4``); such a finished run is not run again,
+  and a directory whose run is not finished does not replace it. A report keeps the entries
+  and rows of the runs it does not show.
 
 Usage::
 
@@ -552,6 +553,7 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     shows the archived one and a warning names the directory). Entries and curve rows of runs
     this report does not show are kept."""
     archived, archived_curves = read_archive(out_dir), archive.read_curves(out_dir)
+    archived_topk = archive.read_topk(out_dir)
     with tempfile.TemporaryDirectory(prefix="archived-runs-") as tmp:
         # Where each run's scalars are read (its directory, or its archive entry restored),
         # and its entry: what the table reads beside the scalars.
@@ -575,7 +577,8 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
                       file=sys.stderr, flush=True)
             if can_restore:
                 source[r.label] = archive.restore_run(old, archived_curves[r.label],
-                                              Path(tmp) / r.label)
+                                                      Path(tmp) / r.label,
+                                                      archived_topk.get(r.label))
                 scalars_of[r.label] = reporting.read_scalars(source[r.label])
                 entry_of[r.label] = old
                 restored.add(r.label)
@@ -699,9 +702,12 @@ def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, comman
     # curves.csv, then runs.json: every shown run's rows and entry, and those of every other
     # run they hold (kept, never dropped; read again under a lock, so a report of the same study
     # written meanwhile by another study command keeps its runs).
-    archive.write_archive(out_dir, entry_of, [
-        row for r in with_eval
-        for row in archive.curve_rows(r.variant, r.seed, scalars_of[r.label])])
+    archive.write_archive(
+        out_dir, entry_of,
+        [row for r in with_eval
+         for row in archive.curve_rows(r.variant, r.seed, scalars_of[r.label])],
+        [row for r in present
+         for row in archive.topk_rows(r.variant, r.seed, scalars_of[r.label])])
     if with_eval:
         reporting.plot_runs([source[r.label] for r in with_eval],
                             out_dir / "sample_efficiency.png",
@@ -709,9 +715,10 @@ def _write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, comman
                             labels=[r.variant for r in with_eval],
                             references={k: float(np.mean(list(v.values())))
                                         for k, v in refs.items()})
-        # Archived runs keep no top-K series: the plot shows the first MSPP variant with a
-        # run directory here (an older plot stays when there is none).
-        here = [r for r in with_eval if r.algo == "mspp" and r.label not in restored]
+        # The first MSPP variant's runs with top-K series (archived runs made before
+        # topk_shares.csv existed have none; an older plot stays when no run has them).
+        here = [r for r in with_eval if r.algo == "mspp" and any(
+            name.startswith(reporting.TOPK_PREFIX) for name in scalars_of[r.label])]
         mspp = [source[r.label] for r in here if r.variant == here[0].variant] if here else []
         if mspp:
             try:

@@ -286,10 +286,19 @@ def test_a_report_from_the_archive_equals_the_one_from_the_run_directories(study
     entry = json.loads(archive)["runs"]["mspp_seed1"]
     assert entry["final_return"] == 600.0 and entry["wall_time_s"] == 600.0
     assert entry["diagnostics"][6:8] == ["0.125", "0.500"]  # actor std and saturation
-    # The run directories go (another machine); the report reads the archive instead.
+    topk = (out / "topk_shares.csv").read_text()
+    assert topk.splitlines() == ["variant,seed,agent,step,share",
+                                 *[f"mspp,{seed},{agent},{step},{share}"
+                                   for seed in (0, 1) for agent, share in ((1, 0.75), (2, 0.25))
+                                   for step in (5000, 10000)]]
+    # The run directories go (another machine); the report reads the archive instead, the
+    # top-K plot too.
     (tmp_path / "runs").rename(tmp_path / "gone")
+    (out / "topk_shares.png").unlink()
     second = study.write_report("unit", spec, runs, out, "python x.py").read_text()
     assert _without_provenance(second) == _without_provenance(first)
+    assert (out / "topk_shares.png").stat().st_size > 0
+    assert (out / "topk_shares.csv").read_text() == topk
     assert "| mspp | 1 | finished (archived) | 10,000 | 600.0 | 600.0 |" in second
     assert ("Read from `runs.json` and `curves.csv` (no finished run directory of theirs where "
             "this report was written): dreamer_seed0, mspp_seed0, mspp_seed1.") in second

@@ -27,9 +27,9 @@ MSPP, ``plan/topk_share_<i>`` (the share of the planner's top-K candidates propo
 * [`write_archive`][mspp_torchrl.reporting.write_archive],
   [`read_archive`][mspp_torchrl.reporting.read_archive],
   [`read_curves`][mspp_torchrl.reporting.read_curves] and
-  [`restore_run`][mspp_torchrl.reporting.restore_run] keep a study's runs in two small files
-  (``runs.json``, ``curves.csv``) and bring a run whose directory is gone back as one the
-  functions above read.
+  [`restore_run`][mspp_torchrl.reporting.restore_run] keep a study's runs in small files
+  (``runs.json``, ``curves.csv``, ``topk_shares.csv``) and bring a run whose directory is gone
+  back as one the functions above read.
 
 Every file is written atomically (a temporary file in the same folder, then ``os.replace``), so
 a reader polling the path never sees half a PNG or mp4. Figures are drawn with matplotlib's Agg
@@ -37,20 +37,24 @@ canvas directly; ``pyplot`` and the global backend are not touched.
 
 The package is split by idea: ``reporting.scalars`` (reading runs, means over seeds),
 ``reporting.figures`` (plots), ``reporting.video`` (frames and mp4), ``reporting.archive`` (a
-study's ``runs.json`` and ``curves.csv``) and ``reporting.files`` (atomic writes); every name
-above is importable from ``mspp_torchrl.reporting``.
+study's ``runs.json``, ``curves.csv`` and ``topk_shares.csv``) and ``reporting.files`` (atomic
+writes); every name above is importable from ``mspp_torchrl.reporting``.
 """
 
 from mspp_torchrl.reporting.archive import ARCHIVE as ARCHIVE  # file names callers read
 from mspp_torchrl.reporting.archive import CURVES as CURVES
 from mspp_torchrl.reporting.archive import CURVES_HEADER as CURVES_HEADER
+from mspp_torchrl.reporting.archive import TOPK as TOPK
+from mspp_torchrl.reporting.archive import TOPK_HEADER as TOPK_HEADER
 from mspp_torchrl.reporting.archive import (
     archive_lock,
     curve_row,
     curve_rows,
     read_archive,
     read_curves,
+    read_topk,
     restore_run,
+    topk_rows,
     write_archive,
 )
 from mspp_torchrl.reporting.figures import plot_learning_curve, plot_runs, plot_topk_shares
@@ -74,9 +78,11 @@ __all__ = [
     "read_archive",
     "read_curves",
     "read_scalars",
+    "read_topk",
     "render_frame",
     "restore_run",
     "run_info",
+    "topk_rows",
     "write_archive",
     "write_video",
 ]

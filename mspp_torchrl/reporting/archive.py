@@ -7,14 +7,16 @@ small files beside its report instead:
   to 3 decimals; the header is ``CURVES_HEADER``);
 * ``runs.json``: ``{"runs": {label: entry}}``, one entry per run with whatever the report reads
   beside the curve (status, final return, wall time, commit, machine, ...). The entries are
-  the caller's: this module only keeps them.
+  the caller's: this module only keeps them;
+* ``topk_shares.csv``: MSPP runs' ``plan/topk_share_<i>`` series (each pruning agent's share
+  of the planner's top-K candidates), rows ``variant,seed,agent,step,share`` (``TOPK_HEADER``).
 
-A run whose directory is gone comes back as a directory that ``read_scalars`` and
-``aggregate_runs`` read (`restore_run`: its curve as CSVLogger scalars and the entry's
-``config``), so a report mixes runs on this machine with runs made elsewhere.
-`write_archive` adds or replaces the given runs and keeps every other run either file holds;
-both files are read again under `archive_lock` just before they are written, and each is
-written atomically (curves first).
+A run whose directory is gone comes back as a directory that ``read_scalars``,
+``aggregate_runs`` and ``plot_topk_shares`` read (`restore_run`: its curve and top-K series as
+CSVLogger scalars and the entry's ``config``), so a report mixes runs on this machine with runs
+made elsewhere. `write_archive` adds or replaces the given runs and keeps every other run the
+files hold; they are read again under `archive_lock` just before they are written, and each is
+written atomically (curves, then top-K shares, then ``runs.json``).
 
 Examples:
     >>> import tempfile
@@ -37,18 +39,20 @@ import contextlib
 import fcntl
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pandas as pd
 from torchrl.record.loggers import CSVLogger
 
 from mspp_torchrl.reporting.files import _atomic_path
-from mspp_torchrl.reporting.scalars import EVAL_MEAN, EVAL_STD, PathLike
+from mspp_torchrl.reporting.scalars import EVAL_MEAN, EVAL_STD, TOPK_PREFIX, PathLike
 
 ARCHIVE = "runs.json"
 CURVES = "curves.csv"
 CURVES_HEADER = "variant,seed,step,eval_return_mean,eval_return_std"
+TOPK = "topk_shares.csv"
+TOPK_HEADER = "variant,seed,agent,step,share"
 _COLUMNS = CURVES_HEADER.split(",")
 #: The folders this process holds `archive_lock` on.
 _HELD: set[str] = set()
@@ -121,6 +125,16 @@ def read_archive(out_dir: PathLike) -> dict[str, dict]:
                          "or move it aside") from None
 
 
+def _read_rows(path: Path, float_columns: tuple[str, ...]) -> dict[str, pd.DataFrame]:
+    """``{"<variant>_seed<seed>": rows}`` of an archive CSV, in file order."""
+    if not path.is_file() or not path.read_text().strip():
+        return {}
+    frame = pd.read_csv(path, dtype={"variant": str}, keep_default_na=False,
+                        na_values={c: ["nan"] for c in float_columns})
+    return {f"{variant}_seed{seed}": rows.reset_index(drop=True)
+            for (variant, seed), rows in frame.groupby(["variant", "seed"], sort=False)}
+
+
 def read_curves(out_dir: PathLike) -> dict[str, pd.DataFrame]:
     """``{"<variant>_seed<seed>": rows}`` of ``<out_dir>/curves.csv``, in file order (its five
     columns; a variant such as ``None`` stays a string; empty when there is no file).
@@ -136,13 +150,25 @@ def read_curves(out_dir: PathLike) -> dict[str, pd.DataFrame]:
         >>> rows["variant"][0], int(rows["step"][0]), float(rows["eval_return_std"][0])
         ('None', 500, nan)
     """
-    path = Path(out_dir) / CURVES
-    if not path.is_file() or not path.read_text().strip():
-        return {}
-    frame = pd.read_csv(path, dtype={"variant": str}, keep_default_na=False,
-                        na_values={"eval_return_mean": ["nan"], "eval_return_std": ["nan"]})
-    return {f"{variant}_seed{seed}": rows.reset_index(drop=True)
-            for (variant, seed), rows in frame.groupby(["variant", "seed"], sort=False)}
+    return _read_rows(Path(out_dir) / CURVES, ("eval_return_mean", "eval_return_std"))
+
+
+def read_topk(out_dir: PathLike) -> dict[str, pd.DataFrame]:
+    """``{"<variant>_seed<seed>": rows}`` of ``<out_dir>/topk_shares.csv`` (columns ``variant,
+    seed, agent, step, share``; empty when there is no file).
+
+    Args:
+        out_dir: the study's folder.
+
+    Examples:
+        >>> import pandas as pd, tempfile
+        >>> out = tempfile.mkdtemp()
+        >>> scalars = {"plan/topk_share_2": pd.DataFrame({"step": [10], "value": [0.25]})}
+        >>> write_archive(out, {}, [], topk_rows("mspp", 0, scalars))
+        >>> read_topk(out)["mspp_seed0"][["agent", "step", "share"]].values.tolist()
+        [[2.0, 10.0, 0.25]]
+    """
+    return _read_rows(Path(out_dir) / TOPK, ("share",))
 
 
 def curve_row(variant: str, seed: int, step: float, mean: float, std: float) -> str:
@@ -184,15 +210,47 @@ def curve_rows(variant: str, seed: int, scalars: dict) -> list[str]:
             for s, v in zip(mean["step"], mean["value"])]
 
 
-def restore_run(entry: dict, curve: pd.DataFrame, run_dir: PathLike) -> Path:
+def topk_rows(variant: str, seed: int, scalars: dict) -> list[str]:
+    """A run's ``topk_shares.csv`` rows from its ``read_scalars``: every logged
+    ``plan/topk_share_<i>`` value, agents in numeric order (none for a run without them).
+
+    Args:
+        variant: the run's variant.
+        seed: its seed.
+        scalars: ``read_scalars(run_dir)`` of the run.
+
+    Examples:
+        >>> import pandas as pd
+        >>> share = lambda v: pd.DataFrame({"step": [100], "value": [v]})
+        >>> topk_rows("mspp", 1, {"plan/topk_share_10": share(0.1), "plan/topk_share_2":
+        ...                       share(0.9), "train/kl": share(3.0)})
+        ['mspp,1,2,100,0.9', 'mspp,1,10,100,0.1']
+    """
+    agents = sorted(int(name[len(TOPK_PREFIX):]) for name in scalars
+                    if name.startswith(TOPK_PREFIX) and name[len(TOPK_PREFIX):].isdigit())
+    return [_topk_row(variant, seed, agent, step, value)
+            for agent in agents
+            for step, value in zip(scalars[f"{TOPK_PREFIX}{agent}"]["step"],
+                                   scalars[f"{TOPK_PREFIX}{agent}"]["value"])]
+
+
+def _topk_row(variant: str, seed: int, agent: int, step: float, share: float) -> str:
+    """One ``topk_shares.csv`` row (the share as logged: ``repr`` of the float)."""
+    return f"{variant},{seed},{int(agent)},{int(step)},{float(share)!r}"
+
+
+def restore_run(entry: dict, curve: pd.DataFrame, run_dir: PathLike,
+                topk: pd.DataFrame | None = None) -> Path:
     """An archived run as a new directory ``run_dir`` that ``read_scalars``, ``run_info`` and
     ``aggregate_runs`` read: its curve as CSVLogger scalars (``eval/return_mean``,
-    ``eval/return_std``) and ``config.json`` (the entry's ``config`` and ``seed``).
+    ``eval/return_std``), its top-K series if given (``plan/topk_share_<i>``, which
+    ``plot_topk_shares`` reads) and ``config.json`` (the entry's ``config`` and ``seed``).
 
     Args:
         entry: the run's ``runs.json`` entry (its ``config`` and ``seed`` are read).
         curve: its rows of ``read_curves``.
         run_dir: the directory to create (it must not exist).
+        topk: its rows of ``read_topk``, if any.
 
     Returns:
         ``run_dir``.
@@ -215,6 +273,8 @@ def restore_run(entry: dict, curve: pd.DataFrame, run_dir: PathLike) -> Path:
     for row in curve.itertuples(index=False):
         logger.log_scalar(EVAL_MEAN, float(row.eval_return_mean), step=int(row.step))
         logger.log_scalar(EVAL_STD, float(row.eval_return_std), step=int(row.step))
+    for row in (topk.itertuples(index=False) if topk is not None else ()):
+        logger.log_scalar(f"{TOPK_PREFIX}{int(row.agent)}", float(row.share), step=int(row.step))
     config = {**entry.get("config", {}), "seed": entry.get("seed")}
     (run_dir / "config.json").write_text(json.dumps(config))
     return run_dir
@@ -225,17 +285,27 @@ def _write_atomic(path: Path, text: str) -> None:
         tmp.write_text(text)
 
 
-def write_archive(out_dir: PathLike, entries: dict[str, dict], rows: list[str]) -> None:
+def _kept(old: dict[str, pd.DataFrame], entries: dict[str, dict], header: str,
+          row: Callable[..., str]) -> list[str]:
+    """The rows of ``old`` whose run has no entry in ``entries``, formatted by ``row``."""
+    return [row(*values) for label, frame in old.items() if label not in entries
+            for values in frame[header.split(",")].itertuples(index=False)]
+
+
+def write_archive(out_dir: PathLike, entries: dict[str, dict], rows: list[str],
+                  topk: list[str] = ()) -> None:
     """Writes ``curves.csv`` (``rows``, then the rows of every run without an entry in
-    ``entries``) and ``runs.json`` (``entries``, then every other run's entry), each atomically
-    and read again just before, under `archive_lock`: nothing another run left there is
-    dropped. No ``curves.csv`` is created when there are no rows to write.
+    ``entries``), ``topk_shares.csv`` (``topk``, then every other run's) and ``runs.json``
+    (``entries``, then every other run's entry), each atomically and read again just before,
+    under `archive_lock`: nothing another run left there is dropped. A file is not created
+    when there is nothing to write to it.
 
     Args:
         out_dir: the study's folder (created if missing).
         entries: ``{label: entry}`` of the runs this report shows; a label's old entry and
-            old curve rows are replaced.
+            old rows are replaced.
         rows: the ``curves.csv`` rows of those runs (`curve_row`, `curve_rows`).
+        topk: their ``topk_shares.csv`` rows (`topk_rows`).
 
     Examples:
         >>> import tempfile
@@ -247,14 +317,15 @@ def write_archive(out_dir: PathLike, entries: dict[str, dict], rows: list[str]) 
     """
     out_dir = Path(out_dir)
     with archive_lock(out_dir):
-        # Both read before either is written: a broken runs.json leaves curves.csv as it was.
-        old_curves, old_entries = read_curves(out_dir), read_archive(out_dir)
-        for label, old in old_curves.items():
-            if label not in entries:
-                rows = [*rows, *(curve_row(*row) for row in
-                                 old[_COLUMNS].itertuples(index=False))]
-        if rows or old_curves:
-            _write_atomic(out_dir / CURVES, "\n".join([CURVES_HEADER, *rows]) + "\n")
+        # All read before any is written: a broken runs.json leaves the CSVs as they were.
+        old_curves, old_topk = read_curves(out_dir), read_topk(out_dir)
+        old_entries = read_archive(out_dir)
+        for name, header, row, new, old in (
+                (CURVES, CURVES_HEADER, curve_row, rows, old_curves),
+                (TOPK, TOPK_HEADER, _topk_row, topk, old_topk)):
+            lines = [*new, *_kept(old, entries, header, row)]
+            if new or old:
+                _write_atomic(out_dir / name, "\n".join([header, *lines]) + "\n")
         kept = {k: v for k, v in old_entries.items() if k not in entries}
         _write_atomic(out_dir / ARCHIVE, json.dumps({"runs": {**entries, **kept}}, indent=1)
                       + "\n")
