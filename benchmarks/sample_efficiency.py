@@ -215,6 +215,10 @@ def record_command(path: Path, command: str) -> None:
     last line already (the same command run again to resume). Never rewrites the file: its
     earlier lines say how the earlier seeds were run, with any notes written beside them.
 
+    Args:
+        path: the study's ``command.txt``.
+        command: the command line (`display_command`).
+
     Examples:
         >>> import tempfile
         >>> path = Path(tempfile.mkdtemp()) / "command.txt"
@@ -234,12 +238,15 @@ def record_command(path: Path, command: str) -> None:
 
 def command_lines(recorded: str) -> list[str]:
     r"""The table's lines naming the study's commands: ``Command: `...` `` for one, a list in
-    order for several (``#`` lines of ``command.txt`` as plain notes).
+    order for several (``#`` lines of ``command.txt`` as plain notes, an empty ``#`` skipped).
+
+    Args:
+        recorded: the text of ``command.txt`` (or one command line).
 
     Examples:
         >>> command_lines("python a.py")
         ['Command: `python a.py`', '']
-        >>> for line in command_lines("python a.py --seeds 0\n# then, elsewhere:\npython a.py"):
+        >>> for line in command_lines("python a.py --seeds 0\n# then, elsewhere:\n#\npython a.py"):
         ...     print(line)
         Commands, in order (`command.txt`):
         <BLANKLINE>
@@ -247,8 +254,13 @@ def command_lines(recorded: str) -> list[str]:
         - then, elsewhere:
         - `python a.py`
         <BLANKLINE>
+        >>> command_lines("")
+        ['Command: (none recorded)', '']
     """
-    lines = [line.strip() for line in recorded.strip().splitlines() if line.strip()]
+    lines = [line.strip() for line in recorded.strip().splitlines()
+             if line.strip() and line.strip().lstrip("#").strip()]
+    if not lines:
+        return ["Command: (none recorded)", ""]
     if len(lines) == 1:
         return [f"Command: `{lines[0]}`", ""]
     items = [f"- {line.lstrip('#').strip()}" if line.startswith("#") else f"- `{line}`"
@@ -508,7 +520,6 @@ def diagnostics_cells(scalars: dict) -> list[str]:
             shares or "–"]
 
 
-
 def read_archive(out_dir: Path) -> dict[str, dict]:
     """``reporting.archive.read_archive``; a broken ``runs.json`` stops the study naming it."""
     try:
@@ -523,7 +534,6 @@ def archived_finished(out_dir: Path, runs: list[Run]) -> set[str]:
     archived = read_archive(out_dir)
     return {r.label for r in runs if not r.run_dir.exists()
             and archived.get(r.label, {}).get("status") == "finished"}
-
 
 
 def run_entry(run: Run, summary: dict, scalars: dict) -> dict:
@@ -544,14 +554,20 @@ def run_entry(run: Run, summary: dict, scalars: dict) -> dict:
             "diagnostics": diagnostics_cells(scalars)}
 
 
-
 def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command: str) -> Path:
-    """Writes table.md, the plots, curves.csv and runs.json from the runs' directories and,
-    for a run whose directory is gone, from the archive (``runs.json`` and ``curves.csv``).
+    """Writes table.md, the plots and the archive (curves.csv, topk_shares.csv, runs.json) from
+    the runs' directories and, for a run whose directory is gone, from the archive.
 
     A directory whose run is not finished never replaces a finished archived run (the table
     shows the archived one and a warning names the directory). Entries and curve rows of runs
-    this report does not show are kept."""
+    this report does not show are kept. The study folder's ``archive_lock`` is held
+    throughout: a report of the same study by another command waits for this one."""
+    with archive.archive_lock(out_dir):
+        return _report_from_sources(study, spec, runs, out_dir, command)
+
+
+def _report_from_sources(study: str, spec: dict, runs: list[Run], out_dir: Path,
+                         command: str) -> Path:
     archived, archived_curves = read_archive(out_dir), archive.read_curves(out_dir)
     archived_topk = archive.read_topk(out_dir)
     with tempfile.TemporaryDirectory(prefix="archived-runs-") as tmp:

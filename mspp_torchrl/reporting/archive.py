@@ -1,6 +1,6 @@
-"""A study archive: each run's evaluation curve and what a report reads of it, in two files.
+"""A study archive: each run's evaluation curve, top-K shares and what a report reads of it.
 
-Run directories (checkpoints, replay, every scalar) are too large to commit; a study keeps two
+Run directories (checkpoints, replay, every scalar) are too large to commit; a study keeps three
 small files beside its report instead:
 
 * ``curves.csv``: every evaluation of every run, rows ``variant,seed,step,mean,std`` (returns
@@ -16,7 +16,8 @@ A run whose directory is gone comes back as a directory that ``read_scalars``,
 CSVLogger scalars and the entry's ``config``), so a report mixes runs on this machine with runs
 made elsewhere. `write_archive` adds or replaces the given runs and keeps every other run the
 files hold; they are read again under `archive_lock` just before they are written, and each is
-written atomically (curves, then top-K shares, then ``runs.json``).
+written atomically (curves, then top-K shares, then ``runs.json``). A report that reads the
+archive, computes and writes holds `archive_lock` around all of it (the lock is reentrant).
 
 Examples:
     >>> import tempfile
@@ -36,10 +37,10 @@ Examples:
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import os
-from collections.abc import Callable, Iterator
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import pandas as pd
@@ -53,16 +54,19 @@ CURVES = "curves.csv"
 CURVES_HEADER = "variant,seed,step,eval_return_mean,eval_return_std"
 TOPK = "topk_shares.csv"
 TOPK_HEADER = "variant,seed,agent,step,share"
-_COLUMNS = CURVES_HEADER.split(",")
-#: The folders this process holds `archive_lock` on.
-_HELD: set[str] = set()
+#: Per thread: ``{folder: depth}`` of the `archive_lock` s it holds (the lock is reentrant).
+_HELD = threading.local()
 
 
 @contextlib.contextmanager
 def archive_lock(out_dir: PathLike) -> Iterator[None]:
     """Holds an exclusive lock on the folder ``out_dir`` (``flock`` on the directory itself, so
-    no lock file is left): two reports of one study, written by two commands at once, take
-    turns instead of each writing the archive without the other's runs.
+    no lock file is left): two reports of one study, written by two commands (or threads) at
+    once, take turns instead of each writing the archive without the other's runs.
+
+    Reentrant in one thread (`write_archive` takes it inside a caller's ``with``), released on
+    exit and on an exception. It serialises processes on one machine; on a network file
+    system shared by several machines ``flock`` may lock only locally.
 
     Args:
         out_dir: the study's folder (created if missing).
@@ -70,28 +74,34 @@ def archive_lock(out_dir: PathLike) -> Iterator[None]:
     Examples:
         >>> import tempfile
         >>> out = tempfile.mkdtemp()
-        >>> with archive_lock(out):  # e.g. around a read-modify-write of one's own
+        >>> with archive_lock(out):  # a read-modify-write of one's own, then the archive's
         ...     runs = read_archive(out)
-        >>> runs
-        {}
-
-    Not reentrant: `write_archive` inside it raises ``RuntimeError`` (a second ``flock`` of one
-    process on another descriptor would wait forever).
+        ...     runs["mspp_seed0"] = {"status": "finished"}
+        ...     write_archive(out, runs, [])
+        >>> read_archive(out)
+        {'mspp_seed0': {'status': 'finished'}}
     """
+    import fcntl  # here, not at import: the package imports on systems without it
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     key = str(out_dir.resolve())
-    if key in _HELD:  # a second flock of this process on another descriptor would wait forever
-        raise RuntimeError(f"{out_dir} is locked by this process already (archive_lock is not "
-                           "reentrant)")
-    fd = os.open(out_dir, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        _HELD.add(key)
+    held = _HELD.__dict__.setdefault("depth", {})
+    if held.get(key):  # this thread holds it already: a second flock would wait for itself
+        held[key] += 1
         try:
             yield
         finally:
-            _HELD.discard(key)
+            held[key] -= 1
+        return
+    fd = os.open(out_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        held[key] = 1
+        try:
+            yield
+        finally:
+            del held[key]
     finally:
         os.close(fd)  # closing the descriptor releases the lock
 
@@ -130,7 +140,8 @@ def _read_rows(path: Path, float_columns: tuple[str, ...]) -> dict[str, pd.DataF
     if not path.is_file() or not path.read_text().strip():
         return {}
     frame = pd.read_csv(path, dtype={"variant": str}, keep_default_na=False,
-                        na_values={c: ["nan"] for c in float_columns})
+                        na_values={c: ["nan"] for c in float_columns},
+                        float_precision="round_trip")  # a share written with repr reads back
     return {f"{variant}_seed{seed}": rows.reset_index(drop=True)
             for (variant, seed), rows in frame.groupby(["variant", "seed"], sort=False)}
 
@@ -292,13 +303,13 @@ def _kept(old: dict[str, pd.DataFrame], entries: dict[str, dict], header: str,
             for values in frame[header.split(",")].itertuples(index=False)]
 
 
-def write_archive(out_dir: PathLike, entries: dict[str, dict], rows: list[str],
-                  topk: list[str] = ()) -> None:
+def write_archive(out_dir: PathLike, entries: dict[str, dict], rows: Sequence[str],
+                  topk: Sequence[str] = ()) -> None:
     """Writes ``curves.csv`` (``rows``, then the rows of every run without an entry in
     ``entries``), ``topk_shares.csv`` (``topk``, then every other run's) and ``runs.json``
     (``entries``, then every other run's entry), each atomically and read again just before,
-    under `archive_lock`: nothing another run left there is dropped. A file is not created
-    when there is nothing to write to it.
+    under `archive_lock`: nothing another run left there is dropped. A CSV is not created
+    when there is no row to write to it (``runs.json`` always is).
 
     Args:
         out_dir: the study's folder (created if missing).
