@@ -46,6 +46,7 @@ from pathlib import Path
 import pandas as pd
 from torchrl.record.loggers import CSVLogger
 
+from mspp_torchrl.reporting.figures import _topk_names
 from mspp_torchrl.reporting.files import _atomic_path
 from mspp_torchrl.reporting.scalars import EVAL_MEAN, EVAL_STD, TOPK_PREFIX, PathLike
 
@@ -237,12 +238,9 @@ def topk_rows(variant: str, seed: int, scalars: dict) -> list[str]:
         ...                       share(0.9), "train/kl": share(3.0)})
         ['mspp,1,2,100,0.9', 'mspp,1,10,100,0.1']
     """
-    agents = sorted(int(name[len(TOPK_PREFIX):]) for name in scalars
-                    if name.startswith(TOPK_PREFIX) and name[len(TOPK_PREFIX):].isdigit())
-    return [_topk_row(variant, seed, agent, step, value)
-            for agent in agents
-            for step, value in zip(scalars[f"{TOPK_PREFIX}{agent}"]["step"],
-                                   scalars[f"{TOPK_PREFIX}{agent}"]["value"])]
+    return [_topk_row(variant, seed, int(name[len(TOPK_PREFIX):]), step, value)
+            for name in _topk_names(scalars)  # the series plot_topk_shares reads, in its order
+            for step, value in zip(scalars[name]["step"], scalars[name]["value"])]
 
 
 def _topk_row(variant: str, seed: int, agent: int, step: float, share: float) -> str:
