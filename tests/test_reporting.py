@@ -497,7 +497,8 @@ def test_module_all_is_documented_on_the_api_page():
     public = {name for name, obj in vars(reporting).items()
               if inspect.isfunction(obj) and obj.__module__.startswith(reporting.__name__ + ".")
               and not name.startswith("_")}
-    for module in (reporting.scalars, reporting.figures, reporting.video, reporting.archive):
+    for module in (reporting.scalars, reporting.figures, reporting.video, reporting.archive,
+                   reporting.study):
         for name, obj in vars(module).items():
             if (inspect.isfunction(obj) and obj.__module__ == module.__name__
                     and not name.startswith("_")):

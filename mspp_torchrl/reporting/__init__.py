@@ -29,7 +29,13 @@ MSPP, ``plan/topk_share_<i>`` (the share of the planner's top-K candidates propo
   [`read_curves`][mspp_torchrl.reporting.read_curves] and
   [`restore_run`][mspp_torchrl.reporting.restore_run] keep a study's runs in small files
   (``runs.json``, ``curves.csv``, ``topk_shares.csv``) and bring a run whose directory is gone
-  back as one the functions above read.
+  back as one the functions above read;
+* [`write_study_report`][mspp_torchrl.reporting.write_study_report] writes a study's
+  ``table.md``, plots and archive from its runs (with
+  [`study_references`][mspp_torchrl.reporting.study_references],
+  [`first_agent`][mspp_torchrl.reporting.first_agent],
+  [`record_command`][mspp_torchrl.reporting.record_command] and
+  [`command_lines`][mspp_torchrl.reporting.command_lines]).
 
 Every file is written atomically (a temporary file in the same folder, then ``os.replace``), so
 a reader polling the path never sees half a PNG or mp4. Figures are drawn with matplotlib's Agg
@@ -37,8 +43,9 @@ canvas directly; ``pyplot`` and the global backend are not touched.
 
 The package is split by idea: ``reporting.scalars`` (reading runs, means over seeds),
 ``reporting.figures`` (plots), ``reporting.video`` (frames and mp4), ``reporting.archive`` (a
-study's ``runs.json``, ``curves.csv`` and ``topk_shares.csv``) and ``reporting.files`` (atomic
-writes); every name above is importable from ``mspp_torchrl.reporting``.
+study's ``runs.json``, ``curves.csv`` and ``topk_shares.csv``), ``reporting.study`` (a study's
+report) and ``reporting.files`` (atomic writes); every name above is importable from
+``mspp_torchrl.reporting``.
 """
 
 from mspp_torchrl.reporting.archive import ARCHIVE as ARCHIVE  # file names callers read
@@ -64,14 +71,23 @@ from mspp_torchrl.reporting.scalars import TOPK_PREFIX as TOPK_PREFIX
 from mspp_torchrl.reporting.scalars import TRAIN_RETURN as TRAIN_RETURN
 from mspp_torchrl.reporting.scalars import PathLike as PathLike
 from mspp_torchrl.reporting.scalars import aggregate_runs, find_scalars_dir, read_scalars, run_info
+from mspp_torchrl.reporting.study import (
+    command_lines,
+    first_agent,
+    record_command,
+    study_references,
+    write_study_report,
+)
 from mspp_torchrl.reporting.video import render_frame, write_video
 
 __all__ = [
     "aggregate_runs",
     "archive_lock",
+    "command_lines",
     "curve_row",
     "curve_rows",
     "find_scalars_dir",
+    "first_agent",
     "plot_learning_curve",
     "plot_runs",
     "plot_topk_shares",
@@ -79,10 +95,13 @@ __all__ = [
     "read_curves",
     "read_scalars",
     "read_topk",
+    "record_command",
     "render_frame",
     "restore_run",
     "run_info",
+    "study_references",
     "topk_rows",
     "write_archive",
+    "write_study_report",
     "write_video",
 ]
