@@ -120,6 +120,22 @@ def test_task_settings_apply_after_the_preset_and_lose_to_explicit_fields(tmp_pa
     assert (resumed.frame_skip, resumed.total_env_steps) == (8, 12_500)
 
 
+def test_presets_and_task_settings_cannot_be_changed_at_run_time():
+    # One process, one table: a change would reach every later run without a trace in its
+    # config. A run changes a value through its overrides; its lists are its own.
+    with pytest.raises(TypeError):
+        PRESETS["cpu"]["batch_size"] = 3
+    with pytest.raises(TypeError):
+        TASK_SETTINGS["cpu"]["gym:Ant-v5"]["frame_skip"] = 2
+    with pytest.raises(TypeError):
+        PRESETS["new"] = {}
+    with pytest.raises(AttributeError):
+        PRESETS["cpu"]["repeats"].append(5)
+    cfg = make_config("cpu")
+    cfg.repeats.append(5)
+    assert make_config("cpu").repeats == [1, 2, 3, 4] == list(PRESETS["cpu"]["repeats"])
+
+
 @pytest.mark.parametrize(("preset", "env"), [
     (preset, env) for preset, table in TASK_SETTINGS.items() for env in table])
 def test_every_task_setting_is_valid_keeps_the_budget_and_is_documented(preset, env):

@@ -18,7 +18,9 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any
 
 __all__ = [
@@ -383,11 +385,21 @@ RESUMABLE_OVERRIDES = tuple(name for name, f in FIELDS.items() if f.metadata["re
 """The fields ``resume=RUN_DIR`` may change (``resumable=True`` in their declaration); every
 other field is part of a run's identity."""
 
-PRESETS: dict[str, dict[str, Any]] = {
+
+def _read_only(value: Any) -> Any:
+    """``value`` with every dict in it a read-only view and every list a tuple: a preset is
+    data, the same for every run of the process (a run changes a value through its overrides,
+    and a config gets lists of its own)."""
+    if isinstance(value, dict):
+        return MappingProxyType({k: _read_only(v) for k, v in value.items()})
+    return tuple(value) if isinstance(value, list) else value
+
+
+PRESETS: Mapping[str, Mapping[str, Any]] = _read_only({
     preset: {name: f.metadata["presets"][preset] for name, f in FIELDS.items()
              if "presets" in f.metadata}
     for preset in _LAYERED_ON
-}
+})
 """Presets as data: each maps every field the presets set to its value in that preset.
 
 ``paper`` is the paper's setting (Sec. 4 and its reference code), ``cpu`` (the default) state
@@ -395,7 +407,7 @@ observations sized for a 2-core CPU (100 episodes of cartpole-balance in about a
 ``debug`` a few seconds; ``cpu`` and ``debug`` are layered on ``paper``.
 """
 
-TASK_SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
+TASK_SETTINGS: Mapping[str, Mapping[str, Mapping[str, Any]]] = _read_only({
     "cpu": {
         # The oracle planner (the true simulator as its model, the cpu preset's J, U, H) scores
         # 6.9 at frame skip 8 and 810.1 at frame skip 4 (docs/guides/presets.md, "Per-task
@@ -406,7 +418,7 @@ TASK_SETTINGS: dict[str, dict[str, dict[str, Any]]] = {
         # 1033.3 at frame skip 4 (results/paper-tasks/): the finer control rate again.
         "gym:Ant-v5": {"frame_skip": 4, "total_env_steps": 25_000},
     },
-}
+})
 """Per-task values of a preset, ``{preset: {env: {field: value}}}``: applied after the preset,
 to the fields a run does not set itself, on the env named exactly (``gym:HalfCheetah-v4`` has
 no entry; one recipe for every task, an entry only where a measurement shows the need, each in
@@ -415,7 +427,8 @@ no entry; one recipe for every task, an entry only where a measurement shows the
 explicitly, the preset's budget stands. [`make_config`][mspp_torchrl.config.make_config], the
 command line and [`config_from_dict`][mspp_torchrl.config.config_from_dict] apply it;
 ``TrainConfig(...)`` itself does not (its defaults are the ``cpu`` preset's on every env), nor
-does a resumed run (its saved values stand). Do not change it at run time.
+does a resumed run (its saved values stand). Read-only, as `PRESETS`: a run changes a value
+through its overrides.
 
 Examples:
     >>> from mspp_torchrl.config import make_config

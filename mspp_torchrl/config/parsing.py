@@ -202,7 +202,7 @@ def _apply_preset(cfg: TrainConfig, explicit) -> TrainConfig:
         task.pop("total_env_steps", None)
     values = {**PRESETS[preset], **task}
     values = {k: v for k, v in values.items() if k not in explicit}
-    values = {k: list(v) if isinstance(v, list) else v for k, v in values.items()}
+    values = {k: list(v) if isinstance(v, (list, tuple)) else v for k, v in values.items()}
     return dataclasses.replace(cfg, **values)
 
 
