@@ -206,7 +206,6 @@ def display_command(argv: list[str]) -> str:
                        *(relative(t) for t in argv)])
 
 
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--study", default=DEFAULT_STUDY, choices=sorted(STUDIES),

@@ -404,7 +404,8 @@ PRESETS: Mapping[str, Mapping[str, Any]] = _read_only({
 
 ``paper`` is the paper's setting (Sec. 4 and its reference code), ``cpu`` (the default) state
 observations sized for a 2-core CPU (100 episodes of cartpole-balance in about an hour),
-``debug`` a few seconds; ``cpu`` and ``debug`` are layered on ``paper``.
+``debug`` a few seconds; ``cpu`` and ``debug`` are layered on ``paper``. Read-only (a run
+changes a value through its overrides; lists are tuples here, each config gets its own list).
 """
 
 TASK_SETTINGS: Mapping[str, Mapping[str, Mapping[str, Any]]] = _read_only({

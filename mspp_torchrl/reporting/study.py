@@ -128,10 +128,11 @@ def command_lines(recorded: str) -> list[str]:
     return ["Commands, in order (`command.txt`):", "", *items, ""]
 
 
-def _shown(path: Path, out_dir: Path) -> str:
-    """``path`` as a message names it: from the study's folder on when it lies under it."""
+def _shown(path: Path) -> str:
+    """``path`` as a message names it: relative to the working directory when it lies under
+    it (a study runs from the repository root: ``results/<study>/runs/...``), else as given."""
     try:
-        return str(Path(out_dir.name) / Path(path).relative_to(out_dir))
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
     except ValueError:
         return str(path)
 
@@ -350,7 +351,7 @@ def _report_from_sources(out_dir: Path, runs: Sequence[StudyRun], spec: dict,
                     source[r.label], scalars_of[r.label], entry_of[r.label] = (
                         r.run_dir, scalars, entry)
                     continue
-                print(f"{_shown(r.run_dir, out_dir)}: not finished ({entry['status']}); the "
+                print(f"{_shown(r.run_dir)}: not finished ({entry['status']}); the "
                       f"report keeps the finished run of {archive.ARCHIVE} for {r.label}",
                       file=sys.stderr, flush=True)
             if can_restore:
@@ -391,8 +392,7 @@ def _write_report(out_dir: Path, runs: Sequence[StudyRun], spec: dict, command: 
     per_seed_lines = []
     diagnostics = []
     curves = aggregate_runs([source[r.label] for r in with_eval], grid=steps,
-                                      labels=[r.variant for r in with_eval]) \
-        if with_eval else {}
+                            labels=[r.variant for r in with_eval]) if with_eval else {}
     for algo in dict.fromkeys(r.variant for r in runs):
         mine = [r for r in with_eval if r.variant == algo]
         entries = {r.seed: entry_of[r.label] for r in mine}
@@ -487,12 +487,10 @@ def _write_report(out_dir: Path, runs: Sequence[StudyRun], spec: dict, command: 
         [row for r in present
          for row in archive.topk_rows(r.variant, r.seed, scalars_of[r.label])])
     if with_eval:
-        plot_runs([source[r.label] for r in with_eval],
-                            out_dir / "sample_efficiency.png",
-                            title=f"{spec['env']} ({spec['preset']} preset)",
-                            labels=[r.variant for r in with_eval],
-                            references={k: float(np.mean(list(v.values())))
-                                        for k, v in refs.items()})
+        plot_runs([source[r.label] for r in with_eval], out_dir / "sample_efficiency.png",
+                  title=f"{spec['env']} ({spec['preset']} preset)",
+                  labels=[r.variant for r in with_eval],
+                  references={k: float(np.mean(list(v.values()))) for k, v in refs.items()})
         # The first MSPP variant's runs with top-K series (archived runs made before
         # topk_shares.csv existed have none; an older plot stays when no run has them).
         here = [r for r in with_eval if r.algo == "mspp" and any(
