@@ -358,6 +358,54 @@ def run_pool(runs: list[Run], workers: int) -> list[Run]:
 
 
 # -- report -------------------------------------------------------------------------------------
+def study_references(out_dir: Path, config: dict, seeds: list[int]) -> dict[str, dict]:
+    """Mean return of every reference policy on each seed's evaluation episodes.
+
+    The episodes are those the runs evaluate on (the env seeded with the run's evaluation
+    seed, ``eval_episodes`` of them), so the numbers compare like with like. Cached in
+    ``<out_dir>/references.json`` (recomputed when the task, frame skip, episodes or seeds
+    differ).
+
+    Args:
+        out_dir: the study's folder (the cache's).
+        config: the runs' ``env``, ``frame_skip``, ``eval_episodes`` (and ``from_pixels``).
+        seeds: the runs' seeds.
+
+    Returns:
+        ``{policy: {seed: mean return}}``.
+
+    Examples:
+        >>> import json, tempfile
+        >>> out = Path(tempfile.mkdtemp())
+        >>> config = {"env": "dmc:cartpole-balance", "frame_skip": 8, "eval_episodes": 5}
+        >>> key = {**config, "seeds": [0]}  # a cache of this task and seed: no simulator run
+        >>> _ = (out / "references.json").write_text(json.dumps(
+        ...     {"key": key, "returns": {"zero": {"0": 746.2}}}))
+        >>> study_references(out, config, [0])
+        {'zero': {0: 746.2}}
+    """
+    from mspp_torchrl.diagnostics import reference_returns
+    from mspp_torchrl.runs import eval_seed
+
+    key = {"env": config["env"], "frame_skip": config["frame_skip"],
+           "eval_episodes": config["eval_episodes"], "seeds": seeds}
+    cache = out_dir / "references.json"
+    if cache.is_file():
+        saved = json.loads(cache.read_text())
+        if saved.get("key") == key:
+            return {k: {int(s): v for s, v in d.items()} for k, d in saved["returns"].items()}
+    out: dict[str, dict] = {}
+    for seed in seeds:
+        refs = reference_returns(config["env"], frame_skip=config["frame_skip"],
+                                 episodes=config["eval_episodes"], seed=eval_seed(seed),
+                                 from_pixels=config.get("from_pixels", False))
+        for name, result in refs.items():
+            out.setdefault(name, {})[seed] = result["mean"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps({"key": key, "returns": out}, indent=2) + "\n")
+    return out
+
+
 def read_archive(out_dir: Path) -> dict[str, dict]:
     """``reporting.archive.read_archive``; a broken ``runs.json`` stops the study naming it."""
     try:
@@ -381,7 +429,9 @@ def write_report(study: str, spec: dict, runs: list[Run], out_dir: Path, command
     read_archive(out_dir)
     return write_study_report(out_dir, runs, name=study, env=spec["env"], preset=spec["preset"],
                               total_env_steps=spec["total_env_steps"],
-                              report_steps=spec["report_steps"], command=command)
+                              report_steps=spec["report_steps"], command=command,
+                              references=lambda config, seeds: study_references(
+                                  out_dir, config, seeds))
 
 
 

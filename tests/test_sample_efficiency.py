@@ -407,9 +407,7 @@ def test_a_report_written_meanwhile_keeps_its_runs(study, tmp_path, monkeypatch)
     (tmp_path / "runs" / "dreamer_seed0").rename(tmp_path / "gone")
     # Another study command reports mspp while this one references the seeds: its
     # entries and rows (here: a second dreamer report's) land between the two reads.
-    from mspp_torchrl.reporting import study as report
-
-    real = report.study_references
+    real = study.study_references
 
     def meanwhile(*args, **kwargs):
         archive = json.loads((out / "runs.json").read_text())
@@ -419,7 +417,7 @@ def test_a_report_written_meanwhile_keeps_its_runs(study, tmp_path, monkeypatch)
             f.write("dreamer,9,5000,1.000,0.000\n")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(report, "study_references", meanwhile)
+    monkeypatch.setattr(study, "study_references", meanwhile)
     study.write_report("unit", spec, runs[:2], out, "python x.py")
     assert {"dreamer_seed0", "dreamer_seed9", "mspp_seed0", "mspp_seed1"} == set(
         json.loads((out / "runs.json").read_text())["runs"])

@@ -32,7 +32,6 @@ MSPP, ``plan/topk_share_<i>`` (the share of the planner's top-K candidates propo
   back as one the functions above read;
 * [`write_study_report`][mspp_torchrl.reporting.write_study_report] writes a study's
   ``table.md``, plots and archive from its runs (with
-  [`study_references`][mspp_torchrl.reporting.study_references],
   [`first_agent`][mspp_torchrl.reporting.first_agent],
   [`record_command`][mspp_torchrl.reporting.record_command] and
   [`command_lines`][mspp_torchrl.reporting.command_lines]).
@@ -75,7 +74,6 @@ from mspp_torchrl.reporting.study import (
     command_lines,
     first_agent,
     record_command,
-    study_references,
     write_study_report,
 )
 from mspp_torchrl.reporting.video import render_frame, write_video
@@ -99,7 +97,6 @@ __all__ = [
     "render_frame",
     "restore_run",
     "run_info",
-    "study_references",
     "topk_rows",
     "write_archive",
     "write_study_report",

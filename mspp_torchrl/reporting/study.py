@@ -7,7 +7,7 @@ A study is several runs (variants x seeds) of the training pipeline on one task;
   finished seeds), the mean over all evaluations of each finished seed (sample efficiency
   beside the last point), the return at given steps (linear interpolation between two
   evaluations, [`aggregate_runs`][mspp_torchrl.reporting.aggregate_runs]), the wall time; the
-  reference policies on the same evaluation episodes (`study_references`); per seed the last
+  reference policies on the same evaluation episodes (a ``references`` callable); per seed the last
   and best evaluation; diagnostics (world-model losses, imagined and planned returns, the
   first agent's actor std and saturation, top-K shares); machine, versions, commits; and the
   study's commands (`command_lines` of its ``command.txt``, which `record_command` appends to);
@@ -33,7 +33,7 @@ import json
 import platform
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from datetime import datetime
 from pathlib import Path
 from typing import Protocol
@@ -44,6 +44,9 @@ from mspp_torchrl.precision import cpu_features, cpu_line
 from mspp_torchrl.reporting import archive
 from mspp_torchrl.reporting.figures import plot_runs, plot_topk_shares
 from mspp_torchrl.reporting.scalars import EVAL_MEAN, TOPK_PREFIX, aggregate_runs, read_scalars
+
+#: ``references(config, seeds)``: each reference policy's mean return per seed.
+References = Callable[[dict, list[int]], dict[str, dict[int, float]]]
 
 
 class StudyRun(Protocol):
@@ -182,54 +185,6 @@ def _machine(summary: dict) -> str:
     return f"{cpu_line(info).removeprefix('CPU: ')}; {platform.system()} {platform.release()}"
 
 
-def study_references(out_dir: Path, config: dict, seeds: list[int]) -> dict[str, dict]:
-    """Mean return of every reference policy on each seed's evaluation episodes.
-
-    The episodes are those the runs evaluate on (the env seeded with the run's evaluation
-    seed, ``eval_episodes`` of them), so the numbers compare like with like. Cached in
-    ``<out_dir>/references.json`` (recomputed when the task, frame skip, episodes or seeds
-    differ).
-
-    Args:
-        out_dir: the study's folder (the cache's).
-        config: the runs' ``env``, ``frame_skip``, ``eval_episodes`` (and ``from_pixels``).
-        seeds: the runs' seeds.
-
-    Returns:
-        ``{policy: {seed: mean return}}``.
-
-    Examples:
-        >>> import json, tempfile
-        >>> out = Path(tempfile.mkdtemp())
-        >>> config = {"env": "dmc:cartpole-balance", "frame_skip": 8, "eval_episodes": 5}
-        >>> key = {**config, "seeds": [0]}  # a cache of this task and seed: no simulator run
-        >>> _ = (out / "references.json").write_text(json.dumps(
-        ...     {"key": key, "returns": {"zero": {"0": 746.2}}}))
-        >>> study_references(out, config, [0])
-        {'zero': {0: 746.2}}
-    """
-    from mspp_torchrl.diagnostics import reference_returns
-    from mspp_torchrl.runs import eval_seed
-
-    key = {"env": config["env"], "frame_skip": config["frame_skip"],
-           "eval_episodes": config["eval_episodes"], "seeds": seeds}
-    cache = out_dir / "references.json"
-    if cache.is_file():
-        saved = json.loads(cache.read_text())
-        if saved.get("key") == key:
-            return {k: {int(s): v for s, v in d.items()} for k, d in saved["returns"].items()}
-    out: dict[str, dict] = {}
-    for seed in seeds:
-        refs = reference_returns(config["env"], frame_skip=config["frame_skip"],
-                                 episodes=config["eval_episodes"], seed=eval_seed(seed),
-                                 from_pixels=config.get("from_pixels", False))
-        for name, result in refs.items():
-            out.setdefault(name, {})[seed] = result["mean"]
-    out_dir.mkdir(parents=True, exist_ok=True)
-    cache.write_text(json.dumps({"key": key, "returns": out}, indent=2) + "\n")
-    return out
-
-
 # -- archive (mspp_torchrl.reporting.archive): what the report reads of a run -----------------
 #: Config fields an archive entry keeps: what the table's header, the references and the plot
 #: read.
@@ -275,7 +230,7 @@ def _run_entry(run: StudyRun, summary: dict, scalars: dict) -> dict:
 
 def write_study_report(out_dir: Path, runs: Sequence[StudyRun], *, name: str, env: str,
                        preset: str, total_env_steps: int, report_steps: Sequence[int],
-                       command: str) -> Path:
+                       command: str, references: References | None = None) -> Path:
     """Writes ``table.md``, the plots and the archive (``curves.csv``, ``topk_shares.csv``,
     ``runs.json``) from the runs' directories and, for a run whose directory is gone, from the
     archive.
@@ -295,6 +250,10 @@ def write_study_report(out_dir: Path, runs: Sequence[StudyRun], *, name: str, en
         total_env_steps: the budget, in agent steps (a run's own config takes precedence).
         report_steps: the agent steps of the table's "return at" columns.
         command: the study's commands (the text of its ``command.txt``, or one line).
+        references: ``references(config, seeds)`` -> ``{policy: {seed: mean return}}``, the
+            reference policies on each seed's evaluation episodes (``config``: the runs'
+            ``env``, ``frame_skip``, ``eval_episodes``, ``from_pixels``); their rows and the
+            plot's dashed lines. None: no reference rows.
 
     Returns:
         The path of ``table.md``.
@@ -326,7 +285,7 @@ def write_study_report(out_dir: Path, runs: Sequence[StudyRun], *, name: str, en
     with archive.archive_lock(out_dir):
         return _report_from_sources(out_dir, runs, dict(
             name=name, env=env, preset=preset, total_env_steps=total_env_steps,
-            report_steps=list(report_steps)), command)
+            report_steps=list(report_steps), references=references), command)
 
 
 def _report_from_sources(out_dir: Path, runs: Sequence[StudyRun], spec: dict,
@@ -434,7 +393,8 @@ def _write_report(out_dir: Path, runs: Sequence[StudyRun], spec: dict, command: 
             diagnostics.append(f"| {algo} | {r.seed} | " + " | ".join(entry["diagnostics"])
                                + " |")
     # Reference policies on the same evaluation episodes as the runs (every seed's own).
-    refs = study_references(out_dir, config, sorted({r.seed for r in runs})) if config else {}
+    refs = (spec["references"](config, sorted({r.seed for r in runs}))
+            if config and spec["references"] is not None else {})
     for ref, per_seed in refs.items():
         values = list(per_seed.values())
         value = _fmt(float(np.mean(values)), float(np.std(values)))
